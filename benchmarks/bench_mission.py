@@ -1,0 +1,54 @@
+"""Wall time of one 30 s simulated hover-gust mission through the whole async application.
+
+    .venv/bin/python benchmarks/bench_mission.py [--repeats N]
+
+Reports the in-process flight time (``flowdrone_app.app.fly``: backend set-up, the 1200-tick loop,
+log writing) for N flights, and the cost of one whole ``flowdrone fly --json`` process (Python start,
+imports included), and the per-tick loop cost the flights measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flowdrone_app.app import FlightRequest, fly
+from flowdrone_app.config import load_config
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=10)
+    args = ap.parse_args()
+    cfg = load_config()
+    with tempfile.TemporaryDirectory() as tmp:
+        walls, p99s = [], []
+        for seed in range(args.repeats):
+            res = asyncio.run(fly(FlightRequest(seed=seed, log_dir=Path(tmp)), cfg))
+            walls.append(res.wall_time_s)
+            p99s.append(res.loop["compute_us_p99"])
+        t0 = time.perf_counter()
+        out = subprocess.run(
+            [sys.executable, "-m", "flowdrone_app.cli", "fly", "--json", "--log-dir", tmp],
+            capture_output=True, text=True, check=True,
+        )
+        proc_s = time.perf_counter() - t0
+        sim_s = json.loads(out.stdout)["sim_time_s"]
+    w = np.array(walls)
+    print(f"in-process mission wall time over {len(w)} flights: median {np.median(w):.3f} s, "
+          f"min {w.min():.3f} s, max {w.max():.3f} s -> {sim_s / np.median(w):.0f}x real time")
+    print(f"per-tick loop cost (physics catch-up + controller + log row) p99, median over flights: "
+          f"{np.median(p99s):.0f} us")
+    print(f"whole 'flowdrone fly --json' process (interpreter start and imports included): {proc_s:.3f} s")
+
+
+if __name__ == "__main__":
+    main()

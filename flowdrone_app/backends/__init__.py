@@ -1,0 +1,1 @@
+"""Backends: vehicles (sim, MAVSDK) and, later, DAQs, behind small Protocols."""

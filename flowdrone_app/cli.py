@@ -1,0 +1,138 @@
+"""The ``flowdrone`` command line.
+
+Exit status: 0 success; 2 bad usage or configuration (the message names the field, value and why);
+1 the flight failed (the log written so far is kept and named).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from flowdrone_app import __version__
+from flowdrone_app.app import CONTROLLERS, MISSIONS, FlightError, FlightRequest, fly_sync
+from flowdrone_app.backends.factory import BACKENDS
+from flowdrone_app.config.loader import ConfigError, load_config
+
+# The paper's Table I (hardware, mean over 10 flights), for reference next to each result.
+PAPER_TABLE_I = {
+    "baseline": {"max_error_m": 0.780, "mse_m2": 0.057, "range_m": 0.962},
+    "wind-unaware": {"max_error_m": 0.582, "mse_m2": 0.079, "range_m": 0.773},
+    "wind-aware": {"max_error_m": 0.441, "mse_m2": 0.035, "range_m": 0.538},
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # exit 2 with the usage, as argparse does, named
+        self.print_usage(sys.stderr)
+        self.exit(2, f"flowdrone: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="flowdrone", description="Wind-aware multirotor flight with MEMS hot-wire wind sensing.")
+    parser.add_argument("--version", action="version", version=f"flowdrone {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    fly = sub.add_parser("fly", help="fly a mission (the paper's 30 s hover-gust protocol)")
+    fly.add_argument("--backend", choices=BACKENDS, default="sim")
+    fly.add_argument("--controller", choices=CONTROLLERS, default="baseline")
+    fly.add_argument("--mission", choices=MISSIONS, default="hover-gust")
+    fly.add_argument("--seed", type=int, default=None, help="random seed (default: sim.seed in the config)")
+    fly.add_argument("--gust-direction-deg", type=float, default=None, help="gust toward this heading, from +X CCW")
+    fly.add_argument("--log-dir", type=Path, default=Path("flight_logs"))
+    fly.add_argument("--json", action="store_true", help="print one JSON object with the result")
+    fly.add_argument("--plot", type=Path, default=None, metavar="FILE", help="write a PNG of X, Y, Z and wind")
+    fly.add_argument("--realtime", action="store_true", help="fly the simulator in wall-clock time")
+    fly.add_argument("--config", action="append", default=[], metavar="FILE",
+                     help="TOML file (or profile name: px4-defaults) over the defaults; repeatable")
+    fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                     help="override one field, e.g. vehicle.mass_kg=1.9; repeatable")
+    fly.set_defaults(func=_cmd_fly)
+    return parser
+
+
+def _metrics_table(result: dict, console: Console) -> None:
+    m = result["metrics"]
+    paper = PAPER_TABLE_I.get(result["controller"])
+    table = Table(
+        title=f"{result['mission']} | {result['controller']} | {result['backend']} | seed {result['seed']}",
+        caption=f"metrics on the {result['metrics_axis']} trajectory over {result['sim_time_s']:.1f} s",
+    )
+    table.add_column("metric")
+    table.add_column("this flight", justify="right")
+    if paper:
+        table.add_column("paper, hardware (mean of 10)", justify="right")
+    for key, label in (("max_error_m", "max error (m)"), ("mse_m2", "MSE (m²)"), ("range_m", "range (m)")):
+        row = [label, f"{m[key]:.3f}"]
+        if paper:
+            row.append(f"{paper[key]:.3f}")
+        table.add_row(*row)
+    console.print(table)
+    loop = result["loop"]
+    console.print(
+        f"[dim]{loop['ticks']} ticks, {result['sim_time_s']:.1f} s flown in {result['wall_time_s']:.2f} s wall "
+        f"({result['sim_time_s'] / max(result['wall_time_s'], 1e-9):.0f}x real time); "
+        f"tick compute p99 {loop['compute_us_p99']:.0f} us; overruns {loop['overruns']}[/dim]"
+    )
+    console.print(f"flight log: {result['log_path']}")
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    overrides = list(args.overrides)
+    if args.gust_direction_deg is not None:
+        overrides.append(f"mission.direction_deg={args.gust_direction_deg}")
+    cfg = load_config(args.config, overrides)
+    seed = cfg.sim.seed if args.seed is None else args.seed
+    if seed < 0:
+        raise ConfigError(f"--seed {seed}: must be >= 0")
+    req = FlightRequest(
+        backend=args.backend,
+        controller=args.controller,
+        mission=args.mission,
+        seed=seed,
+        log_dir=args.log_dir,
+        realtime=args.realtime,
+    )
+    console = Console(stderr=args.json)
+    result = fly_sync(req, cfg)
+    out = result.as_dict()
+    if args.plot is not None:
+        from flowdrone_app.plotting import plot_flight
+        from flowdrone_app.runtime.flight_log import read_log
+
+        plot_flight(read_log(result.log_path), args.plot, title=f"{req.mission}, {req.controller}, seed {seed}")
+        out["plot_path"] = str(args.plot)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        _metrics_table(out, console)
+        if args.plot is not None:
+            console.print(f"plot: {args.plot}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    err = Console(stderr=True, highlight=False)
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        err.print(f"flowdrone: error: {exc}", markup=False)
+        return 2
+    except FlightError as exc:
+        err.print(f"flowdrone: {exc}\nflowdrone: the flight log so far is kept: {exc.log_path}", markup=False)
+        return 1
+    except KeyboardInterrupt:
+        err.print("flowdrone: interrupted; the flight log so far is kept", markup=False)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""Typed values that flow between the parts of FlowDrone.
+
+Every field carries its frame and unit in its name (see :mod:`flowdrone_app.core.frames`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flowdrone_app.core.frames import quat_to_euler
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """State estimate of the vehicle, world ENU, body FLU."""
+
+    t_s: float
+    pos_enu_m: np.ndarray
+    vel_enu_m_s: np.ndarray
+    quat_enu_flu: np.ndarray  # (w, x, y, z), body FLU -> world ENU
+    rate_flu_rad_s: np.ndarray  # body angular velocity in FLU
+
+    @property
+    def euler_rad(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) in rad."""
+        return quat_to_euler(self.quat_enu_flu)
+
+    def is_finite(self) -> bool:
+        return bool(
+            np.isfinite(self.pos_enu_m).all()
+            and np.isfinite(self.vel_enu_m_s).all()
+            and np.isfinite(self.quat_enu_flu).all()
+            and np.isfinite(self.rate_flu_rad_s).all()
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class PositionSetpoint:
+    """Hover or waypoint setpoint, world ENU. Yaw is from East, counter-clockwise."""
+
+    pos_enu_m: np.ndarray
+    yaw_rad: float = 0.0
+    vel_ff_enu_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass(frozen=True, slots=True)
+class RateThrustCommand:
+    """What the companion computer sends the autopilot: body rates (FLU) and collective thrust (N).
+
+    The backend converts it once to what its autopilot takes (PX4: FRD deg/s and thrust 0..1).
+    """
+
+    rate_flu_rad_s: np.ndarray
+    thrust_n: float
+
+    def is_finite(self) -> bool:
+        return bool(np.isfinite(self.rate_flu_rad_s).all() and np.isfinite(self.thrust_n))
+
+
+@dataclass(frozen=True, slots=True)
+class WindEstimate:
+    """Wind as the controllers see it.
+
+    ``wind_enu_m_s`` is the wind in the world frame; ``air_rel_flu_m_s`` the air velocity relative to
+    the vehicle in the body frame (what the MAST measures). ``valid`` is False when the source cannot
+    be trusted (stale, NaN, saturated): controllers must then not use the values.
+    """
+
+    t_s: float
+    wind_enu_m_s: np.ndarray
+    air_rel_flu_m_s: np.ndarray
+    valid: bool
+    source: str  # "truth" | "sensor" | "none"
+    reason: str = ""
+
+
+NO_WIND_ESTIMATE = WindEstimate(
+    t_s=0.0,
+    wind_enu_m_s=np.zeros(3),
+    air_rel_flu_m_s=np.zeros(3),
+    valid=False,
+    source="none",
+    reason="no wind source",
+)

@@ -1,0 +1,1 @@
+"""Runtime: the clock, the supervisor and its coroutines, the flight log."""

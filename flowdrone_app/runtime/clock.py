@@ -1,0 +1,60 @@
+"""Clocks: wall-clock time for real flight, virtual time for the lockstep simulator.
+
+Both give mission time in seconds from their start. The control loop only ever calls ``now()`` and
+``sleep_until()``, so the same loop code flies a real vehicle at 40 Hz and a simulated one as fast as
+the CPU allows.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    virtual: bool
+
+    def now(self) -> float: ...
+
+    async def sleep_until(self, t_s: float) -> None: ...
+
+
+class VirtualClock:
+    """Time that jumps to each deadline at once. Lockstep: the sim advances its physics to ``now()``."""
+
+    virtual = True
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._now = start_s
+
+    def now(self) -> float:
+        return self._now
+
+    async def sleep_until(self, t_s: float) -> None:
+        # yield first, so other tasks see the loop's last tick before time moves on
+        await asyncio.sleep(0)
+        if t_s > self._now:
+            self._now = t_s
+
+
+class WallClock:
+    """Monotonic wall-clock time from construction (or ``restart()``)."""
+
+    virtual = False
+
+    def __init__(self) -> None:
+        self._t0 = time.monotonic()
+
+    def restart(self) -> None:
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    async def sleep_until(self, t_s: float) -> None:
+        delay = t_s - self.now()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        else:
+            await asyncio.sleep(0)

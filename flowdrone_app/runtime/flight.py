@@ -1,0 +1,224 @@
+"""The supervisor and its coroutines: one flight of one mission with one controller.
+
+``run_flight`` owns the tasks in an ``asyncio.TaskGroup``: the control loop (40 Hz by default) and
+the logger. The control loop is the only place that advances mission time; with a ``VirtualClock``
+the simulated vehicle steps in lockstep, with a ``WallClock`` the same code flies in real time.
+A failing task cancels the others; the log is flushed on the way out either way.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from flowdrone_app.backends.vehicle import VehicleBackend
+from flowdrone_app.core.controllers import FlightController
+from flowdrone_app.core.metrics import AxisMetrics, axis_metrics
+from flowdrone_app.core.safety import CommandLimits, limit_command
+from flowdrone_app.core.types import NO_WIND_ESTIMATE, PositionSetpoint, VehicleState, WindEstimate
+from flowdrone_app.runtime.clock import Clock
+from flowdrone_app.runtime.flight_log import FLUSH_PERIOD_S, FlightLog, make_row
+
+
+class Mission(Protocol):
+    name: str
+    duration_s: float
+    setpoint_enu_m: np.ndarray
+    gust_axis_enu: np.ndarray
+
+    def setpoint(self, t_s: float) -> PositionSetpoint: ...
+
+    def phase(self, t_s: float) -> str: ...
+
+
+@dataclass
+class LoopStats:
+    ticks: int = 0
+    overruns: int = 0
+    fallback_ticks: int = 0
+    limited_ticks: int = 0
+    compute_us: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        c = np.array(self.compute_us) if self.compute_us else np.zeros(1)
+        return {
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "fallback_ticks": self.fallback_ticks,
+            "limited_ticks": self.limited_ticks,
+            "compute_us_p50": float(np.percentile(c, 50)),
+            "compute_us_p99": float(np.percentile(c, 99)),
+        }
+
+
+@dataclass
+class FlightResult:
+    controller: str
+    mission: str
+    backend: str
+    seed: int
+    metrics: AxisMetrics
+    metrics_axis: str
+    sim_time_s: float
+    wall_time_s: float
+    log_path: Path
+    loop: dict[str, Any]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "controller": self.controller,
+            "mission": self.mission,
+            "backend": self.backend,
+            "seed": self.seed,
+            "metrics": self.metrics.as_dict(),
+            "metrics_axis": self.metrics_axis,
+            "sim_time_s": self.sim_time_s,
+            "wall_time_s": self.wall_time_s,
+            "log_path": str(self.log_path),
+            "loop": self.loop,
+        }
+
+
+def axis_label(axis_enu: np.ndarray) -> str:
+    deg = float(np.degrees(np.arctan2(axis_enu[1], axis_enu[0]))) % 360.0
+    return "x" if abs(deg) < 1e-9 else f"gust axis ({deg:.0f} deg from +X)"
+
+
+async def _control_loop(
+    *,
+    vehicle: VehicleBackend,
+    controller: FlightController,
+    mission: Mission,
+    clock: Clock,
+    log: FlightLog,
+    rate_hz: float,
+    limits: CommandLimits,
+    wind_source: Callable[[VehicleState, WindEstimate | None], WindEstimate] | None,
+    overrun_margin_s: float,
+    positions: list[np.ndarray],
+    stats: LoopStats,
+) -> float:
+    dt_s = 1.0 / rate_hz
+    n_ticks = round(mission.duration_s * rate_hz)
+    controller.reset()
+    await vehicle.start_mission()
+    t0 = clock.now()
+    t_s = 0.0
+    for k in range(n_ticks):
+        t_s = k * dt_s
+        await clock.sleep_until(t0 + t_s)
+        if not clock.virtual and clock.now() - (t0 + t_s) > overrun_margin_s:
+            stats.overruns += 1
+        c0 = time.perf_counter()
+        state = await vehicle.read_state()
+        setpoint = mission.setpoint(t_s)
+        wind_true = vehicle.true_wind()
+        if wind_source is not None:
+            wind = wind_source(state, wind_true)
+        else:
+            wind = wind_true if wind_true is not None else NO_WIND_ESTIMATE
+        out = controller.step(state, setpoint, wind, dt_s)
+        command, limit_reason = limit_command(out.command, limits)
+        await vehicle.send(command)
+        compute_us = (time.perf_counter() - c0) * 1e6
+        stats.ticks += 1
+        stats.compute_us.append(compute_us)
+        stats.fallback_ticks += bool(out.fallback_reason)
+        stats.limited_ticks += bool(limit_reason)
+        positions.append(state.pos_enu_m)
+        log.append(
+            make_row(
+                t_s=t_s,
+                phase=mission.phase(t_s),
+                in_charge=out.in_charge,
+                state=state,
+                setpoint=setpoint,
+                out=out,
+                command=command,
+                wind_true=wind_true,
+                wind_est=wind,
+                limited=bool(limit_reason),
+                compute_us=compute_us,
+            )
+        )
+    await vehicle.finish_mission()
+    return t_s + dt_s
+
+
+async def _log_writer(log: FlightLog, done: asyncio.Event) -> None:
+    try:
+        while not done.is_set():
+            try:
+                await asyncio.wait_for(done.wait(), FLUSH_PERIOD_S)
+            except TimeoutError:
+                pass
+            log.flush()
+    finally:
+        log.flush()
+
+
+async def run_flight(
+    *,
+    vehicle: VehicleBackend,
+    controller: FlightController,
+    mission: Mission,
+    clock: Clock,
+    log: FlightLog,
+    rate_hz: float,
+    limits: CommandLimits,
+    seed: int,
+    wind_source: Callable[[VehicleState, WindEstimate | None], WindEstimate] | None = None,
+    overrun_margin_s: float = 0.005,
+) -> FlightResult:
+    """Fly ``mission`` once; the vehicle must already be entered (``async with``).
+
+    ``wind_source(state, true_wind)`` gives the controllers' wind each tick; by default the backend's
+    ground truth where it has one (the simulator), else no wind estimate.
+    """
+    positions: list[np.ndarray] = []
+    stats = LoopStats()
+    done = asyncio.Event()
+    wall0 = time.perf_counter()
+
+    try:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(_log_writer(log, done))
+            loop_task = tg.create_task(
+                _control_loop(
+                    vehicle=vehicle,
+                    controller=controller,
+                    mission=mission,
+                    clock=clock,
+                    log=log,
+                    rate_hz=rate_hz,
+                    limits=limits,
+                    wind_source=wind_source,
+                    overrun_margin_s=overrun_margin_s,
+                    positions=positions,
+                    stats=stats,
+                )
+            )
+            loop_task.add_done_callback(lambda _t: done.set())
+    finally:
+        log.flush()
+    sim_time_s = loop_task.result()
+    wall_time_s = time.perf_counter() - wall0
+    metrics = axis_metrics(np.array(positions), mission.setpoint_enu_m, mission.gust_axis_enu)
+    return FlightResult(
+        controller=controller.name,
+        mission=mission.name,
+        backend=vehicle.name,
+        seed=seed,
+        metrics=metrics,
+        metrics_axis=axis_label(mission.gust_axis_enu),
+        sim_time_s=sim_time_s,
+        wall_time_s=wall_time_s,
+        log_path=log.csv_path,
+        loop=stats.summary(),
+    )

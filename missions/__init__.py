@@ -1,0 +1,1 @@
+"""Mission scripts and campaign definitions."""

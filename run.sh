@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# FlowDrone's one entry point. On first use (or when pyproject.toml changes) it creates .venv and
+# installs the project into it; then it runs what you asked:
+#   ./run.sh fly [flowdrone fly options]   a simulated 30 s hover-gust flight (default controller)
+#   ./run.sh test [pytest options]         the test suite
+#   ./run.sh <any flowdrone subcommand>    e.g. ./run.sh fly --help
+set -euo pipefail
+cd "$(dirname "$0")"
+VENV=.venv
+PY=${PYTHON:-python3}
+stamp="$VENV/.installed-$(sha256sum pyproject.toml | cut -c1-16)"
+if [ ! -f "$stamp" ]; then
+  echo "run.sh: setting up $VENV (first run or pyproject.toml changed)..." >&2
+  [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check -e '.[dev]'
+  rm -f "$VENV"/.installed-*
+  touch "$stamp"
+fi
+case "${1:-}" in
+  fly)
+    shift
+    exec "$VENV/bin/flowdrone" fly --backend sim --controller baseline --mission hover-gust "$@"
+    ;;
+  test)
+    shift
+    exec "$VENV/bin/python" -m pytest "$@"
+    ;;
+  "")
+    exec "$VENV/bin/flowdrone" --help
+    ;;
+  *)
+    exec "$VENV/bin/flowdrone" "$@"
+    ;;
+esac

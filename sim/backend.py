@@ -1,0 +1,99 @@
+"""``SimVehicle``: the pybullet quadrotor behind the vehicle backend Protocol, in lockstep with a clock.
+
+The physics is a function of the clock: each call catches the simulation up to ``clock.now()`` under
+the command latched last (as PX4 holds the last offboard setpoint), then reads or latches. With a
+``VirtualClock`` a 30 s mission runs as fast as the CPU allows; with a ``WallClock`` in real time.
+The command arrives as MAVSDK would send it to PX4: FRD body rates and normalized thrust.
+"""
+
+from __future__ import annotations
+
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+
+from flowdrone_app.config.models import FlowdroneConfig
+from flowdrone_app.core.frames import world_to_body
+from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
+from flowdrone_app.runtime.clock import Clock
+from sim.build import build_quadrotor
+from sim.px4_onboard import OnboardCommand
+from sim.quadrotor import GRAVITY_M_S2, QuadrotorSim
+from sim.wind import WindProfile
+
+
+class SimVehicle:
+    name = "sim"
+
+    def __init__(
+        self, cfg: FlowdroneConfig, clock: Clock, wind: WindProfile, start_pos_enu_m: np.ndarray
+    ) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.wind = wind
+        self.start_pos_enu_m = np.asarray(start_pos_enu_m, dtype=float)
+        self._sim: QuadrotorSim | None = None
+        self._t0_s = 0.0
+        self._last_state: VehicleState | None = None
+        # N -> PX4 normalized thrust, through the hover-thrust calibration (linear)
+        self._thrust_norm_per_n = cfg.vehicle.thrust_n_to_norm(1.0)
+
+    async def __aenter__(self) -> Self:
+        self._sim = build_quadrotor(self.cfg, self.wind)
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+
+    @property
+    def sim(self) -> QuadrotorSim:
+        if self._sim is None:
+            raise RuntimeError("SimVehicle used outside 'async with'")
+        return self._sim
+
+    def _catch_up(self) -> None:
+        sim = self.sim
+        target = self.clock.now() - self._t0_s
+        n = int(round((target - sim.t_s) / sim.dt_s))
+        if n > 0:
+            sim.step(n)
+
+    async def start_mission(self) -> None:
+        """Place the vehicle hovering near the setpoint (the paper switches controllers in hover)."""
+        self.sim.reset(pos_enu_m=self.start_pos_enu_m, t_s=0.0, rotors_at_hover=True)
+        self._t0_s = self.clock.now()
+
+    async def read_state(self) -> VehicleState:
+        self._catch_up()
+        self._last_state = self.sim.state()
+        return self._last_state
+
+    async def send(self, command: RateThrustCommand) -> None:
+        self._catch_up()
+        # the one conversion to what PX4 takes: FLU -> FRD rates, newtons -> normalized thrust
+        r = command.rate_flu_rad_s.tolist()
+        self.sim.set_command(
+            OnboardCommand((r[0], -r[1], -r[2]), command.thrust_n * self._thrust_norm_per_n)
+        )
+
+    async def finish_mission(self) -> None:
+        return None
+
+    def true_wind(self) -> WindEstimate | None:
+        """The simulator's wind at the last state read (the same instant the controller sees)."""
+        sim = self.sim
+        st = self._last_state if self._last_state is not None else sim.state()
+        wind = sim.wind.velocity_enu_m_s(st.t_s)
+        air_rel_flu = world_to_body(st.quat_enu_flu, wind - st.vel_enu_m_s)
+        return WindEstimate(t_s=st.t_s, wind_enu_m_s=wind, air_rel_flu_m_s=air_rel_flu, valid=True, source="truth")
+
+    def hover_thrust_n(self) -> float:
+        return self.cfg.vehicle.mass_kg * GRAVITY_M_S2
+
+    def rotor_speeds_rad_s(self) -> np.ndarray | None:
+        return self.sim.omega_rad_s.copy()

@@ -1,0 +1,57 @@
+"""Build simulator parts from the validated configuration."""
+
+from __future__ import annotations
+
+from flowdrone_app.config.models import FlowdroneConfig, MissionConfig, VehicleConfig
+from sim.aero import DragModel
+from sim.px4_onboard import RateGains
+from sim.quadrotor import QuadrotorParams, QuadrotorSim
+from sim.wind import StepGust, WindProfile
+
+import numpy as np
+
+
+def quadrotor_params(vehicle: VehicleConfig) -> QuadrotorParams:
+    return QuadrotorParams(
+        mass_kg=vehicle.mass_kg,
+        inertia_kg_m2=tuple(vehicle.inertia_kg_m2),  # type: ignore[arg-type]
+        arm_length_m=vehicle.arm_length_m,
+        thrust_coeff_n_s2=vehicle.thrust_coeff_n_s2,
+        torque_coeff_nm_s2=vehicle.torque_coeff_nm_s2,
+        motor_time_constant_s=vehicle.motor_time_constant_s,
+        max_omega_rad_s=vehicle.max_omega_rad_s,
+        min_omega_rad_s=vehicle.min_omega_rad_s,
+    )
+
+
+def drag_model(vehicle: VehicleConfig) -> DragModel:
+    return DragModel.from_params(**vehicle.aero.model_dump())
+
+
+def mission_gust(mission: MissionConfig, rng: np.random.Generator) -> StepGust:
+    """The mission's gust: calm until ``calm_time_s``, then the step-like gust toward ``direction_deg``."""
+    g = mission.gust
+    return StepGust.randomized(
+        rng,
+        start_s=mission.calm_time_s,
+        top_m_s=mission.peak_speed_m_s,
+        direction_deg=mission.direction_deg,
+        base_range_m_s=tuple(g.base_speed_m_s),  # type: ignore[arg-type]
+        slope_range_m_s2=tuple(g.slope_m_s2),  # type: ignore[arg-type]
+        dip_depth_range_m_s=tuple(g.dip_depth_m_s),  # type: ignore[arg-type]
+        dip_duration_range_s=tuple(g.dip_duration_s),  # type: ignore[arg-type]
+        dip_start_range_s=tuple(g.dip_start_after_high_s),  # type: ignore[arg-type]
+        turbulence_m_s=g.turbulence_m_s,
+        turbulence_time_s=g.turbulence_time_s,
+        duration_s=mission.duration_s,
+    )
+
+
+def build_quadrotor(cfg: FlowdroneConfig, wind: WindProfile | None = None) -> QuadrotorSim:
+    return QuadrotorSim(
+        quadrotor_params(cfg.vehicle),
+        RateGains.from_params(cfg.sim.rate_loop.model_dump()),
+        physics_rate_hz=cfg.sim.physics_rate_hz,
+        drag=drag_model(cfg.vehicle) if cfg.sim.drag else None,
+        wind=wind,
+    )

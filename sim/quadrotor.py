@@ -1,0 +1,251 @@
+"""The simulated quadrotor: one pybullet rigid body (DIRECT), rotors, drag, wind, and PX4's onboard loop.
+
+Frames: pybullet's world is ENU, its base frame is the body FLU. The onboard PX4 part works in FRD,
+converted here. Per physics step (240 Hz): read the state, run the rate loop and mixer, first-order
+motor response with saturation, rotor thrusts and drag torques, Craig et al. drag from the relative
+air velocity, apply all as one world-frame force and torque, step.
+
+Synchronous and deterministic; the async backend (``sim.backend``) and the Gymnasium env drive it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from flowdrone_app.core.types import VehicleState
+from sim.aero import DragModel
+from sim.px4_onboard import MOTOR_POSITIONS_FRD_UNIT, MOTOR_SPIN_CCW, OnboardCommand, Px4Onboard, RateGains
+from sim.wind import NoWind, WindProfile
+
+GRAVITY_M_S2 = 9.80665
+
+
+def _import_pybullet_quietly():  # type: ignore[no-untyped-def]
+    """Import pybullet without the 'pybullet build time' banner its C code writes to stderr."""
+    import os
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+    return pybullet
+
+
+p = _import_pybullet_quietly()
+
+
+@dataclass(frozen=True, slots=True)
+class QuadrotorParams:
+    """Physical parameters the simulator needs (built from ``VehicleConfig``)."""
+
+    mass_kg: float
+    inertia_kg_m2: tuple[float, float, float]
+    arm_length_m: float
+    thrust_coeff_n_s2: float
+    torque_coeff_nm_s2: float
+    motor_time_constant_s: float
+    max_omega_rad_s: float
+    min_omega_rad_s: float
+
+    @property
+    def rotor_max_thrust_n(self) -> float:
+        return self.thrust_coeff_n_s2 * self.max_omega_rad_s**2
+
+
+class QuadrotorSim:
+    """One simulated vehicle in its own pybullet DIRECT client. Use as a context manager or ``close()``."""
+
+    def __init__(
+        self,
+        params: QuadrotorParams,
+        rate_gains: RateGains,
+        *,
+        physics_rate_hz: float = 240.0,
+        drag: DragModel | None = None,
+        wind: WindProfile | None = None,
+    ) -> None:
+        self.params = params
+        self.dt_s = 1.0 / physics_rate_hz
+        self.drag = drag
+        self.wind: WindProfile = wind if wind is not None else NoWind()
+        self.onboard = Px4Onboard(rate_gains)
+        self._motor_alpha = 1.0 - math.exp(-self.dt_s / params.motor_time_constant_s)
+        # rotor positions in FLU (m) and the yaw-torque sign about FLU z (up)
+        self._rotor_pos_flu = MOTOR_POSITIONS_FRD_UNIT * params.arm_length_m * np.array([1.0, -1.0, -1.0])
+        self._rotor_yaw_sign_flu = -MOTOR_SPIN_CCW  # CCW prop: reaction torque clockwise (-z up)
+        self._client = p.connect(p.DIRECT)
+        cid = self._client
+        p.setGravity(0, 0, -GRAVITY_M_S2, physicsClientId=cid)
+        p.setTimeStep(self.dt_s, physicsClientId=cid)
+        p.setPhysicsEngineParameter(numSubSteps=0, physicsClientId=cid)
+        ground = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
+        p.createMultiBody(0.0, ground, physicsClientId=cid)
+        box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.2, 0.2, 0.06], physicsClientId=cid)
+        self._body = p.createMultiBody(params.mass_kg, box, basePosition=[0, 0, 1], physicsClientId=cid)
+        # No hidden damping (pybullet's default 0.04 would slow free fall), true inertia.
+        p.changeDynamics(
+            self._body,
+            -1,
+            linearDamping=0.0,
+            angularDamping=0.0,
+            localInertiaDiagonal=list(params.inertia_kg_m2),
+            physicsClientId=cid,
+        )
+        self.t_s = 0.0
+        self.omega_rad_s = np.zeros(4)
+        self.command = OnboardCommand((0.0, 0.0, 0.0), 0.0)
+        self._closed = False
+        self.reset()
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    def close(self) -> None:
+        if not self._closed:
+            p.disconnect(physicsClientId=self._client)
+            self._closed = True
+
+    def __enter__(self) -> QuadrotorSim:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def reset(
+        self,
+        pos_enu_m: np.ndarray | None = None,
+        quat_enu_flu: np.ndarray | None = None,
+        vel_enu_m_s: np.ndarray | None = None,
+        rate_flu_rad_s: np.ndarray | None = None,
+        t_s: float = 0.0,
+        rotors_at_hover: bool = True,
+    ) -> None:
+        """Place the vehicle; with ``rotors_at_hover`` the rotors spin at the hover speed (in flight)."""
+        pos = np.array([0.0, 0.0, 1.0]) if pos_enu_m is None else np.asarray(pos_enu_m, float)
+        q = np.array([1.0, 0.0, 0.0, 0.0]) if quat_enu_flu is None else np.asarray(quat_enu_flu, float)
+        vel = np.zeros(3) if vel_enu_m_s is None else np.asarray(vel_enu_m_s, float)
+        rate_flu = np.zeros(3) if rate_flu_rad_s is None else np.asarray(rate_flu_rad_s, float)
+        cid = self._client
+        p.resetBasePositionAndOrientation(
+            self._body, pos.tolist(), [q[1], q[2], q[3], q[0]], physicsClientId=cid
+        )
+        rate_world = _rotmat_xyzw(q[1], q[2], q[3], q[0]) @ rate_flu
+        p.resetBaseVelocity(self._body, vel.tolist(), rate_world.tolist(), physicsClientId=cid)
+        self.t_s = t_s
+        self.onboard.reset()
+        hover_norm = self.hover_thrust_norm
+        self.omega_rad_s = np.full(4, self.params.max_omega_rad_s * math.sqrt(hover_norm) if rotors_at_hover else 0.0)
+        self.command = OnboardCommand((0.0, 0.0, 0.0), hover_norm if rotors_at_hover else 0.0)
+
+    # --- physics -----------------------------------------------------------------------------
+    @property
+    def hover_thrust_norm(self) -> float:
+        return self.params.mass_kg * GRAVITY_M_S2 / (4 * self.params.rotor_max_thrust_n)
+
+    def set_command(self, cmd: OnboardCommand) -> None:
+        """Latch the offboard setpoint (held until the next one, as PX4 does)."""
+        if not cmd.is_finite():
+            raise ValueError(f"non-finite onboard command {cmd!r}")
+        self.command = cmd
+
+    def step(self, n_steps: int = 1) -> None:
+        """Advance ``n_steps`` physics steps under the latched command.
+
+        Plain floats on purpose: this runs at 240 Hz and numpy's per-call cost on 3-vectors would
+        dominate (see docs/BENCHMARKS.md).
+        """
+        cid = self._client
+        body = self._body
+        pr = self.params
+        kf, km = pr.thrust_coeff_n_s2, pr.torque_coeff_nm_s2
+        w_max, w_min = pr.max_omega_rad_s, pr.min_omega_rad_s
+        alpha = self._motor_alpha
+        (x1, y1, _), (x2, y2, _), (x3, y3, _), (x4, y4, _) = self._rotor_pos_flu.tolist()
+        s1, s2, s3, s4 = self._rotor_yaw_sign_flu.tolist()
+        omega = tuple(self.omega_rad_s.tolist())
+        drag = self.drag
+        for _ in range(n_steps):
+            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+            vel, ang = p.getBaseVelocity(body, physicsClientId=cid)
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = p.getMatrixFromQuaternion(orn, physicsClientId=cid)
+            # body rates FLU = R^T w_world, then FRD for the autopilot
+            wx = r00 * ang[0] + r10 * ang[1] + r20 * ang[2]
+            wy = r01 * ang[0] + r11 * ang[1] + r21 * ang[2]
+            wz = r02 * ang[0] + r12 * ang[1] + r22 * ang[2]
+            u1, u2, u3, u4 = self.onboard.step(self.command, (wx, -wy, -wz), self.dt_s)
+            # motor: speed target from the command (THR_MDL_FAC = 1), idle and max speed, first order
+            o1, o2, o3, o4 = omega
+            o1 += alpha * (min(max(w_max * math.sqrt(u1), w_min), w_max) - o1)
+            o2 += alpha * (min(max(w_max * math.sqrt(u2), w_min), w_max) - o2)
+            o3 += alpha * (min(max(w_max * math.sqrt(u3), w_min), w_max) - o3)
+            o4 += alpha * (min(max(w_max * math.sqrt(u4), w_min), w_max) - o4)
+            omega = (o1, o2, o3, o4)
+            t1, t2, t3, t4 = kf * o1 * o1, kf * o2 * o2, kf * o3 * o3, kf * o4 * o4
+            tx = y1 * t1 + y2 * t2 + y3 * t3 + y4 * t4
+            ty = -(x1 * t1 + x2 * t2 + x3 * t3 + x4 * t4)
+            tz = (s1 * t1 + s2 * t2 + s3 * t3 + s4 * t4) * (km / kf)
+            fx, fy, fz = 0.0, 0.0, t1 + t2 + t3 + t4
+            if drag is not None:
+                wx_, wy_, wz_ = self.wind.velocity_enu_m_s(self.t_s).tolist()  # floats, not np.float64
+                ax, ay, az = wx_ - vel[0], wy_ - vel[1], wz_ - vel[2]
+                bx = r00 * ax + r10 * ay + r20 * az
+                by = r01 * ax + r11 * ay + r21 * az
+                bz = r02 * ax + r12 * ay + r22 * az
+                dx, dy, dz = drag.force_body_n((bx, by, bz), o1 + o2 + o3 + o4)
+                fx, fy, fz = fx + dx, fy + dy, fz + dz
+            force_w = (
+                r00 * fx + r01 * fy + r02 * fz,
+                r10 * fx + r11 * fy + r12 * fz,
+                r20 * fx + r21 * fy + r22 * fz,
+            )
+            torque_w = (
+                r00 * tx + r01 * ty + r02 * tz,
+                r10 * tx + r11 * ty + r12 * tz,
+                r20 * tx + r21 * ty + r22 * tz,
+            )
+            p.applyExternalForce(body, -1, force_w, pos, p.WORLD_FRAME, physicsClientId=cid)
+            p.applyExternalTorque(body, -1, torque_w, p.WORLD_FRAME, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+            self.t_s += self.dt_s
+        self.omega_rad_s = np.array(omega)
+
+    def state(self) -> VehicleState:
+        """The true state (what a perfect estimator would report)."""
+        cid = self._client
+        pos, orn = p.getBasePositionAndOrientation(self._body, physicsClientId=cid)
+        vel, ang = p.getBaseVelocity(self._body, physicsClientId=cid)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = p.getMatrixFromQuaternion(orn, physicsClientId=cid)
+        return VehicleState(
+            t_s=self.t_s,
+            pos_enu_m=np.array(pos),
+            vel_enu_m_s=np.array(vel),
+            quat_enu_flu=np.array((orn[3], orn[0], orn[1], orn[2])),
+            rate_flu_rad_s=np.array(
+                (
+                    r00 * ang[0] + r10 * ang[1] + r20 * ang[2],
+                    r01 * ang[0] + r11 * ang[1] + r21 * ang[2],
+                    r02 * ang[0] + r12 * ang[1] + r22 * ang[2],
+                )
+            ),
+        )
+
+    def wind_enu_m_s(self) -> np.ndarray:
+        return self.wind.velocity_enu_m_s(self.t_s)
+
+
+def _rotmat_xyzw(x: float, y: float, z: float, w: float) -> np.ndarray:
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )

@@ -1,0 +1,35 @@
+"""Contract tests that every vehicle backend must pass (the sim now; MAVSDK joins in issue 5)."""
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from flowdrone_app.app import build_mission
+from flowdrone_app.backends.factory import BACKENDS, make_vehicle
+from flowdrone_app.core.types import RateThrustCommand
+from flowdrone_app.runtime.clock import VirtualClock
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_backend_contract(cfg, backend):
+    async def scenario():
+        clock = VirtualClock()
+        mission = build_mission("hover-gust", cfg)
+        async with make_vehicle(backend, cfg, mission, clock, np.random.default_rng(0)) as vehicle:
+            await vehicle.start_mission()
+            s0 = await vehicle.read_state()
+            assert s0.is_finite() and np.linalg.norm(s0.pos_enu_m - mission.setpoint_enu_m) < 0.1
+            hover = vehicle.hover_thrust_n()
+            assert hover == pytest.approx(cfg.vehicle.mass_kg * 9.80665)
+            await vehicle.send(RateThrustCommand(np.zeros(3), hover * 1.2))  # climb
+            await clock.sleep_until(clock.now() + 0.5)
+            s1 = await vehicle.read_state()
+            assert s1.t_s == pytest.approx(s0.t_s + 0.5, abs=1e-6)
+            assert s1.vel_enu_m_s[2] > 0.3
+            wind = vehicle.true_wind()
+            assert wind is None or wind.valid
+            await vehicle.finish_mission()
+        return True
+
+    assert asyncio.run(scenario())
