@@ -66,12 +66,19 @@ class SimVehicle:
     async def start_mission(self) -> None:
         """Place the vehicle hovering near the setpoint (the paper switches controllers in hover)."""
         self.sim.reset(pos_enu_m=self.start_pos_enu_m, t_s=0.0, rotors_at_hover=True)
+        self._last_state = None
         self._t0_s = self.clock.now()
 
     async def read_state(self) -> VehicleState:
+        return self.sync()
+
+    def sync(self) -> VehicleState:
+        """Catch the physics up to the clock; the true state now (also used by ``sim.daq.SimDaq``)."""
         self._catch_up()
-        self._last_state = self.sim.state()
-        return self._last_state
+        st = self._last_state
+        if st is None or st.t_s != self.sim.t_s:
+            st = self._last_state = self.sim.state()
+        return st
 
     async def send(self, command: RateThrustCommand) -> None:
         self._catch_up()

@@ -18,6 +18,9 @@ import numpy as np
 class WindProfile(Protocol):
     def velocity_enu_m_s(self, t_s: float) -> np.ndarray: ...
 
+    def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        """The wind (n, 3) at each of the times ``t_s`` (n,), vectorized."""
+
 
 def direction_unit(direction_deg: float) -> np.ndarray:
     """Unit vector (ENU, horizontal) of a wind blowing toward ``direction_deg`` (from +X, CCW)."""
@@ -30,6 +33,9 @@ class NoWind:
     def velocity_enu_m_s(self, t_s: float) -> np.ndarray:
         return np.zeros(3)
 
+    def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        return np.zeros((len(t_s), 3))
+
 
 @dataclass(frozen=True)
 class ConstantWind:
@@ -37,6 +43,9 @@ class ConstantWind:
 
     def velocity_enu_m_s(self, t_s: float) -> np.ndarray:
         return np.array(self.wind_enu_m_s, dtype=float)
+
+    def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        return np.tile(np.array(self.wind_enu_m_s, dtype=float), (len(t_s), 1))
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,10 @@ class Turbulence:
             return s[-1]
         f = x - i
         return s[i] * (1 - f) + s[i + 1] * f
+
+    def at_many(self, t_s: np.ndarray) -> np.ndarray:
+        grid = np.arange(len(self.samples_m_s)) * self.dt_s
+        return np.interp(t_s, grid, self.samples_m_s)
 
 
 @dataclass(frozen=True)
@@ -125,6 +138,25 @@ class StepGust:
         if self.turbulence is not None and self.top_m_s > 0.0:
             speed = max(speed + self.turbulence.at(t_s) * speed / self.top_m_s, 0.0)
         return np.array((self._unit[0] * speed, self._unit[1] * speed, 0.0))
+
+    def speeds_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        """Mean speed at each time, vectorized (same as :meth:`speed_m_s`)."""
+        t = np.asarray(t_s, dtype=float)
+        high_t = self.high_start_s
+        speed = np.where(t < high_t, self.base_m_s + self.slope_m_s2 * (t - self.start_s), self.top_m_s)
+        if self.dip_duration_s > 0.0:
+            dip_t = t - (high_t + self.dip_start_after_high_s)
+            in_dip = (dip_t >= 0.0) & (dip_t < self.dip_duration_s) & (t >= high_t)
+            dip = self.dip_depth_m_s * 0.5 * (1 - np.cos(2 * math.pi * dip_t / self.dip_duration_s))
+            speed = np.where(in_dip, speed - dip, speed)
+        speed = np.where((t < self.start_s) | (t >= self.end_s), self.base_m_s, speed)
+        return np.maximum(speed, 0.0)
+
+    def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        speed = self.speeds_m_s(t_s)
+        if self.turbulence is not None and self.top_m_s > 0.0:
+            speed = np.maximum(speed + self.turbulence.at_many(np.asarray(t_s)) * speed / self.top_m_s, 0.0)
+        return np.stack([self._unit[0] * speed, self._unit[1] * speed, np.zeros_like(speed)], axis=-1)
 
     @classmethod
     def randomized(

@@ -43,6 +43,7 @@ class PositionSetpoint:
     pos_enu_m: np.ndarray
     yaw_rad: float = 0.0
     vel_ff_enu_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    acc_ff_enu_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,8 +73,10 @@ class WindEstimate:
     wind_enu_m_s: np.ndarray
     air_rel_flu_m_s: np.ndarray
     valid: bool
-    source: str  # "truth" | "sensor" | "none"
+    source: str  # "truth" | "sensor" | "sensor-physical" | "none"
     reason: str = ""
+    raw_wind_enu_m_s: np.ndarray | None = None  # latest unfiltered sample, world frame
+    history_enu_m_s: np.ndarray | None = None  # (5, 3): filtered now and 4 earlier, 5 ticks apart
 
 
 NO_WIND_ESTIMATE = WindEstimate(

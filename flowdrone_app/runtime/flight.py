@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -21,9 +20,10 @@ from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.core.controllers import FlightController
 from flowdrone_app.core.metrics import AxisMetrics, axis_metrics
 from flowdrone_app.core.safety import CommandLimits, limit_command
-from flowdrone_app.core.types import NO_WIND_ESTIMATE, PositionSetpoint, VehicleState, WindEstimate
+from flowdrone_app.core.types import NO_WIND_ESTIMATE, PositionSetpoint
 from flowdrone_app.runtime.clock import Clock
 from flowdrone_app.runtime.flight_log import FLUSH_PERIOD_S, FlightLog, make_row
+from flowdrone_app.runtime.sensing import SensingPipeline
 
 
 class Mission(Protocol):
@@ -69,6 +69,7 @@ class FlightResult:
     wall_time_s: float
     log_path: Path
     loop: dict[str, Any]
+    sensing: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -82,6 +83,7 @@ class FlightResult:
             "wall_time_s": self.wall_time_s,
             "log_path": str(self.log_path),
             "loop": self.loop,
+            "sensing": self.sensing,
         }
 
 
@@ -99,7 +101,7 @@ async def _control_loop(
     log: FlightLog,
     rate_hz: float,
     limits: CommandLimits,
-    wind_source: Callable[[VehicleState, WindEstimate | None], WindEstimate] | None,
+    sensing: SensingPipeline | None,
     overrun_margin_s: float,
     positions: list[np.ndarray],
     stats: LoopStats,
@@ -109,6 +111,8 @@ async def _control_loop(
     controller.reset()
     await vehicle.start_mission()
     t0 = clock.now()
+    if sensing is not None:
+        sensing.start()
     t_s = 0.0
     for k in range(n_ticks):
         t_s = k * dt_s
@@ -119,8 +123,8 @@ async def _control_loop(
         state = await vehicle.read_state()
         setpoint = mission.setpoint(t_s)
         wind_true = vehicle.true_wind()
-        if wind_source is not None:
-            wind = wind_source(state, wind_true)
+        if sensing is not None:
+            wind = await sensing.tick(state)
         else:
             wind = wind_true if wind_true is not None else NO_WIND_ESTIMATE
         out = controller.step(state, setpoint, wind, dt_s)
@@ -151,16 +155,21 @@ async def _control_loop(
     return t_s + dt_s
 
 
-async def _log_writer(log: FlightLog, done: asyncio.Event) -> None:
+async def _log_writer(log: FlightLog, sensing: SensingPipeline | None, done: asyncio.Event) -> None:
+    def flush() -> None:
+        log.flush()
+        if sensing is not None:
+            sensing.flush()
+
     try:
         while not done.is_set():
             try:
                 await asyncio.wait_for(done.wait(), FLUSH_PERIOD_S)
             except TimeoutError:
                 pass
-            log.flush()
+            flush()
     finally:
-        log.flush()
+        flush()
 
 
 async def run_flight(
@@ -173,12 +182,12 @@ async def run_flight(
     rate_hz: float,
     limits: CommandLimits,
     seed: int,
-    wind_source: Callable[[VehicleState, WindEstimate | None], WindEstimate] | None = None,
+    sensing: SensingPipeline | None = None,
     overrun_margin_s: float = 0.005,
 ) -> FlightResult:
     """Fly ``mission`` once; the vehicle must already be entered (``async with``).
 
-    ``wind_source(state, true_wind)`` gives the controllers' wind each tick; by default the backend's
+    ``sensing`` (DAQ -> estimator) gives the controllers' wind each tick; without it, the backend's
     ground truth where it has one (the simulator), else no wind estimate.
     """
     positions: list[np.ndarray] = []
@@ -188,7 +197,7 @@ async def run_flight(
 
     try:
         async with asyncio.TaskGroup() as tg:
-            tg.create_task(_log_writer(log, done))
+            tg.create_task(_log_writer(log, sensing, done))
             loop_task = tg.create_task(
                 _control_loop(
                     vehicle=vehicle,
@@ -198,7 +207,7 @@ async def run_flight(
                     log=log,
                     rate_hz=rate_hz,
                     limits=limits,
-                    wind_source=wind_source,
+                    sensing=sensing,
                     overrun_margin_s=overrun_margin_s,
                     positions=positions,
                     stats=stats,
@@ -221,4 +230,5 @@ async def run_flight(
         wall_time_s=wall_time_s,
         log_path=log.csv_path,
         loop=stats.summary(),
+        sensing=sensing.summary() if sensing is not None else None,
     )

@@ -1,0 +1,89 @@
+"""The sensing pipeline as the control loop runs it: DAQ block -> recording -> wind estimate.
+
+Nothing here may stop the control loop: a DAQ that raises or an estimator that fails yields an
+invalid wind estimate with the reason, and the controllers fall back (issue 4's residual controllers).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flowdrone_app.backends.daq import DaqBlock, DaqRecorder, DaqSource
+from flowdrone_app.core.types import VehicleState, WindEstimate
+from flowdrone_app.sensing.estimator import WindEstimator
+
+
+@dataclass
+class SensingStats:
+    blocks: int = 0
+    samples: int = 0
+    invalid_ticks: int = 0
+    daq_errors: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+
+    def note_invalid(self, reason: str) -> None:
+        self.invalid_ticks += 1
+        key = reason.split(":")[0].split(";")[0]
+        self.reasons[key] = self.reasons.get(key, 0) + 1
+
+
+class SensingPipeline:
+    def __init__(self, daq: DaqSource, estimator: WindEstimator, recorder: DaqRecorder | None = None) -> None:
+        self.daq = daq
+        self.estimator = estimator
+        self.recorder = recorder
+        self.stats = SensingStats()
+        self.last_volts = np.full(5, math.nan)
+
+    def start(self) -> None:
+        self.daq.start()
+        self.estimator.reset()
+
+    async def tick(self, state: VehicleState) -> WindEstimate:
+        block: DaqBlock | None
+        try:
+            block = await self.daq.read_new()
+        except Exception as exc:  # a DAQ failure must not stop the flight
+            self.stats.daq_errors += 1
+            block = None
+            reason = f"DAQ read failed: {type(exc).__name__}: {exc}"
+        else:
+            reason = ""
+            self.stats.blocks += 1
+            self.stats.samples += block.n
+            if block.n:
+                self.last_volts = block.volts[-1]
+            if self.recorder is not None:
+                self.recorder.append(block)
+        try:
+            est = self.estimator.update(block, state)
+        except Exception as exc:
+            est = self.estimator._invalid(state, f"estimator failed: {type(exc).__name__}: {exc}")
+        if reason:
+            est = self.estimator._invalid(state, reason)
+        if not est.valid:
+            self.stats.note_invalid(est.reason)
+        return est
+
+    def flush(self) -> None:
+        if self.recorder is not None:
+            self.recorder.flush()
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+
+    def summary(self) -> dict[str, object]:
+        s = self.stats
+        return {
+            "blocks": s.blocks,
+            "samples": s.samples,
+            "invalid_ticks": s.invalid_ticks,
+            "daq_errors": s.daq_errors,
+            "invalid_reasons": s.reasons,
+            "physical_fallback_samples": self.estimator.physical_samples,
+            "daq_recording": str(self.recorder.path) if self.recorder is not None else None,
+        }

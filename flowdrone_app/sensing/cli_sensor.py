@@ -1,0 +1,174 @@
+"""``flowdrone sensor ...``: synthesize tunnel sweeps, train and evaluate the MAST sensor model.
+
+* ``flowdrone sensor synth --out F [--seed S] [--serial N] [--samples-per-point K] [--test [--points P]]``
+* ``flowdrone sensor train CSV --out DIR [--seed S] [--epochs E]``
+* ``flowdrone sensor evaluate MODEL_DIR CSV [--json]``
+
+Handlers return the exit status; unusable inputs raise :class:`CalibrationError` or
+:class:`SensorModelError` (the caller's ``main`` prints the message and exits 2). Torch is imported only
+by ``train``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from flowdrone_app.sensing.calibration import read_calibration_csv, write_calibration_csv
+from flowdrone_app.sensing.sensor_model import METRIC_KEYS, SensorModel, evaluate
+
+# The paper's MAST (Sec. III-C): mean and empirical 95 % bound of the angle and speed errors.
+PAPER_TARGETS = {"angle_mean_deg": 1.6, "angle_p95_deg": 5.0, "speed_mean_m_s": 0.14, "speed_p95_m_s": 0.36}
+MAX_RATIO_TO_PHYSICAL = 1.2  # the network is to be within 1.2x of the physical inversion's errors
+METRIC_LABELS = {
+    "angle_mean_deg": "angle error, mean (deg)",
+    "angle_p95_deg": "angle error, p95 (deg)",
+    "speed_mean_m_s": "speed error, mean (m/s)",
+    "speed_p95_m_s": "speed error, p95 (m/s)",
+}
+GRID_STREAM, TEST_STREAM = 0, 1  # seed streams: the training grid and the held-out random sweep
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = _non_negative_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def add_sensor_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``sensor`` command and its subcommands (each with ``func``) to ``subparsers``."""
+    sensor = subparsers.add_parser("sensor", help="MAST sensor model: synthetic tunnel data, train, evaluate")
+    sub = sensor.add_subparsers(dest="sensor_command", required=True)
+
+    synth = sub.add_parser("synth", help="write a synthetic wind-tunnel sweep CSV of a synthetic MAST unit")
+    synth.add_argument("--out", type=Path, required=True, metavar="FILE", help="CSV to write")
+    synth.add_argument("--seed", type=_non_negative_int, default=0, help="noise seed (default 0)")
+    synth.add_argument("--serial", type=_positive_int, default=1, help="MAST unit serial (default 1)")
+    synth.add_argument("--samples-per-point", type=_positive_int, default=20, metavar="K",
+                       help="1 kHz samples recorded per (speed, angle) point (default 20)")
+    synth.add_argument("--test", action="store_true",
+                       help="held-out sweep: random off-grid points, from a seed stream apart from the grid")
+    synth.add_argument("--points", type=_positive_int, default=1000,
+                       help="number of random points with --test (default 1000)")
+    synth.set_defaults(func=cmd_synth)
+
+    train = sub.add_parser("train", help="train the sensor model on a tunnel CSV; write the model directory")
+    train.add_argument("csv", type=Path, metavar="CSV")
+    train.add_argument("--out", type=Path, required=True, metavar="DIR", help="model directory to write")
+    train.add_argument("--seed", type=_non_negative_int, default=0, help="training seed (default 0)")
+    train.add_argument("--epochs", type=_positive_int, default=None, help="epochs (default: the recipe's)")
+    train.add_argument("--source", default=None, metavar="TEXT",
+                       help="what the data are, for the model card (default: the CSV's path)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser("evaluate", help="errors of a sensor model and of the physical inversion on a CSV")
+    ev.add_argument("model_dir", type=Path, metavar="MODEL_DIR")
+    ev.add_argument("csv", type=Path, metavar="CSV")
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.set_defaults(func=cmd_evaluate)
+    return sensor
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from sim.tunnel import TunnelGrid, grid_sweep, random_sweep
+
+    stream = TEST_STREAM if args.test else GRID_STREAM
+    rng = np.random.default_rng(np.random.SeedSequence([args.seed, stream]))
+    if args.test:
+        data = random_sweep(
+            rng, serial=args.serial, n_points=args.points, samples_per_point=args.samples_per_point
+        )
+    else:
+        data = grid_sweep(rng, serial=args.serial, grid=TunnelGrid(samples_per_point=args.samples_per_point))
+    path = write_calibration_csv(data, args.out)
+    Console(highlight=False).print(f"wrote {len(data)} samples to {path}: {data.source}, seed {args.seed}")
+    return 0
+
+
+def metrics_table(title: str, result: dict[str, Any], caption: str | None = None) -> Table:
+    """Network vs physical inversion vs the paper's targets, as a rich table."""
+    table = Table(title=title, caption=caption)
+    for col in ("metric", "network", "physical", "network / physical", "paper target"):
+        table.add_column(col, justify="left" if col == "metric" else "right")
+    for key in METRIC_KEYS:
+        net, phys, ratio = result["network"][key], result["physical"][key], result["ratio"][key]
+        fmt = "{:.2f}" if key.startswith("angle") else "{:.3f}"
+        ok_net = "" if net <= PAPER_TARGETS[key] else " [red](over)[/red]"
+        ok_ratio = "" if ratio is not None and ratio <= MAX_RATIO_TO_PHYSICAL else " [red](over)[/red]"
+        table.add_row(
+            METRIC_LABELS[key], fmt.format(net) + ok_net, fmt.format(phys),
+            ("-" if ratio is None else f"{ratio:.2f}") + ok_ratio, fmt.format(PAPER_TARGETS[key]),
+        )
+    return table
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from flowdrone_app.sensing.training import train_sensor_model
+
+    data = read_calibration_csv(args.csv)
+    if args.source:
+        data = replace(data, source=f"{args.source} ({args.csv})")
+    err = Console(stderr=True, highlight=False)
+    err.print(f"training on {len(data)} samples of {args.csv} (sha256 {data.sha256[:12]}), seed {args.seed}")
+    model, report = train_sensor_model(
+        data, seed=args.seed, epochs=args.epochs, progress=not args.no_progress, console=err
+    )
+    model_dir = model.save(args.out)
+    console = Console(highlight=False)
+    console.print(metrics_table(
+        f"sensor model test split ({report['n_samples']} held-out rows of {args.csv.name})", report,
+        caption=f"ratio limit {MAX_RATIO_TO_PHYSICAL}; trained in {report['train_wall_time_s']:.1f} s "
+        f"({report['epochs']} epochs), {report['wall_time_s']:.1f} s with the physical fit",
+    ))
+    console.print(f"model written to {model_dir}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    model = SensorModel.load(args.model_dir)
+    data = read_calibration_csv(args.csv)
+    result = evaluate(model, data)
+    out = {
+        "model_dir": str(args.model_dir),
+        "csv": str(args.csv),
+        "csv_sha256": data.sha256,
+        "n_samples": result["n_samples"],
+        "in_range_fraction": result["in_range_fraction"],
+        "network": result["network"],
+        "physical": result["physical"],
+        "ratio": result["ratio"],
+        "paper_targets": PAPER_TARGETS,
+        "meets_paper_targets": all(result["network"][k] <= PAPER_TARGETS[k] for k in METRIC_KEYS),
+        "within_ratio_of_physical": all(
+            r is not None and r <= MAX_RATIO_TO_PHYSICAL for r in result["ratio"].values()
+        ),
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    console = Console(highlight=False)
+    console.print(metrics_table(
+        f"{args.model_dir} on {args.csv.name} ({out['n_samples']} samples)", result,
+        caption=f"{out['in_range_fraction']:.1%} of the rows within the training input range; "
+        f"physical inversion with the card's fitted parameters",
+    ))
+    return 0

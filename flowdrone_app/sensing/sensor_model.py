@@ -1,0 +1,409 @@
+"""The MAST's neural sensor model (paper Sec. III-C): five voltages -> wind speed and direction, numpy only.
+
+Two networks, as in the paper: the angle network is fully connected with two hidden ReLU layers and
+predicts (cos, sin) of the flow angle, whose ``atan2`` wraps correctly across 0/360 deg; the speed
+network has one hidden Tanh layer. Both take the same input features (the five voltages, and their
+squares with ``features = "volts_and_squares"``: King's law is linear in E^2), normalized with the
+training data's mean and standard deviation. Trained by :mod:`flowdrone_app.sensing.training` (torch);
+inference here is plain numpy, with the normalization folded into the first layer, so the flight code
+never imports torch.
+
+A model is a directory::
+
+    model.npz   weights only, loaded with allow_pickle=False: angle_w0, angle_b0, angle_w1, angle_b1,
+                angle_w2, angle_b2, speed_w0, speed_b0, speed_w1, speed_b1; each w of shape (in, out)
+    card.json   the model card: format version, architecture, input normalization, the training input
+                range, the training data (sha256, rows, source), the recipe, the test metrics of the
+                network and of the physical inversion, and the fitted physical MastParams
+
+Angles follow ``mast_model``: the flow moves TOWARD ``angle_rad`` in the MAST frame (= body FLU), from
++x, counter-clockwise, in [0, 2 pi).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flowdrone_app.sensing.calibration import CalibrationData
+from flowdrone_app.sensing.mast_model import N_ELEMENTS, MastParams, angle_error_deg
+from flowdrone_app.sensing.physical import PhysicalInversion
+
+FORMAT_VERSION = 1
+EXCESS_SCALE = 1e6  # see SensorModel._prepare
+MODEL_FILE = "model.npz"
+CARD_FILE = "card.json"
+FEATURES = {"volts": N_ELEMENTS, "volts_and_squares": 2 * N_ELEMENTS}  # name -> number of input features
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[2] / "policies" / "sensor" / "mast_unit1"
+
+# Card fields every model must carry (dotted paths), with the JSON type each must have.
+REQUIRED_CARD_FIELDS: dict[str, type | tuple[type, ...]] = {
+    "format_version": int,
+    "architecture.features": str,
+    "architecture.angle_net.layers": list,
+    "architecture.angle_net.activation": str,
+    "architecture.speed_net.layers": list,
+    "architecture.speed_net.activation": str,
+    "input_normalization.mean": list,
+    "input_normalization.std": list,
+    "output_normalization.speed_mean_m_s": (int, float),
+    "output_normalization.speed_std_m_s": (int, float),
+    "training_input_range_v.min": list,
+    "training_input_range_v.max": list,
+    "training_input_range_v.margin_v": list,
+    "training_speed_range_m_s.min": (int, float),
+    "training_speed_range_m_s.max": (int, float),
+    "training_speed_range_m_s.margin_m_s": (int, float),
+    "training_data.sha256": str,
+    "training_data.rows": int,
+    "training_data.source": str,
+    "physical_params": dict,
+}
+
+
+class SensorModelError(ValueError):
+    """A model directory, file or card that cannot be used; the message names the file and the problem."""
+
+
+def _field(card: Mapping[str, Any], dotted: str) -> Any:
+    node: Any = card
+    for key in dotted.split("."):
+        if not isinstance(node, Mapping) or key not in node:
+            raise KeyError(dotted)
+        node = node[key]
+    return node
+
+
+def _vector(where: str, name: str, value: Any, n: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise SensorModelError(f"{where}: {name} must be a list of {n} numbers, got {value!r}") from None
+    if arr.shape != (n,) or not np.isfinite(arr).all():
+        raise SensorModelError(f"{where}: {name} must be {n} finite numbers, got {value!r}")
+    return arr
+
+
+def _check_card(card: Any, where: str) -> None:
+    if not isinstance(card, Mapping):
+        raise SensorModelError(f"{where}: the card must be a JSON object, got {type(card).__name__}")
+    if "format_version" not in card:
+        raise SensorModelError(f"{where}: missing field 'format_version' (expected {FORMAT_VERSION})")
+    if card["format_version"] != FORMAT_VERSION:
+        raise SensorModelError(
+            f"{where}: format_version {card['format_version']!r} is not supported (expected {FORMAT_VERSION})"
+        )
+    for dotted, kind in REQUIRED_CARD_FIELDS.items():
+        try:
+            value = _field(card, dotted)
+        except KeyError:
+            raise SensorModelError(f"{where}: missing field {dotted!r}") from None
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise SensorModelError(f"{where}: field {dotted!r} has the wrong type: {value!r}")
+    _check_architecture(card["architecture"], where)
+    _check_vectors(card, where)
+    try:
+        MastParams.from_dict(card["physical_params"])
+    except (TypeError, ValueError) as exc:
+        raise SensorModelError(f"{where}: physical_params: {exc}") from None
+
+
+def _check_architecture(arch: Mapping[str, Any], where: str) -> None:
+    if arch["features"] not in FEATURES:
+        raise SensorModelError(
+            f"{where}: architecture.features {arch['features']!r} is not one of {sorted(FEATURES)}"
+        )
+    n_in = FEATURES[arch["features"]]
+    for net, n_layers, act, n_out in (("angle_net", 4, "relu", 2), ("speed_net", 3, "tanh", 1)):
+        layers = arch[net]["layers"]
+        ok = len(layers) == n_layers and all(isinstance(x, int) and x > 0 for x in layers)
+        if not ok or layers[0] != n_in or layers[-1] != n_out:
+            raise SensorModelError(
+                f"{where}: architecture.{net}.layers must be {n_layers} positive integers from {n_in} inputs "
+                f"to {n_out} outputs, got {layers!r}"
+            )
+        if arch[net]["activation"] != act:
+            raise SensorModelError(f"{where}: architecture.{net}.activation must be {act!r}")
+
+
+def _check_vectors(card: Mapping[str, Any], where: str) -> None:
+    n_in = FEATURES[card["architecture"]["features"]]
+    _vector(where, "input_normalization.mean", card["input_normalization"]["mean"], n_in)
+    std = _vector(where, "input_normalization.std", card["input_normalization"]["std"], n_in)
+    if (std <= 0).any():
+        raise SensorModelError(f"{where}: input_normalization.std must be > 0, got {std.tolist()}")
+    rng = card["training_input_range_v"]
+    lo = _vector(where, "training_input_range_v.min", rng["min"], N_ELEMENTS)
+    hi = _vector(where, "training_input_range_v.max", rng["max"], N_ELEMENTS)
+    _vector(where, "training_input_range_v.margin_v", rng["margin_v"], N_ELEMENTS)
+    if (lo > hi).any():
+        raise SensorModelError(f"{where}: training_input_range_v.min exceeds max")
+    srng = card["training_speed_range_m_s"]
+    if not 0 <= srng["min"] <= srng["max"] or srng["margin_m_s"] < 0:
+        raise SensorModelError(
+            f"{where}: training_speed_range_m_s: need 0 <= min <= max and margin_m_s >= 0, got {srng}"
+        )
+    if card["output_normalization"]["speed_std_m_s"] <= 0:
+        raise SensorModelError(f"{where}: output_normalization.speed_std_m_s must be > 0")
+
+
+def weight_shapes(card: Mapping[str, Any]) -> dict[str, tuple[int, ...]]:
+    """The arrays ``model.npz`` must hold for ``card``'s architecture, and their shapes."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    for prefix, net in (("angle", "angle_net"), ("speed", "speed_net")):
+        layers = card["architecture"][net]["layers"]
+        for i, (n_in, n_out) in enumerate(itertools.pairwise(layers)):
+            shapes[f"{prefix}_w{i}"] = (n_in, n_out)
+            shapes[f"{prefix}_b{i}"] = (n_out,)
+    return shapes
+
+
+class SensorModel:
+    """The two networks and their card. ``predict`` is pure but reuses scratch buffers: one per thread."""
+
+    def __init__(
+        self, weights: Mapping[str, np.ndarray], card: Mapping[str, Any], where: str = "SensorModel"
+    ) -> None:
+        _check_card(card, where)
+        self.card: dict[str, Any] = json.loads(json.dumps(card))  # a plain, private copy
+        self.weights: dict[str, np.ndarray] = {}
+        for name, shape in weight_shapes(self.card).items():
+            if name not in weights:
+                raise SensorModelError(f"{where}: missing array {name!r} (expected shape {shape})")
+            arr = np.asarray(weights[name])
+            if arr.dtype.kind != "f":
+                raise SensorModelError(f"{where}: array {name!r} must be floating point, got {arr.dtype}")
+            if arr.shape != shape:
+                raise SensorModelError(f"{where}: array {name!r} has shape {arr.shape}, expected {shape}")
+            if not np.isfinite(arr).all():
+                raise SensorModelError(f"{where}: array {name!r} holds non-finite values")
+            self.weights[name] = arr.astype(np.float32)
+        self._prepare()
+
+    # -- inference -------------------------------------------------------------------------------
+    def _prepare(self) -> None:
+        """Precompute the inference weights (float32, the precision the networks were trained in).
+
+        Activations are laid out one column per sample, so each layer is one product ``W @ h`` with
+        transposed weights whose blocks of rows are contiguous. The input and output normalization and
+        the biases are folded into the weights: the input carries a row of ones, and the hidden layers a
+        unit (weights 0, bias 1: ReLU keeps it at 1) that carries the next layer's biases.
+
+        * layer 0, one product for both networks, rows [angle hidden 1 | unit | range | speed hidden];
+          the range rows are ``u_i - 1`` and ``-u_i - 1`` with ``u_i = (v_i - centre_i) / half_width_i``
+          of channel i's training range, so that after the ReLU their sum, the "excess", is 0 exactly
+          when every channel is in range, > 0 when one is out, NaN when one is NaN;
+        * layer 1, rows [angle hidden 2 | unit | excess * 1e6], written above the speed network's tanh
+          outputs;
+        * output, one product: (-cos, -sin, speed, speed - mid, excess * 1e6), mid the middle of the
+          training speed range; ``atan2 + pi`` lies in [0, 2 pi), and a row is in range when
+          ``|speed - mid| + excess * 1e6 <= half`` (half the speed range with its margin): every
+          channel within its training range (to about 1e-6 of the range) and the speed within its own.
+        """
+        c, w = self.card, self.weights
+        f8, f4 = np.float64, np.float32
+        mean = np.asarray(c["input_normalization"]["mean"], f8)
+        std = np.asarray(c["input_normalization"]["std"], f8)
+        n_feat = len(mean)
+        n_a1, n_a2 = w["angle_w1"].shape
+        n_s = w["speed_w0"].shape[1]
+        n_r = 2 * N_ELEMENTS
+
+        def first(prefix: str) -> np.ndarray:  # (hidden, n_feat + 1): normalization folded, bias last
+            w0 = w[f"{prefix}_w0"].astype(f8) / std[:, None]
+            b0 = w[f"{prefix}_b0"].astype(f8) - mean @ w0
+            return np.concatenate([w0.T, b0[:, None]], axis=1)
+
+        rng = c["training_input_range_v"]
+        margin = np.asarray(rng["margin_v"], f8)
+        self._lo = np.asarray(rng["min"], f8) - margin
+        self._hi = np.asarray(rng["max"], f8) + margin
+        half = np.maximum(0.5 * (self._hi - self._lo), 1e-9)
+        u_rows = np.zeros((N_ELEMENTS, n_feat + 1))
+        u_rows[np.arange(N_ELEMENTS), np.arange(N_ELEMENTS)] = 1.0 / half
+        u_rows[:, -1] = -0.5 * (self._hi + self._lo) / half
+        unit0 = np.zeros((1, n_feat + 1))
+        unit0[0, -1] = 1.0
+        w0 = np.concatenate([first("angle"), unit0, u_rows - unit0, -u_rows - unit0, first("speed")], axis=0)
+
+        a = n_a1 + 1 + n_r  # rows of layer 0 that go through the ReLU
+        w1 = np.zeros((n_a2 + 2, a))
+        w1[:n_a2, :n_a1] = w["angle_w1"].T
+        w1[:n_a2, n_a1] = w["angle_b1"]
+        w1[n_a2, n_a1] = 1.0  # unit
+        w1[n_a2 + 1, n_a1 + 1 :] = EXCESS_SCALE  # excess
+
+        out = c["output_normalization"]
+        s_mean, s_std = float(out["speed_mean_m_s"]), float(out["speed_std_m_s"])
+        b = n_a2 + 2
+        srng = c["training_speed_range_m_s"]
+        self._speed_lo = float(srng["min"]) - float(srng["margin_m_s"])
+        self._speed_hi = float(srng["max"]) + float(srng["margin_m_s"])
+        w2 = np.zeros((5, b + n_s))
+        w2[:2, :n_a2] = -w["angle_w2"].T
+        w2[:2, n_a2] = -w["angle_b2"]
+        w2[2, n_a2] = float(w["speed_b1"][0]) * s_std + s_mean
+        w2[2, b:] = w["speed_w1"][:, 0].astype(f8) * s_std
+        w2[3] = w2[2]
+        w2[3, n_a2] -= 0.5 * (self._speed_lo + self._speed_hi)
+        w2[4, n_a2 + 1] = 1.0
+
+        self._w0 = np.ascontiguousarray(w0, f4)
+        self._w1 = np.ascontiguousarray(w1, f4)
+        self._w2 = np.ascontiguousarray(w2, f4)
+        self._rows = (a, b)  # the ReLU blocks of layer 0 and of layer 1
+        self._squares = c["architecture"]["features"] == "volts_and_squares"
+        self._pi = np.float64(math.pi)
+        self._scratch: dict[int, tuple[np.ndarray, ...]] = {}
+
+    def _buffers(self, n: int) -> tuple[np.ndarray, ...]:
+        buf = self._scratch.get(n)
+        if buf is None:
+            if len(self._scratch) >= 8:
+                self._scratch.clear()
+            f4 = np.float32
+            a, b = self._rows
+            x = np.ones((self._w0.shape[1], n), f4)  # features, then the row of ones
+            h0 = np.empty((self._w0.shape[0], n), f4)
+            z = np.empty((self._w2.shape[1], n), f4)  # [angle hidden 2 | unit | excess | tanh(speed hidden)]
+            out = np.empty((5, n), f4)
+            buf = (
+                x, x[:N_ELEMENTS], x[N_ELEMENTS : 2 * N_ELEMENTS], h0, h0[:a], h0[a:], np.zeros((a, n), f4),
+                z, z[:b], z[b:], np.zeros((b, n), f4), out, out[0], out[1], out[2], out[3], out[4],
+                np.full(n, 0.5 * (self._speed_hi - self._speed_lo), f4),
+            )
+            self._scratch[n] = buf
+        return buf
+
+    def predict(self, volts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Speed (n,) m/s, angle (n,) rad in [0, 2 pi) and in_range (n,) bool from volts (n, 5), float64.
+
+        ``in_range`` is False where a voltage is not finite, lies outside its channel's training range
+        (min/max with the card's margin), or the predicted speed lies outside the training speed range
+        (with its margin; the speed network saturates beyond it): the network is not to be trusted
+        there (fall back to the physical inversion). Such rows still get a (possibly NaN) prediction,
+        never an exception.
+        The networks run in float32 (as trained); the outputs are new float64 arrays.
+        """
+        v = np.asarray(volts, dtype=np.float64)
+        if v.ndim != 2 or v.shape[1] != N_ELEMENTS:
+            raise ValueError(f"SensorModel.predict: volts must have shape (n, {N_ELEMENTS}), got {v.shape}")
+        buf = self._buffers(len(v))
+        x, xv, xsq, h0, h0r, h0s, zeros0, z, zr, zs, zeros1, out, mcos, msin, spd, dspd, excess, half = buf
+        with np.errstate(invalid="ignore", over="ignore"):
+            xv[...] = v.T
+            if self._squares:
+                np.multiply(xv, xv, out=xsq)
+            np.matmul(self._w0, x, out=h0)
+            np.maximum(h0r, zeros0, out=h0r)
+            np.matmul(self._w1, h0r, out=zr)
+            np.maximum(zr, zeros1, out=zr)
+            np.tanh(h0s, out=zs)
+            np.matmul(self._w2, z, out=out)
+            angle = np.add(np.arctan2(msin, mcos), self._pi, dtype=np.float64)
+            speed = spd.astype(np.float64)
+            np.abs(dspd, out=dspd)
+            np.add(dspd, excess, out=dspd)
+            in_range = np.less_equal(dspd, half)  # excess: 0 in range, > 0 out, NaN for NaN inputs
+        return speed, angle, in_range
+
+    # -- card views --------------------------------------------------------------------------------
+    @property
+    def physical_params(self) -> MastParams:
+        """The physical model fitted to the same training data (for the physical-inversion fallback)."""
+        return MastParams.from_dict(self.card["physical_params"])
+
+    @property
+    def input_range_v(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-channel (low, high) voltages outside which ``in_range`` is False (margin included)."""
+        return self._lo.copy(), self._hi.copy()
+
+    @property
+    def speed_range_m_s(self) -> tuple[float, float]:
+        """(low, high) predicted speeds outside which ``in_range`` is False (margin included)."""
+        return self._speed_lo, self._speed_hi
+
+    # -- files -------------------------------------------------------------------------------------
+    def save(self, model_dir: str | Path) -> Path:
+        """Write ``model.npz`` and ``card.json`` into ``model_dir`` (created if needed)."""
+        model_dir = Path(model_dir)
+        model_dir.mkdir(parents=True, exist_ok=True)
+        with (model_dir / MODEL_FILE).open("wb") as f:
+            np.savez(f, **self.weights)
+        (model_dir / CARD_FILE).write_text(json.dumps(self.card, indent=2) + "\n", encoding="utf-8")
+        return model_dir
+
+    @classmethod
+    def load(cls, model_dir: str | Path = DEFAULT_MODEL_DIR) -> SensorModel:
+        """Load a model directory; any problem raises :class:`SensorModelError` naming the file."""
+        model_dir = Path(model_dir)
+        if not model_dir.is_dir():
+            what = "not a directory" if model_dir.exists() else "no such directory"
+            raise SensorModelError(f"{model_dir}: cannot load a sensor model: {what}")
+        card_path, npz_path = model_dir / CARD_FILE, model_dir / MODEL_FILE
+        for path in (card_path, npz_path):
+            if not path.is_file():
+                raise SensorModelError(
+                    f"{path}: missing: a sensor model directory holds {CARD_FILE} and {MODEL_FILE}"
+                )
+        try:
+            card = json.loads(card_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise SensorModelError(f"{card_path}: not a valid JSON model card: {exc}") from None
+        _check_card(card, str(card_path))
+        try:
+            npz = np.load(npz_path, allow_pickle=False)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise SensorModelError(f"{npz_path}: not a readable npz archive of weights: {exc}") from None
+        if not isinstance(npz, np.lib.npyio.NpzFile):
+            raise SensorModelError(f"{npz_path}: not an npz archive (a single .npy array?)")
+        try:
+            weights = {name: npz[name] for name in npz.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise SensorModelError(f"{npz_path}: an array cannot be read: {exc}") from None
+        finally:
+            npz.close()
+        return cls(weights, card, where=str(npz_path))
+
+
+METRIC_KEYS = ("angle_mean_deg", "angle_p95_deg", "speed_mean_m_s", "speed_p95_m_s")
+
+
+def accuracy_metrics(
+    speed_m_s: np.ndarray, angle_rad: np.ndarray, true_speed_m_s: np.ndarray, true_angle_rad: np.ndarray
+) -> dict[str, float]:
+    """Mean and 95th-percentile absolute errors: angle in deg (wrapped across 0/360), speed in m/s."""
+    ang = angle_error_deg(angle_rad, true_angle_rad)
+    spd = np.abs(np.asarray(speed_m_s) - np.asarray(true_speed_m_s))
+    return {
+        "angle_mean_deg": float(np.mean(ang)),
+        "angle_p95_deg": float(np.percentile(ang, 95)),
+        "speed_mean_m_s": float(np.mean(spd)),
+        "speed_p95_m_s": float(np.percentile(spd, 95)),
+    }
+
+
+def evaluate(model: SensorModel, data: CalibrationData, physical: MastParams | None = None) -> dict[str, Any]:
+    """The network's and the physical inversion's errors on ``data``, and their ratio (network/physical).
+
+    ``physical`` defaults to the parameters in the model's card. Every row counts, in range or not.
+    """
+    speed, angle, in_range = model.predict(data.volts)
+    p_speed, p_angle, _ = PhysicalInversion(physical or model.physical_params).predict(data.volts)
+    net = accuracy_metrics(speed, angle, data.speed_m_s, data.angle_rad)
+    phys = accuracy_metrics(p_speed, p_angle, data.speed_m_s, data.angle_rad)
+    return {
+        "n_samples": len(data),
+        "in_range_fraction": float(np.mean(in_range)),
+        "network": net,
+        "physical": phys,
+        "ratio": {k: net[k] / phys[k] if phys[k] > 0 else None for k in METRIC_KEYS},
+        "source": data.source,
+    }

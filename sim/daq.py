@@ -1,0 +1,81 @@
+"""``SimDaq``: the MAST's voltages in simulation, sampled at 1 kHz in lockstep with the vehicle.
+
+Each ``read_new()`` catches the simulator up to the clock and produces the samples in (last, now]:
+the vehicle's velocity, attitude and body rates are interpolated between the states at the two ends
+(they are smooth over 25 ms), the wind is evaluated at each sample instant from the simulator's wind
+profile, and the synthetic MAST (``sim.mast``) turns the air velocity relative to the sensor into
+voltages. The sensor stands ``mast_height_m`` above the centre of mass, so body rotation adds
+``-omega x r`` to the air it feels. The block also carries the true per-sample wind and relative air,
+for ``--wind-source truth`` and for judging the estimate.
+"""
+
+from __future__ import annotations
+
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+
+from flowdrone_app.backends.daq import N_CHANNELS, DaqBlock, samples_between
+from flowdrone_app.core.types import VehicleState
+from sim.backend import SimVehicle
+from sim.mast import SyntheticMast
+
+
+def _rotmats(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of unit quaternions (n, 4), scalar first."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+class SimDaq:
+    name = "sim"
+
+    def __init__(
+        self, vehicle: SimVehicle, rng: np.random.Generator, serial: int = 1, mast_height_m: float = 0.15
+    ) -> None:
+        self.vehicle = vehicle
+        self.mast = SyntheticMast.unit(rng, serial=serial)
+        self.mast_offset_flu_m = np.array([0.0, 0.0, mast_height_m])
+        self._prev: VehicleState | None = None
+        self._seq = 0
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        return None
+
+    def start(self) -> None:
+        self._prev = None
+
+    async def read_new(self) -> DaqBlock:
+        now = self.vehicle.sync()
+        prev = self._prev if self._prev is not None else now
+        t = samples_between(prev.t_s, now.t_s) if self._prev is not None else np.array([now.t_s])
+        self._prev = now
+        seq = self._seq
+        self._seq += 1
+        if len(t) == 0:
+            return DaqBlock(seq=seq, t_s=t, volts=np.zeros((0, N_CHANNELS)))
+        span = now.t_s - prev.t_s
+        f = ((t - prev.t_s) / span)[:, None] if span > 0 else np.ones((len(t), 1))
+        vel = prev.vel_enu_m_s + f * (now.vel_enu_m_s - prev.vel_enu_m_s)
+        rate = prev.rate_flu_rad_s + f * (now.rate_flu_rad_s - prev.rate_flu_rad_s)
+        q1 = now.quat_enu_flu if prev.quat_enu_flu @ now.quat_enu_flu >= 0 else -now.quat_enu_flu
+        q = prev.quat_enu_flu + f * (q1 - prev.quat_enu_flu)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        wind = self.vehicle.wind.velocities_enu_m_s(t)
+        air_body = np.einsum("nji,nj->ni", _rotmats(q), wind - vel)  # R^T (w - v)
+        air_body -= np.cross(rate, self.mast_offset_flu_m)
+        volts = self.mast.sample(air_body)
+        return DaqBlock(seq=seq, t_s=t, volts=volts, truth_air_rel_flu_m_s=air_body, truth_wind_enu_m_s=wind)

@@ -1,0 +1,91 @@
+"""The in-loop wind estimator: frames, filtering, and every way its input can go wrong."""
+
+import math
+
+import numpy as np
+import pytest
+
+from flowdrone_app.backends.daq import DaqBlock
+from flowdrone_app.core.frames import quat_from_euler
+from flowdrone_app.core.types import VehicleState
+from flowdrone_app.sensing.estimator import WindEstimator
+from flowdrone_app.sensing.physical import PhysicalInversion
+from sim.mast import SyntheticMast
+
+
+def _state(t=0.025, vel=(0.0, 0.0, 0.0), yaw=0.0, rate=(0.0, 0.0, 0.0)):
+    return VehicleState(t, np.array([0.0, 0.0, 1.0]), np.array(vel, float), quat_from_euler(0.0, 0.0, yaw),
+                        np.array(rate, float))
+
+
+@pytest.fixture(scope="module")
+def unit():
+    return SyntheticMast.unit(np.random.default_rng(0))
+
+
+@pytest.fixture
+def estimator():
+    return WindEstimator("sensor", None, PhysicalInversion(SyntheticMast.unit_params(1)))
+
+
+def _block(unit, seq, air_body, n=25):
+    t = (seq * 25 + np.arange(1, n + 1)) / 1000.0
+    return DaqBlock(seq=seq, t_s=t, volts=unit.sample(np.tile(air_body, (n, 1))))
+
+
+def test_world_wind_from_relative_air_and_vehicle_motion(unit, estimator):
+    # vehicle flying North at 2 m/s, nose North (yaw 90 deg), in a 4 m/s wind toward East:
+    # relative air in the world = (4, -2); in the body (x North, y West): (-2, -4)
+    for seq in range(6):
+        est = estimator.update(_block(unit, seq, [-2.0, -4.0, 0.0]), _state(0.025 * (seq + 1), (0, 2, 0), math.pi / 2))
+    assert est.valid and est.source in ("sensor", "sensor-physical")
+    assert est.wind_enu_m_s[:2] == pytest.approx([4.0, 0.0], abs=0.25)
+    assert est.air_rel_flu_m_s[:2] == pytest.approx([-2.0, -4.0], abs=0.3)
+    assert est.history_enu_m_s.shape == (5, 3)
+
+
+def test_rotation_at_the_mast_is_removed(unit, estimator):
+    # hovering in still air but pitching at 1 rad/s: the MAST 0.15 m up feels -omega x r = (-0.15, 0, 0)
+    rate = np.array([0.0, 1.0, 0.0])
+    air = -np.cross(rate, [0.0, 0.0, 0.15])
+    for seq in range(6):
+        est = estimator.update(_block(unit, seq, air + [3.0, 0.0, 0.0]), _state(0.025 * (seq + 1), rate=rate))
+    assert est.wind_enu_m_s[0] == pytest.approx(3.0, abs=0.2)
+
+
+@pytest.mark.parametrize(
+    ("corrupt", "reason"),
+    [
+        (lambda b: DaqBlock(b.seq, b.t_s, np.where(np.arange(5) == 2, np.nan, b.volts)), "non-finite voltage on v3"),
+        (lambda b: DaqBlock(b.seq, b.t_s, np.where(np.arange(5) == 0, 10.0, b.volts)), "saturated channel v1"),
+        (lambda b: DaqBlock(b.seq, b.t_s[:0], b.volts[:0]), "dropped block"),
+        (lambda b: DaqBlock(b.seq + 3, b.t_s, b.volts), "dropped DAQ block(s): 3 missing"),
+        (lambda b: DaqBlock(b.seq, b.t_s, b.volts, overrun=True), "DAQ overrun"),
+    ],
+)
+def test_bad_input_makes_the_estimate_invalid_with_the_reason(unit, estimator, corrupt, reason):
+    for seq in range(3):
+        assert estimator.update(_block(unit, seq, [3.0, 0.0, 0.0]), _state(0.025 * (seq + 1))).valid
+    est = estimator.update(corrupt(_block(unit, 3, [3.0, 0.0, 0.0])), _state(0.1))
+    assert not est.valid and reason in est.reason
+    assert np.isnan(est.air_rel_flu_m_s).all()  # never a silent zero
+
+
+def test_frozen_channel_and_staleness(unit, estimator):
+    for seq in range(4):
+        b = _block(unit, seq, [3.0, 0.0, 0.0])
+        v = b.volts.copy()
+        v[:, 4] = 2.0  # element 5 stuck
+        est = estimator.update(DaqBlock(b.seq, b.t_s, v), _state(0.025 * (seq + 1)))
+    assert not est.valid and "frozen channel v5" in est.reason
+    fresh = WindEstimator("sensor", None, PhysicalInversion(SyntheticMast.unit_params(1)))
+    assert fresh.update(_block(unit, 0, [3.0, 0, 0]), _state(0.025)).valid
+    est = fresh.update(None, _state(0.3))
+    assert not est.valid and "stale" in est.reason
+
+
+def test_truth_source_needs_the_simulator():
+    est = WindEstimator("truth").update(DaqBlock(0, np.array([0.001]), np.zeros((1, 5))), _state())
+    assert not est.valid and "ground truth" in est.reason
+    with pytest.raises(ValueError, match="'sensor' or 'truth'"):
+        WindEstimator("magic")
