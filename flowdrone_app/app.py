@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import math
 import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -10,17 +12,28 @@ from pathlib import Path
 
 import numpy as np
 
-from flowdrone_app.backends.factory import make_vehicle
+from flowdrone_app.backends.daq import DaqRecorder, DaqSource
+from flowdrone_app.backends.factory import make_daq, make_vehicle
+from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
-from flowdrone_app.core.controllers import BaselineController, FlightController
+from flowdrone_app.core.aero import DragModel
+from flowdrone_app.core.controllers import (
+    BaselineController,
+    FlightController,
+    ResidualController,
+    WindFeedforwardController,
+)
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
 from flowdrone_app.core.safety import CommandLimits
 from flowdrone_app.runtime.clock import Clock, VirtualClock, WallClock
 from flowdrone_app.runtime.flight import FlightResult, run_flight
+from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.flight_log import FlightLog
+from flowdrone_app.runtime.sensing import SensingPipeline
+from flowdrone_app.sensing.estimator import SpeedAngleModel, WindEstimator
 from missions.hover_gust import HoverGustMission
 
-CONTROLLERS = ("baseline",)
+CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward")
 MISSIONS = ("hover-gust",)
 
 
@@ -46,6 +59,10 @@ class FlightRequest:
     seed: int = 0
     log_dir: Path = Path("flight_logs")
     realtime: bool = False
+    wind_source: str = "sensor"  # "sensor": from the MAST voltages; "truth": the simulator's wind
+    daq: str | None = None  # None: "sim" with the sim backend
+    sensor_model: Path | None = None  # None: the shipped model (policies/sensor/mast_unit1)
+    policy: Path | None = None  # None: the shipped policy of the residual controller
 
 
 def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
@@ -54,9 +71,33 @@ def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
     )
 
 
-def build_controller(name: str, cfg: FlowdroneConfig) -> FlightController:
+def hover_rotor_speed_sum_rad_s(cfg: FlowdroneConfig) -> float:
+    v = cfg.vehicle
+    return 4.0 * math.sqrt(v.mass_kg * GRAVITY_M_S2 / (4.0 * v.thrust_coeff_n_s2))
+
+
+def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = None) -> FlightController:
+    """The named controller; residual ones load their policy (shipped, or ``policy_dir``)."""
+    from flowdrone_app.models.policy import ResidualPolicy, shipped_policy_dir
+
     if name == "baseline":
         return BaselineController(build_px4(cfg))
+    if name == "wind-feedforward":
+        drag = DragModel.from_params(**cfg.vehicle.aero.model_dump())
+        return WindFeedforwardController(build_px4(cfg), drag, cfg.vehicle.mass_kg, hover_rotor_speed_sum_rad_s(cfg))
+    if name == "wind-unaware":
+        policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name), expect_layout="wind-unaware")
+        return ResidualController(name, build_px4(cfg), policy)
+    if name == "wind-aware":
+        policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name))
+        if not policy.layout.wind_axes:
+            raise PolicyError(f"{policy_dir or shipped_policy_dir(name)}: a wind-aware policy must observe the wind")
+        px4 = build_px4(cfg)
+        fallback = None
+        unaware_dir = shipped_policy_dir("wind-unaware")
+        if (unaware_dir / "card.json").is_file():
+            fallback = ResidualController("wind-unaware", px4, ResidualPolicy.load(unaware_dir, "wind-unaware"))
+        return ResidualController(name, px4, policy, fallback)
     raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
 
@@ -78,11 +119,49 @@ def build_mission(name: str, cfg: FlowdroneConfig) -> HoverGustMission:
     raise ValueError(f"unknown mission {name!r}; known: {', '.join(MISSIONS)}")
 
 
+def load_sensor_models(model_dir: Path | None) -> tuple[SpeedAngleModel, SpeedAngleModel | None]:
+    """The sensor network and the physical inversion fitted with it (its fallback)."""
+    from flowdrone_app.sensing.mast_model import MastParams
+    from flowdrone_app.sensing.physical import PhysicalInversion
+    from flowdrone_app.sensing.sensor_model import DEFAULT_MODEL_DIR, SensorModel
+
+    model = SensorModel.load(model_dir or DEFAULT_MODEL_DIR)
+    params = model.card.get("physical_params")
+    physical = PhysicalInversion(MastParams.from_dict(params)) if params else None
+    return model, physical
+
+
+def daq_spec(req: FlightRequest) -> str:
+    return req.daq or ("sim" if req.backend == "sim" else "none")
+
+
+def build_sensing(
+    req: FlightRequest,
+    models: tuple[SpeedAngleModel, SpeedAngleModel | None] | None,
+    vehicle: VehicleBackend,
+    clock: Clock,
+    rng: np.random.Generator,
+    log: FlightLog,
+) -> tuple[DaqSource, SensingPipeline] | None:
+    if daq_spec(req) == "none":
+        return None
+    daq = make_daq(daq_spec(req), vehicle, clock, rng)
+    if models is not None:
+        estimator = WindEstimator("sensor", *models)
+    else:
+        estimator = WindEstimator("truth")
+    recorder = DaqRecorder(log.csv_path.with_suffix(".daq.npy"))
+    return daq, SensingPipeline(daq, estimator, recorder)
+
+
 async def fly(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
     """Fly one mission and return its result; the flight log is written as it goes."""
     t0 = time.perf_counter()
     mission = build_mission(req.mission, cfg)
-    controller = build_controller(req.controller, cfg)
+    controller = build_controller(req.controller, cfg, req.policy)
+    # load and check the sensor model before anything is flown or written
+    needs_model = req.wind_source == "sensor" and daq_spec(req) != "none"
+    models = load_sensor_models(req.sensor_model) if needs_model else None
     clock: Clock = WallClock() if (req.realtime or req.backend != "sim") else VirtualClock()
     rng = np.random.default_rng(np.random.SeedSequence(req.seed))
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
@@ -95,13 +174,22 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
             "controller": req.controller,
             "backend": req.backend,
             "seed": req.seed,
+            "wind_source": req.wind_source,
+            "daq": daq_spec(req),
             "started_utc": stamp,
             "config": cfg.model_dump(mode="json"),
         },
     )
     result: FlightResult | None = None
+    vehicle_rng, daq_rng = rng.spawn(2)
+    sensing: SensingPipeline | None = None
     try:
-        async with make_vehicle(req.backend, cfg, mission, clock, rng) as vehicle:
+        async with contextlib.AsyncExitStack() as stack:
+            vehicle = await stack.enter_async_context(make_vehicle(req.backend, cfg, mission, clock, vehicle_rng))
+            built = build_sensing(req, models, vehicle, clock, daq_rng, log)
+            if built is not None:
+                daq, sensing = built
+                await stack.enter_async_context(daq)
             result = await run_flight(
                 vehicle=vehicle,
                 controller=controller,
@@ -111,12 +199,17 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
                 rate_hz=cfg.sim.control_rate_hz,
                 limits=command_limits(cfg),
                 seed=req.seed,
+                sensing=sensing,
             )
         result.wall_time_s = time.perf_counter() - t0
     except Exception as exc:
         cause = _root_cause(exc)
+        if sensing is not None:
+            sensing.close()
         log.close({"aborted": True, "error": f"{type(cause).__name__}: {cause}"})
         raise FlightError(f"flight aborted: {type(cause).__name__}: {cause}", log.csv_path) from exc
+    if sensing is not None:
+        sensing.close()
     log.close(result.as_dict())
     return result
 

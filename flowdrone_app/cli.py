@@ -18,7 +18,11 @@ from rich.table import Table
 from flowdrone_app import __version__
 from flowdrone_app.app import CONTROLLERS, MISSIONS, FlightError, FlightRequest, fly_sync
 from flowdrone_app.backends.factory import BACKENDS
+from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.config.loader import ConfigError, load_config
+from flowdrone_app.models.policy import PolicyError
+from flowdrone_app.sensing.calibration import CalibrationError
+from flowdrone_app.sensing.sensor_model import SensorModelError
 
 # The paper's Table I (hardware, mean over 10 flights), for reference next to each result.
 PAPER_TABLE_I = {
@@ -49,11 +53,33 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--json", action="store_true", help="print one JSON object with the result")
     fly.add_argument("--plot", type=Path, default=None, metavar="FILE", help="write a PNG of X, Y, Z and wind")
     fly.add_argument("--realtime", action="store_true", help="fly the simulator in wall-clock time")
+    fly.add_argument("--wind-source", choices=("sensor", "truth"), default="sensor",
+                     help="controllers' wind: estimated from the MAST voltages, or the simulator's true wind")
+    fly.add_argument("--daq", default=None, metavar="SPEC",
+                     help="sim (default with --backend sim), mcc118[:ADDRESS], replay:FILE.daq.npy, none")
+    fly.add_argument("--policy", type=Path, default=None, metavar="DIR",
+                     help="residual policy directory (default: the shipped policies/<controller>)")
+    fly.add_argument("--sensor-model", type=Path, default=None, metavar="DIR",
+                     help="sensor model directory (default: the shipped policies/sensor/mast_unit1)")
     fly.add_argument("--config", action="append", default=[], metavar="FILE",
                      help="TOML file (or profile name: px4-defaults) over the defaults; repeatable")
     fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                      help="override one field, e.g. vehicle.mass_kg=1.9; repeatable")
     fly.set_defaults(func=_cmd_fly)
+
+    train = sub.add_parser("train", help="train a residual policy in the simulator (PPO by default)")
+    train.add_argument("--controller", choices=("wind-aware", "wind-unaware", "wind-aware-x"), required=True,
+                       help="wind-aware-x: the paper's +X-only policy; wind-aware: gusts from any direction")
+    train.add_argument("--recipe", default="ppo-fast", help="ppo-fast (default, ~10 min here), ppo-smoke")
+    train.add_argument("--steps", type=int, default=None, help="environment steps (default: the recipe's)")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--out", type=Path, required=True, metavar="DIR",
+                       help="run directory: checkpoint (rerun to resume), policy, card, learning curve")
+    train.set_defaults(func=_cmd_train)
+
+    from flowdrone_app.sensing.cli_sensor import add_sensor_parser
+
+    add_sensor_parser(sub)
     return parser
 
 
@@ -98,7 +124,13 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         seed=seed,
         log_dir=args.log_dir,
         realtime=args.realtime,
+        wind_source=args.wind_source,
+        daq=args.daq,
+        sensor_model=args.sensor_model,
+        policy=args.policy,
     )
+    if args.wind_source == "truth" and args.backend != "sim":
+        raise ConfigError("--wind-source truth needs --backend sim: only the simulator knows the true wind")
     console = Console(stderr=args.json)
     result = fly_sync(req, cfg)
     out = result.as_dict()
@@ -117,13 +149,31 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from sim.training.run import RECIPES, train
+
+    if args.recipe not in RECIPES:
+        raise ConfigError(f"--recipe {args.recipe!r}: unknown; known: {', '.join(RECIPES)}")
+    if args.steps is not None and args.steps <= 0:
+        raise ConfigError(f"--steps {args.steps}: must be positive")
+    card = train(args.controller, args.out, recipe_name=args.recipe, steps=args.steps, seed=args.seed)
+    ev = card.get("final_eval", {})
+    Console().print(
+        f"trained {args.controller} ({card['recipe']['name']}, seed {args.seed}): {card['env_steps']:,} steps in "
+        f"{card['train_wall_s']:.0f} s; evaluation mean distance {ev.get('eval_mean_dist_m', float('nan')):.3f} m, "
+        f"max in the gust {ev.get('eval_gust_max_m', float('nan')):.3f} m\npolicy: {args.out}/policy.npz, card: {args.out}/card.json, "
+        f"curve: {args.out}/learning_curve.png"
+    )
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     err = Console(stderr=True, highlight=False)
     try:
         return int(args.func(args))
-    except ConfigError as exc:
+    except (ConfigError, CalibrationError, SensorModelError, DaqError, PolicyError) as exc:
         err.print(f"flowdrone: error: {exc}", markup=False)
         return 2
     except FlightError as exc:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import numpy as np
+
 from flowdrone_app.config.models import FlowdroneConfig, MissionConfig, VehicleConfig
 from sim.aero import DragModel
 from sim.px4_onboard import RateGains
 from sim.quadrotor import QuadrotorParams, QuadrotorSim
 from sim.wind import StepGust, WindProfile
-
-import numpy as np
 
 
 def quadrotor_params(vehicle: VehicleConfig) -> QuadrotorParams:
@@ -47,11 +49,20 @@ def mission_gust(mission: MissionConfig, rng: np.random.Generator) -> StepGust:
     )
 
 
+def true_drag_model(cfg: FlowdroneConfig) -> DragModel | None:
+    """The simulated vehicle's drag: the nominal model times ``sim.drag_scale`` (None with drag off)."""
+    if not cfg.sim.drag:
+        return None
+    nominal = drag_model(cfg.vehicle)
+    k = cfg.sim.drag_scale
+    return replace(nominal, bluff_coeff_kg_m=nominal.bluff_coeff_kg_m * k, induced_coeff_kg_rad=nominal.induced_coeff_kg_rad * k)
+
+
 def build_quadrotor(cfg: FlowdroneConfig, wind: WindProfile | None = None) -> QuadrotorSim:
     return QuadrotorSim(
         quadrotor_params(cfg.vehicle),
         RateGains.from_params(cfg.sim.rate_loop.model_dump()),
         physics_rate_hz=cfg.sim.physics_rate_hz,
-        drag=drag_model(cfg.vehicle) if cfg.sim.drag else None,
+        drag=true_drag_model(cfg),
         wind=wind,
     )

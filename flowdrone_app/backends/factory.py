@@ -11,10 +11,12 @@ from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.runtime.clock import Clock
 
 if TYPE_CHECKING:
+    from flowdrone_app.backends.daq import DaqSource
     from flowdrone_app.backends.vehicle import VehicleBackend
     from missions.hover_gust import HoverGustMission
 
 BACKENDS = ("sim",)
+DAQS = ("sim", "mcc118", "replay:FILE", "none")
 
 
 def make_vehicle(
@@ -33,3 +35,31 @@ def make_vehicle(
             cfg, clock, wind=mission_gust(cfg.mission, gust_rng), start_pos_enu_m=mission.initial_position(start_rng)
         )
     raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
+
+
+def make_daq(spec: str, vehicle: VehicleBackend, clock: Clock, rng: np.random.Generator) -> DaqSource:
+    """``sim`` (the simulator's synthetic MAST), ``mcc118[:ADDRESS]`` (the HAT), ``replay:FILE``."""
+    from pathlib import Path
+
+    from flowdrone_app.backends.daq import ReplayDaq
+
+    kind, _, arg = spec.partition(":")
+    if kind == "sim":
+        if vehicle.name != "sim":
+            raise ValueError("--daq sim needs --backend sim (the synthetic MAST reads the simulator)")
+        from sim.daq import SimDaq
+
+        return SimDaq(vehicle, rng)  # type: ignore[arg-type]
+    if kind == "mcc118":
+        from flowdrone_app.backends.daq_mcc118 import Mcc118Daq
+
+        try:
+            address = int(arg) if arg else 0
+        except ValueError:
+            raise ValueError(f"--daq {spec!r}: the MCC118 address must be an integer") from None
+        return Mcc118Daq(clock, address=address)
+    if kind == "replay":
+        if not arg:
+            raise ValueError("--daq replay needs a file: --daq replay:FLIGHT.daq.npy")
+        return ReplayDaq(Path(arg), clock)
+    raise ValueError(f"unknown DAQ {spec!r}; known: {', '.join(DAQS)}")

@@ -149,6 +149,9 @@ class SimConfig(_Strict):
     control_rate_hz: Positive = 40.0
     seed: int = Field(0, ge=0)
     drag: bool = True
+    drag_scale: Positive = Field(
+        1.0, description="the simulated vehicle's true drag / the nominal model (controllers keep the nominal)"
+    )
     rate_loop: RateLoopConfig = Field(default_factory=RateLoopConfig)
 
     @model_validator(mode="after")

@@ -1,4 +1,6 @@
-"""Aerodynamic drag on the quadrotor: Craig, Yeo & Paley (2020), bluff-body plus rotor-induced drag.
+"""Aerodynamic drag on a quadrotor: Craig, Yeo & Paley (2020), bluff-body plus rotor-induced drag.
+
+Pure: the simulator applies it, and the wind-feedforward controller predicts it with the nominal model.
 
 Both act on the air velocity relative to the vehicle in the body frame, ``V = R^T (w - v)`` (wind
 minus vehicle velocity), and push the vehicle along it:

@@ -234,6 +234,7 @@ class Px4Controller:
         vel = state.vel_enu_m_s.tolist()
         pos_sp = sp.pos_enu_m.tolist()
         vff = sp.vel_ff_enu_m_s.tolist()
+        aff = sp.acc_ff_enu_m_s2.tolist()
         # position P -> velocity setpoint, limited
         vel_sp = [self._pos_p[i] * (pos_sp[i] - pos[i]) + vff[i] for i in range(3)]
         xy = math.hypot(vel_sp[0], vel_sp[1])
@@ -250,7 +251,8 @@ class Px4Controller:
         # velocity PID -> acceleration setpoint -> thrust vector
         vel_err = [vel_sp[i] - vel[i] for i in range(3)]
         acc_sp = tuple(
-            self._vel_p[i] * vel_err[i] + self.vel_int[i] - self._vel_d[i] * self._vel_dot[i] for i in range(3)
+            aff[i] + self._vel_p[i] * vel_err[i] + self.vel_int[i] - self._vel_d[i] * self._vel_dot[i]
+            for i in range(3)
         )
         thr = self.saturate(self.thrust_vector(acc_sp))  # type: ignore[arg-type]
         # anti-windup, vertical: stop integrating into a saturated thrust

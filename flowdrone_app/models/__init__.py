@@ -1,0 +1,1 @@
+"""Models: the residual policy networks (numpy inference; torch only for training)."""

@@ -1,0 +1,207 @@
+"""The training environment: ``HoverGustEnv``'s task for N vehicles at once, on ``sim.batched``.
+
+The same scenario (``sim.scenario``), observation layout (``core.observation``), residual composition
+(``core.residual``) and wind filter as the Gymnasium env and as flight, with the single-vehicle physics
+and PX4 controller replaced by their batched twins (``sim.batched``, equal to them to ~1e-15 in
+``tests/test_batched.py``). Episodes that end are reset in place (auto-reset); ``step`` returns their
+final observation for bootstrapping truncated episodes.
+
+The wind a wind-aware policy sees is the simulated wind at the MAST's 1 kHz (25 samples per tick) plus
+``Scenario.wind_noise_m_s`` of white noise per sample (the sensor model's error), through the paper's
+0.1 s rolling maximum (exactly ``core.wind_filter.RollingWindFilter``: the 100-sample window is the last
+four ticks) and the 5-values-5-ticks-apart history.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flowdrone_app.config import FlowdroneConfig, load_config
+from flowdrone_app.core.observation import LAYOUTS, build_observation
+from flowdrone_app.core.residual import ResidualSpec, compose
+from sim.batched import BatchedGusts, GustRanges, build_batched_px4, build_batched_quadrotor
+from sim.scenario import Scenario
+
+SAMPLES_PER_TICK = 25
+WINDOW_TICKS = 4  # 100 samples = 0.1 s
+HISTORY_TICKS = 21  # now and 4 earlier values, 5 ticks apart
+
+
+def _euler_to_quat(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    return np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=-1,
+    )
+
+
+class BatchedHoverEnv:
+    def __init__(
+        self,
+        layout: str,
+        n_envs: int,
+        seed: int,
+        scenario: Scenario | None = None,
+        cfg: FlowdroneConfig | None = None,
+        residual: ResidualSpec | None = None,
+    ) -> None:
+        self.cfg = cfg or load_config()
+        self.layout = LAYOUTS[layout]
+        self.scenario = sc = scenario or Scenario()
+        self.residual = residual or ResidualSpec()
+        self.n_envs = n = n_envs
+        self.obs_size = self.layout.size
+        self.rng = np.random.default_rng(seed)
+        self.sim = build_batched_quadrotor(self.cfg, n)
+        self.px4 = build_batched_px4(self.cfg, n)
+        self.gusts = BatchedGusts(n)
+        self.ranges = GustRanges(
+            start_s=sc.gust_start_s,
+            base_m_s=sc.base_m_s,
+            top_m_s=sc.top_m_s,
+            slope_m_s2=sc.slope_m_s2,
+            direction_deg=(0.0, 360.0) if sc.random_direction else (0.0, 0.0),
+            dip_depth_m_s=sc.dip_depth_m_s,
+            dip_duration_s=sc.dip_duration_s,
+            dip_start_after_high_s=sc.dip_start_after_high_s,
+            end_s=(math.inf, math.inf),
+            turbulence_m_s=sc.turbulence_m_s,
+            turbulence_time_s=sc.turbulence_time_s,
+        )
+        self.target = np.array(sc.target_enu_m)
+        self.dt_s = 1.0 / self.cfg.sim.control_rate_hz
+        self.steps_per_tick = self.cfg.sim.physics_steps_per_tick
+        self.norm_per_n = self.cfg.vehicle.thrust_n_to_norm(1.0)
+        self.k = np.zeros(n, dtype=int)
+        self._tick_max = np.zeros((n, WINDOW_TICKS))  # per-tick max horizontal speed
+        self._tick_mean = np.zeros((n, WINDOW_TICKS, 3))  # per-tick mean wind vector
+        self._hist = np.zeros((n, HISTORY_TICKS, 3))  # filtered wind, newest last
+
+    # --- episodes -------------------------------------------------------------------------------
+    def _reset_envs(self, mask: np.ndarray) -> None:
+        m = int(mask.sum())
+        if m == 0:
+            return
+        sc, rng = self.scenario, self.rng
+        lo, hi = sc.drag_scale
+        self.sim.set_scales(mask, drag_scale=rng.uniform(lo, hi, m) if hi > lo else np.full(m, lo))
+        pos = self.target + rng.uniform(-sc.init_pos_m, sc.init_pos_m, (m, 3))
+        rp = sc.init_roll_pitch_rad
+        quat = _euler_to_quat(rng.uniform(-rp, rp, m), rng.uniform(-rp, rp, m), rng.uniform(-sc.init_yaw_rad, sc.init_yaw_rad, m))
+        self.sim.reset(mask, pos_enu_m=pos, quat_enu_flu=quat)
+        self.px4.reset(mask)
+        self.gusts.resample(mask, rng, self.ranges)
+        self.k[mask] = 0
+        self._fill_wind(mask)
+
+    def _wind_samples(self, t0: np.ndarray) -> np.ndarray:
+        """Wind samples (N, 25, 3) at the 1 kHz instants after ``t0`` (N,), with the sensor's noise."""
+        out = np.stack(
+            [self.gusts.velocities_enu_m_s(t0 + (j + 1) / 1000.0) for j in range(SAMPLES_PER_TICK)], axis=1
+        )
+        if self.scenario.wind_noise_m_s > 0:
+            out[..., :2] += self.rng.normal(0.0, self.scenario.wind_noise_m_s, out[..., :2].shape)
+        return out
+
+    def _push_wind(self, samples: np.ndarray, mask: np.ndarray | None = None) -> None:
+        sl = slice(None) if mask is None else mask
+        self._tick_max[sl] = np.roll(self._tick_max[sl], -1, axis=1)
+        self._tick_mean[sl] = np.roll(self._tick_mean[sl], -1, axis=1)
+        self._tick_max[sl, -1] = np.hypot(samples[..., 0], samples[..., 1]).max(axis=1)
+        self._tick_mean[sl, -1] = samples.mean(axis=1)
+        mean = self._tick_mean[sl].mean(axis=1)
+        top = self._tick_max[sl].max(axis=1)
+        m = np.hypot(mean[:, 0], mean[:, 1])
+        safe = np.where(m > 1e-9, m, 1.0)
+        filtered = np.stack([top * mean[:, 0] / safe * (m > 1e-9), top * mean[:, 1] / safe * (m > 1e-9), mean[:, 2]], -1)
+        self._hist[sl] = np.roll(self._hist[sl], -1, axis=1)
+        self._hist[sl, -1] = filtered
+
+    def _fill_wind(self, mask: np.ndarray) -> None:
+        """After a reset: the filter and history as if the current wind had always blown (nothing of the
+        previous episode may leak into the new one)."""
+        w = self.gusts.velocities_enu_m_s(self.sim.t_s.copy())[mask]
+        self._tick_max[mask] = np.hypot(w[:, 0], w[:, 1])[:, None]
+        self._tick_mean[mask] = w[:, None, :]
+        self._hist[mask] = w[:, None, :]
+
+    def observe(self) -> np.ndarray:
+        hist = self._hist[:, ::-5][:, :5] if self.layout.wind_axes else None  # newest first, 5 apart
+        return build_observation(
+            self.layout,
+            self.sim.pos_enu_m - self.target,
+            self.sim.quat_enu_flu,
+            self.sim.vel_enu_m_s,
+            self.sim.rate_flu_rad_s,
+            hist,
+        )
+
+    def reset(self) -> np.ndarray:
+        self._reset_envs(np.ones(self.n_envs, dtype=bool))
+        return self.observe()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+        sim = self.sim
+        out = self.px4.step(sim.pos_enu_m, sim.vel_enu_m_s, sim.quat_enu_flu, self.target, 0.0, self.dt_s)
+        spec = self.residual
+        rate, thrust = compose(
+            out.rate_sp_flu_rad_s, out.thrust_n, a[:, :3] * spec.rate_scale_rad_s, a[:, 3] * spec.thrust_scale_n, spec
+        )
+        sim.set_command(rate * np.array([1.0, -1.0, -1.0]), thrust * self.norm_per_n)
+        t0 = sim.t_s.copy()
+        sim.step(self.steps_per_tick, wind_fn=self.gusts.velocities_enu_m_s)
+        self.gusts.advance_turbulence(self.dt_s, self.rng)
+        self._push_wind(self._wind_samples(t0))
+        self.k += 1
+        dist = np.linalg.norm(sim.pos_enu_m - self.target, axis=1)
+        terminated = (dist > self.scenario.max_distance_m) | sim.crashed
+        truncated = (self.k >= self.scenario.n_steps) & ~terminated
+        reward = -dist
+        obs = self.observe()
+        done = terminated | truncated
+        final_obs = obs.copy()
+        if done.any():
+            self._reset_envs(done)
+            obs = self.observe()
+        return obs, reward, terminated, truncated, final_obs
+
+    def evaluate_policy(self, act, episodes_seed: int = 12345) -> dict[str, float]:  # type: ignore[no-untyped-def]
+        """One deterministic episode per env from a fixed seed.
+
+        ``eval_mean_dist_m``: mean distance to the target over the episode; ``eval_gust_max_m``: mean over
+        envs of the largest distance after the gust starts (the initial offset excluded): the training
+        analogue of the paper's maximum error.
+        """
+        saved = self.rng
+        self.rng = np.random.default_rng(episodes_seed)
+        obs = self.reset()
+        start = self.gusts.start_s.copy()
+        total = np.zeros(self.n_envs)
+        alive = np.ones(self.n_envs, dtype=bool)
+        gust_max = np.zeros(self.n_envs)
+        for k in range(self.scenario.n_steps):
+            obs, rew, term, trunc, _ = self.step(np.tanh(act(obs)))
+            total += np.where(alive, rew, 0.0)
+            in_gust = alive & ((k + 1) * self.dt_s >= start)
+            gust_max = np.where(in_gust, np.maximum(gust_max, -rew), gust_max)
+            gust_max = np.where(alive & term, self.scenario.max_distance_m, gust_max)
+            alive &= ~(term | trunc)
+            if not alive.any():
+                break
+        self.rng = saved
+        self.reset()
+        return {
+            "eval_return": float(total.mean()),
+            "eval_mean_dist_m": float(-total.mean() / self.scenario.n_steps),
+            "eval_gust_max_m": float(gust_max.mean()),
+        }

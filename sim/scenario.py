@@ -1,0 +1,76 @@
+"""The training scenario (paper Sec. IV-C), shared by the Gymnasium env and the batched trainer.
+
+A 10 s hover at [0, 0, 1] m ENU (400 steps at 40 Hz), from a randomized initial state (position +-30 cm,
+roll/pitch +-0.1 rad, yaw +-0.3 rad), in a randomized step-like gust (Low, Slope, High with a dip; the
+authors' ranges: base 0-1 m/s, top 3-6 m/s, slope 5-10 m/s^2), optionally from any direction, with the
+vehicle's drag randomized around the nominal model. Reward: minus the distance to the target.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.wind import StepGust, Turbulence
+
+
+@dataclass(frozen=True)
+class Scenario:
+    episode_s: float = 10.0
+    target_enu_m: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    init_pos_m: float = 0.3
+    init_roll_pitch_rad: float = 0.1
+    init_yaw_rad: float = 0.3
+    gust_start_s: tuple[float, float] = (1.0, 5.0)
+    base_m_s: tuple[float, float] = (0.0, 1.0)
+    top_m_s: tuple[float, float] = (3.0, 6.0)
+    slope_m_s2: tuple[float, float] = (5.0, 10.0)
+    dip_start_after_high_s: tuple[float, float] = (0.5, 3.0)
+    dip_depth_m_s: tuple[float, float] = (0.5, 1.5)
+    dip_duration_s: tuple[float, float] = (0.3, 1.0)
+    turbulence_m_s: float = 0.25
+    turbulence_time_s: float = 0.5
+    random_direction: bool = True  # False: the paper's +X gusts only
+    drag_scale: tuple[float, float] = (0.7, 1.3)  # +-30 % around the nominal drag model
+    max_distance_m: float = 3.0  # episode ends (terminated) beyond this
+    wind_noise_m_s: float = 0.1  # white noise per 1 kHz wind sample: the sensor model's error
+
+    def as_dict(self) -> dict[str, object]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+    def sample_gust(self, rng: np.random.Generator) -> StepGust:
+        direction = float(rng.uniform(0.0, 360.0)) if self.random_direction else 0.0
+        return StepGust(
+            start_s=float(rng.uniform(*self.gust_start_s)),
+            base_m_s=float(rng.uniform(*self.base_m_s)),
+            top_m_s=float(rng.uniform(*self.top_m_s)),
+            slope_m_s2=float(rng.uniform(*self.slope_m_s2)),
+            direction_deg=direction,
+            dip_start_after_high_s=float(rng.uniform(*self.dip_start_after_high_s)),
+            dip_depth_m_s=float(rng.uniform(*self.dip_depth_m_s)),
+            dip_duration_s=float(rng.uniform(*self.dip_duration_s)),
+            turbulence=Turbulence.sample(rng, self.turbulence_m_s, self.turbulence_time_s, self.episode_s + 1.0),
+        )
+
+    def sample_initial(self, rng: np.random.Generator) -> tuple[np.ndarray, tuple[float, float, float]]:
+        pos = np.array(self.target_enu_m) + rng.uniform(-self.init_pos_m, self.init_pos_m, 3)
+        euler = (
+            float(rng.uniform(-self.init_roll_pitch_rad, self.init_roll_pitch_rad)),
+            float(rng.uniform(-self.init_roll_pitch_rad, self.init_roll_pitch_rad)),
+            float(rng.uniform(-self.init_yaw_rad, self.init_yaw_rad)),
+        )
+        return pos, euler
+
+    def sample_drag_scale(self, rng: np.random.Generator) -> float:
+        lo, hi = self.drag_scale
+        return float(rng.uniform(lo, hi)) if hi > lo else lo
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.episode_s * 40.0))
+
+
+PAPER_X_ONLY = Scenario(random_direction=False)
+
+

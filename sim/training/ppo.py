@@ -1,0 +1,282 @@
+"""PPO for the residual policies, on a batched environment (torch, CPU).
+
+Why PPO and not the paper's SAC: SAC with the paper's [512, 256, 128, 128] networks does about 40
+gradient updates/s on these 2 cores (docs/TRAINING.md), so 10 M steps take days. PPO on a batched
+simulator spends almost all of its time simulating, learns from 10 M steps in minutes, and is stable
+with a near-zero initial residual (the actor's last layer starts small, so training starts from the
+clipped-PX4 controller rather than from noise).
+
+The environment contract (``sim.batched_env.BatchedHoverEnv``): ``reset() -> obs (N, D)``;
+``step(action (N, 4) in [-1, 1]) -> obs, reward (N,), terminated (N,), truncated (N,), final_obs``,
+resetting finished episodes itself (``final_obs`` holds their last observation, for bootstrapping
+truncated episodes).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class PpoRecipe:
+    name: str = "ppo-fast"
+    total_steps: int = 10_000_000
+    n_envs: int = 256
+    rollout_steps: int = 50
+    epochs: int = 5
+    minibatch: int = 3200
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    hidden: tuple[int, ...] = (128, 128)
+    activation: str = "tanh"
+    log_std_init: float = -1.0
+    actor_out_gain: float = 0.01
+    eval_every_iters: int = 50
+    checkpoint_every_iters: int = 50
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class VecEnv(Protocol):
+    n_envs: int
+    obs_size: int
+
+    def reset(self) -> np.ndarray: ...
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+def mlp(sizes: list[int], activation: str, out_gain: float) -> nn.Sequential:
+    act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        lin = nn.Linear(sizes[i], sizes[i + 1])
+        last = i == len(sizes) - 2
+        nn.init.orthogonal_(lin.weight, gain=out_gain if last else math.sqrt(2))
+        nn.init.zeros_(lin.bias)
+        layers.append(lin)
+        if not last:
+            layers.append(act())
+    return nn.Sequential(*layers)
+
+
+class RunningNorm:
+    """Running mean/std of observations (Chan et al. parallel update), frozen into the saved policy."""
+
+    def __init__(self, size: int) -> None:
+        self.mean = np.zeros(size)
+        self.var = np.ones(size)
+        self.count = 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        m, v, n = x.mean(axis=0), x.var(axis=0), len(x)
+        delta = m - self.mean
+        tot = self.count + n
+        self.mean = self.mean + delta * n / tot
+        self.var = (self.var * self.count + v * n + delta**2 * self.count * n / tot) / tot
+        self.count = tot
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.var) + 1e-6
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return np.clip((x - self.mean) / self.std, -10.0, 10.0)
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, obs_size: int, recipe: PpoRecipe) -> None:
+        super().__init__()
+        hidden = list(recipe.hidden)
+        self.actor = mlp([obs_size, *hidden, 4], recipe.activation, recipe.actor_out_gain)
+        self.critic = mlp([obs_size, *hidden, 1], recipe.activation, 1.0)
+        self.log_std = nn.Parameter(torch.full((4,), recipe.log_std_init))
+
+    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self.actor(obs), self.log_std.exp())
+
+
+@dataclass
+class TrainState:
+    iteration: int = 0
+    env_steps: int = 0
+    wall_s: float = 0.0
+    curve: list[dict[str, float]] = field(default_factory=list)
+
+
+class PpoTrainer:
+    def __init__(self, env: VecEnv, recipe: PpoRecipe, seed: int) -> None:
+        torch.manual_seed(seed)
+        self.env = env
+        self.recipe = recipe
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.model = ActorCritic(env.obs_size, recipe)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=recipe.lr, eps=1e-5)
+        self.norm = RunningNorm(env.obs_size)
+        self.state = TrainState()
+        self._obs = env.reset()
+        self.norm.update(self._obs)
+        self._ep_return = np.zeros(env.n_envs)
+        self._recent_returns: list[float] = []
+
+    # --- checkpoints --------------------------------------------------------------------------
+    def save_checkpoint(self, path: Path) -> None:
+        tmp = path.with_suffix(".tmp")
+        torch.save(
+            {
+                "model": self.model.state_dict(),
+                "opt": self.opt.state_dict(),
+                "norm": {"mean": self.norm.mean, "var": self.norm.var, "count": self.norm.count},
+                "state": asdict(self.state),
+                "recipe": self.recipe.as_dict(),
+                "seed": self.seed,
+                "torch_rng": torch.get_rng_state(),
+                "np_rng": self.rng.bit_generator.state,
+            },
+            tmp,
+        )
+        tmp.replace(path)
+
+    def load_checkpoint(self, path: Path) -> None:
+        ck = torch.load(path, weights_only=False)
+        if ck["recipe"] != self.recipe.as_dict() or ck["seed"] != self.seed:
+            raise ValueError(f"{path}: checkpoint of another run (recipe or seed differ); use another --out")
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["opt"])
+        self.norm.mean, self.norm.var, self.norm.count = ck["norm"]["mean"], ck["norm"]["var"], ck["norm"]["count"]
+        self.state = TrainState(**ck["state"])
+        torch.set_rng_state(ck["torch_rng"])
+        self.rng.bit_generator.state = ck["np_rng"]
+
+    # --- one iteration ---------------------------------------------------------------------------
+    def _rollout(self) -> dict[str, torch.Tensor]:
+        r = self.recipe
+        n, t_len, d = self.env.n_envs, r.rollout_steps, self.env.obs_size
+        obs_buf = np.zeros((t_len, n, d), np.float32)
+        act_buf = np.zeros((t_len, n, 4), np.float32)
+        logp_buf = np.zeros((t_len, n), np.float32)
+        rew_buf = np.zeros((t_len, n), np.float32)
+        done_buf = np.zeros((t_len, n), np.float32)
+        val_buf = np.zeros((t_len + 1, n), np.float32)
+        raw_obs = []
+        for t in range(t_len):
+            o = self.norm.normalize(self._obs).astype(np.float32)
+            with torch.no_grad():
+                ot = torch.from_numpy(o)
+                dist = self.model.dist(ot)
+                raw = dist.sample()
+                logp = dist.log_prob(raw).sum(-1)
+                val = self.model.critic(ot).squeeze(-1)
+            action = np.tanh(raw.numpy())
+            next_obs, rew, term, trunc, final_obs = self.env.step(action)
+            rew = rew.astype(np.float64)
+            if trunc.any():  # bootstrap truncated episodes from their final observation
+                fo = torch.from_numpy(self.norm.normalize(final_obs[trunc]).astype(np.float32))
+                with torch.no_grad():
+                    rew[trunc] += r.gamma * self.model.critic(fo).squeeze(-1).numpy()
+            self._ep_return += rew
+            done = term | trunc
+            for ret in self._ep_return[done]:
+                self._recent_returns.append(float(ret))
+            self._ep_return[done] = 0.0
+            obs_buf[t], act_buf[t], logp_buf[t] = o, raw.numpy(), logp.numpy()
+            rew_buf[t], done_buf[t], val_buf[t] = rew, done, val.numpy()
+            raw_obs.append(next_obs)
+            self._obs = next_obs
+        with torch.no_grad():
+            val_buf[t_len] = self.model.critic(torch.from_numpy(self.norm.normalize(self._obs).astype(np.float32))).squeeze(-1).numpy()
+        self.norm.update(np.concatenate(raw_obs))
+        adv = np.zeros((t_len, n), np.float32)
+        last = np.zeros(n, np.float32)
+        for t in reversed(range(t_len)):
+            nonterminal = 1.0 - done_buf[t]
+            delta = rew_buf[t] + r.gamma * val_buf[t + 1] * nonterminal - val_buf[t]
+            last = delta + r.gamma * r.gae_lambda * nonterminal * last
+            adv[t] = last
+        ret = adv + val_buf[:-1]
+        flat = lambda a: torch.from_numpy(a.reshape(t_len * n, *a.shape[2:]))  # noqa: E731
+        return {"obs": flat(obs_buf), "act": flat(act_buf), "logp": flat(logp_buf), "adv": flat(adv), "ret": flat(ret)}
+
+    def _update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        r = self.recipe
+        total = len(batch["obs"])
+        stats = {"pg_loss": 0.0, "v_loss": 0.0, "clipfrac": 0.0}
+        n_mb = 0
+        for _ in range(r.epochs):
+            perm = torch.from_numpy(self.rng.permutation(total))
+            for start in range(0, total, r.minibatch):
+                idx = perm[start : start + r.minibatch]
+                dist = self.model.dist(batch["obs"][idx])
+                logp = dist.log_prob(batch["act"][idx]).sum(-1)
+                ratio = (logp - batch["logp"][idx]).exp()
+                adv = batch["adv"][idx]
+                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                pg = -torch.min(ratio * adv, ratio.clamp(1 - r.clip, 1 + r.clip) * adv).mean()
+                v = self.model.critic(batch["obs"][idx]).squeeze(-1)
+                v_loss = 0.5 * ((v - batch["ret"][idx]) ** 2).mean()
+                ent = dist.entropy().sum(-1).mean()
+                loss = pg + r.vf_coef * v_loss - r.ent_coef * ent
+                self.opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.model.parameters(), r.max_grad_norm)
+                self.opt.step()
+                stats["pg_loss"] += float(pg.detach())
+                stats["v_loss"] += float(v_loss.detach())
+                stats["clipfrac"] += float(((ratio - 1).abs() > r.clip).float().mean())
+                n_mb += 1
+        return {k: v / max(n_mb, 1) for k, v in stats.items()}
+
+    def train(
+        self,
+        *,
+        checkpoint: Path | None = None,
+        evaluate: Callable[[PpoTrainer], dict[str, float]] | None = None,
+        progress: Callable[[PpoTrainer, dict[str, float]], None] | None = None,
+    ) -> TrainState:
+        r = self.recipe
+        per_iter = r.n_envs * r.rollout_steps
+        n_iters = math.ceil(r.total_steps / per_iter)
+        while self.state.iteration < n_iters:
+            t0 = time.perf_counter()
+            batch = self._rollout()
+            stats = self._update(batch)
+            self.state.iteration += 1
+            self.state.env_steps += per_iter
+            self.state.wall_s += time.perf_counter() - t0
+            recent = self._recent_returns[-200:]
+            stats["mean_return"] = float(np.mean(recent)) if recent else float("nan")
+            stats["env_steps"] = self.state.env_steps
+            stats["wall_s"] = self.state.wall_s
+            last = self.state.iteration == n_iters
+            if evaluate is not None and (self.state.iteration % r.eval_every_iters == 0 or last):
+                t1 = time.perf_counter()
+                stats.update(evaluate(self))
+                self.state.wall_s += time.perf_counter() - t1
+                self.state.curve.append({k: float(v) for k, v in stats.items()})
+            if checkpoint is not None and (self.state.iteration % r.checkpoint_every_iters == 0 or last):
+                self.save_checkpoint(checkpoint)
+            if progress is not None:
+                progress(self, stats)
+        return self.state
+
+    def export_weights(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+        """Actor weights (out, in) per layer and the observation normalization, for ``ResidualPolicy``."""
+        layers = [m for m in self.model.actor if isinstance(m, nn.Linear)]
+        weights = [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in layers]
+        return weights, self.norm.mean.copy(), self.norm.std.copy()
