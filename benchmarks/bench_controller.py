@@ -59,8 +59,10 @@ def main() -> None:
         ctl.step(s, sp, 0.025)
         times[i] = time.perf_counter() - t0
     us = times * 1e6
-    print(f"PX4 controller step over {len(us)} ticks: p50 {np.percentile(us, 50):.1f} us, "
-          f"p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us")
+    print(
+        f"PX4 controller step over {len(us)} ticks: p50 {np.percentile(us, 50):.1f} us, "
+        f"p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us"
+    )
 
 
 if __name__ == "__main__":

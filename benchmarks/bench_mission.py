@@ -38,15 +38,21 @@ def main() -> None:
         t0 = time.perf_counter()
         out = subprocess.run(
             [sys.executable, "-m", "flowdrone_app.cli", "fly", "--json", "--log-dir", tmp],
-            capture_output=True, text=True, check=True,
+            capture_output=True,
+            text=True,
+            check=True,
         )
         proc_s = time.perf_counter() - t0
         sim_s = json.loads(out.stdout)["sim_time_s"]
     w = np.array(walls)
-    print(f"in-process mission wall time over {len(w)} flights: median {np.median(w):.3f} s, "
-          f"min {w.min():.3f} s, max {w.max():.3f} s -> {sim_s / np.median(w):.0f}x real time")
-    print(f"per-tick loop cost (physics catch-up + controller + log row) p99, median over flights: "
-          f"{np.median(p99s):.0f} us")
+    print(
+        f"in-process mission wall time over {len(w)} flights: median {np.median(w):.3f} s, "
+        f"min {w.min():.3f} s, max {w.max():.3f} s -> {sim_s / np.median(w):.0f}x real time"
+    )
+    print(
+        f"per-tick loop cost (physics catch-up + controller + log row) p99, median over flights: "
+        f"{np.median(p99s):.0f} us"
+    )
     print(f"whole 'flowdrone fly --json' process (interpreter start and imports included): {proc_s:.3f} s")
 
 

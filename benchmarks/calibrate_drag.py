@@ -31,7 +31,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for area in args.areas:
             cfg = load_config(overrides=[f"vehicle.aero.frontal_area_m2={area}"])
-            ms = [asyncio.run(fly(FlightRequest(seed=s, log_dir=Path(tmp)), cfg)).metrics for s in range(args.seeds)]
+            ms = [
+                asyncio.run(fly(FlightRequest(seed=s, log_dir=Path(tmp)), cfg)).metrics
+                for s in range(args.seeds)
+            ]
             cells = []
             for key in ("max_error_m", "mse_m2", "range_m"):
                 v = np.array([getattr(m, key) for m in ms])

@@ -25,7 +25,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=100)
     ap.add_argument("--directions", type=float, nargs="+", default=[0.0, 90.0, 225.0])
-    ap.add_argument("--controllers", nargs="+", default=["baseline", "wind-unaware", "wind-aware", "wind-feedforward"])
+    ap.add_argument(
+        "--controllers", nargs="+", default=["baseline", "wind-unaware", "wind-aware", "wind-feedforward"]
+    )
     ap.add_argument("--drag-spread", type=float, default=0.0)
     ap.add_argument("--policy", action="append", default=[], help="controller=DIR")
     args = ap.parse_args()
@@ -38,15 +40,22 @@ def main() -> None:
             scales = rng.uniform(1 - args.drag_spread, 1 + args.drag_spread, len(seeds))
             merged: dict[str, dict[str, list[float]]] = {}
             for seed, k in zip(seeds, scales, strict=True):
-                r = evaluate(args.controllers, [seed], direction_deg=direction, overrides=[f"sim.drag_scale={k}"],
-                             policies=policies)
+                r = evaluate(
+                    args.controllers,
+                    [seed],
+                    direction_deg=direction,
+                    overrides=[f"sim.drag_scale={k}"],
+                    policies=policies,
+                )
                 for c, rows in r.items():
                     for m, v in rows.items():
                         merged.setdefault(c, {}).setdefault(m, []).extend(v)
             res = merged
         else:
             res = evaluate(args.controllers, seeds, direction_deg=direction, policies=policies)
-        spread = f", drag x U({1 - args.drag_spread:.1f}, {1 + args.drag_spread:.1f})" if args.drag_spread else ""
+        spread = (
+            f", drag x U({1 - args.drag_spread:.1f}, {1 + args.drag_spread:.1f})" if args.drag_spread else ""
+        )
         print(f"\n### gust toward {direction:.0f} deg, {len(seeds)} seeds ({seeds[0]}-{seeds[-1]}){spread}\n")
         print(table_markdown(res))
         fb = {c: int(sum(r["fallback_ticks"])) for c, r in res.items()}

@@ -84,19 +84,25 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
         return BaselineController(build_px4(cfg))
     if name == "wind-feedforward":
         drag = DragModel.from_params(**cfg.vehicle.aero.model_dump())
-        return WindFeedforwardController(build_px4(cfg), drag, cfg.vehicle.mass_kg, hover_rotor_speed_sum_rad_s(cfg))
+        return WindFeedforwardController(
+            build_px4(cfg), drag, cfg.vehicle.mass_kg, hover_rotor_speed_sum_rad_s(cfg)
+        )
     if name == "wind-unaware":
         policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name), expect_layout="wind-unaware")
         return ResidualController(name, build_px4(cfg), policy)
     if name == "wind-aware":
         policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name))
         if not policy.layout.wind_axes:
-            raise PolicyError(f"{policy_dir or shipped_policy_dir(name)}: a wind-aware policy must observe the wind")
+            raise PolicyError(
+                f"{policy_dir or shipped_policy_dir(name)}: a wind-aware policy must observe the wind"
+            )
         px4 = build_px4(cfg)
         fallback = None
         unaware_dir = shipped_policy_dir("wind-unaware")
         if (unaware_dir / "card.json").is_file():
-            fallback = ResidualController("wind-unaware", px4, ResidualPolicy.load(unaware_dir, "wind-unaware"))
+            fallback = ResidualController(
+                "wind-unaware", px4, ResidualPolicy.load(unaware_dir, "wind-unaware")
+            )
         return ResidualController(name, px4, policy, fallback)
     raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
@@ -106,7 +112,9 @@ def command_limits(cfg: FlowdroneConfig) -> CommandLimits:
     hover_n = cfg.vehicle.mass_kg * GRAVITY_M_S2
     max_n = hover_n / cfg.vehicle.hover_thrust
     return CommandLimits(
-        max_rate_flu_rad_s=tuple(np.radians([c.MC_ROLLRATE_MAX, c.MC_PITCHRATE_MAX, c.MC_YAWRATE_MAX]).tolist()),  # type: ignore[arg-type]
+        max_rate_flu_rad_s=tuple(
+            np.radians([c.MC_ROLLRATE_MAX, c.MC_PITCHRATE_MAX, c.MC_YAWRATE_MAX]).tolist()
+        ),  # type: ignore[arg-type]
         min_thrust_n=c.MPC_THR_MIN * max_n,
         max_thrust_n=c.MPC_THR_MAX * max_n,
         hover_thrust_n=hover_n,
@@ -185,7 +193,9 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
     sensing: SensingPipeline | None = None
     try:
         async with contextlib.AsyncExitStack() as stack:
-            vehicle = await stack.enter_async_context(make_vehicle(req.backend, cfg, mission, clock, vehicle_rng))
+            vehicle = await stack.enter_async_context(
+                make_vehicle(req.backend, cfg, mission, clock, vehicle_rng)
+            )
             built = build_sensing(req, models, vehicle, clock, daq_rng, log)
             if built is not None:
                 daq, sensing = built

@@ -39,7 +39,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="flowdrone", description="Wind-aware multirotor flight with MEMS hot-wire wind sensing.")
+    parser = _Parser(
+        prog="flowdrone", description="Wind-aware multirotor flight with MEMS hot-wire wind sensing."
+    )
     parser.add_argument("--version", action="version", version=f"flowdrone {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -48,33 +50,75 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--controller", choices=CONTROLLERS, default="baseline")
     fly.add_argument("--mission", choices=MISSIONS, default="hover-gust")
     fly.add_argument("--seed", type=int, default=None, help="random seed (default: sim.seed in the config)")
-    fly.add_argument("--gust-direction-deg", type=float, default=None, help="gust toward this heading, from +X CCW")
+    fly.add_argument(
+        "--gust-direction-deg", type=float, default=None, help="gust toward this heading, from +X CCW"
+    )
     fly.add_argument("--log-dir", type=Path, default=Path("flight_logs"))
     fly.add_argument("--json", action="store_true", help="print one JSON object with the result")
-    fly.add_argument("--plot", type=Path, default=None, metavar="FILE", help="write a PNG of X, Y, Z and wind")
+    fly.add_argument(
+        "--plot", type=Path, default=None, metavar="FILE", help="write a PNG of X, Y, Z and wind"
+    )
     fly.add_argument("--realtime", action="store_true", help="fly the simulator in wall-clock time")
-    fly.add_argument("--wind-source", choices=("sensor", "truth"), default="sensor",
-                     help="controllers' wind: estimated from the MAST voltages, or the simulator's true wind")
-    fly.add_argument("--daq", default=None, metavar="SPEC",
-                     help="sim (default with --backend sim), mcc118[:ADDRESS], replay:FILE.daq.npy, none")
-    fly.add_argument("--policy", type=Path, default=None, metavar="DIR",
-                     help="residual policy directory (default: the shipped policies/<controller>)")
-    fly.add_argument("--sensor-model", type=Path, default=None, metavar="DIR",
-                     help="sensor model directory (default: the shipped policies/sensor/mast_unit1)")
-    fly.add_argument("--config", action="append", default=[], metavar="FILE",
-                     help="TOML file (or profile name: px4-defaults) over the defaults; repeatable")
-    fly.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                     help="override one field, e.g. vehicle.mass_kg=1.9; repeatable")
+    fly.add_argument(
+        "--wind-source",
+        choices=("sensor", "truth"),
+        default="sensor",
+        help="controllers' wind: estimated from the MAST voltages, or the simulator's true wind",
+    )
+    fly.add_argument(
+        "--daq",
+        default=None,
+        metavar="SPEC",
+        help="sim (default with --backend sim), mcc118[:ADDRESS], replay:FILE.daq.npy, none",
+    )
+    fly.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="residual policy directory (default: the shipped policies/<controller>)",
+    )
+    fly.add_argument(
+        "--sensor-model",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="sensor model directory (default: the shipped policies/sensor/mast_unit1)",
+    )
+    fly.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="TOML file (or profile name: px4-defaults) over the defaults; repeatable",
+    )
+    fly.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override one field, e.g. vehicle.mass_kg=1.9; repeatable",
+    )
     fly.set_defaults(func=_cmd_fly)
 
     train = sub.add_parser("train", help="train a residual policy in the simulator (PPO by default)")
-    train.add_argument("--controller", choices=("wind-aware", "wind-unaware", "wind-aware-x"), required=True,
-                       help="wind-aware-x: the paper's +X-only policy; wind-aware: gusts from any direction")
+    train.add_argument(
+        "--controller",
+        choices=("wind-aware", "wind-unaware", "wind-aware-x"),
+        required=True,
+        help="wind-aware-x: the paper's +X-only policy; wind-aware: gusts from any direction",
+    )
     train.add_argument("--recipe", default="ppo-fast", help="ppo-fast (default, ~10 min here), ppo-smoke")
     train.add_argument("--steps", type=int, default=None, help="environment steps (default: the recipe's)")
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--out", type=Path, required=True, metavar="DIR",
-                       help="run directory: checkpoint (rerun to resume), policy, card, learning curve")
+    train.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="run directory: checkpoint (rerun to resume), policy, card, learning curve",
+    )
     train.set_defaults(func=_cmd_train)
 
     from flowdrone_app.sensing.cli_sensor import add_sensor_parser
@@ -138,7 +182,9 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         from flowdrone_app.plotting import plot_flight
         from flowdrone_app.runtime.flight_log import read_log
 
-        plot_flight(read_log(result.log_path), args.plot, title=f"{req.mission}, {req.controller}, seed {seed}")
+        plot_flight(
+            read_log(result.log_path), args.plot, title=f"{req.mission}, {req.controller}, seed {seed}"
+        )
         out["plot_path"] = str(args.plot)
     if args.json:
         print(json.dumps(out))

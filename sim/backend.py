@@ -59,7 +59,7 @@ class SimVehicle:
     def _catch_up(self) -> None:
         sim = self.sim
         target = self.clock.now() - self._t0_s
-        n = int(round((target - sim.t_s) / sim.dt_s))
+        n = round((target - sim.t_s) / sim.dt_s)
         if n > 0:
             sim.step(n)
 
@@ -84,9 +84,7 @@ class SimVehicle:
         self._catch_up()
         # the one conversion to what PX4 takes: FLU -> FRD rates, newtons -> normalized thrust
         r = command.rate_flu_rad_s.tolist()
-        self.sim.set_command(
-            OnboardCommand((r[0], -r[1], -r[2]), command.thrust_n * self._thrust_norm_per_n)
-        )
+        self.sim.set_command(OnboardCommand((r[0], -r[1], -r[2]), command.thrust_n * self._thrust_norm_per_n))
 
     async def finish_mission(self) -> None:
         return None
@@ -97,7 +95,9 @@ class SimVehicle:
         st = self._last_state if self._last_state is not None else sim.state()
         wind = sim.wind.velocity_enu_m_s(st.t_s)
         air_rel_flu = world_to_body(st.quat_enu_flu, wind - st.vel_enu_m_s)
-        return WindEstimate(t_s=st.t_s, wind_enu_m_s=wind, air_rel_flu_m_s=air_rel_flu, valid=True, source="truth")
+        return WindEstimate(
+            t_s=st.t_s, wind_enu_m_s=wind, air_rel_flu_m_s=air_rel_flu, valid=True, source="truth"
+        )
 
     def hover_thrust_n(self) -> float:
         return self.cfg.vehicle.mass_kg * GRAVITY_M_S2

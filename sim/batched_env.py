@@ -22,7 +22,7 @@ from flowdrone_app.config import FlowdroneConfig, load_config
 from flowdrone_app.core.observation import LAYOUTS, build_observation
 from flowdrone_app.core.residual import ResidualSpec, compose
 from sim.batched import BatchedGusts, GustRanges, build_batched_px4, build_batched_quadrotor
-from sim.scenario import Scenario
+from sim.scenario import Scenario, hover_reward
 
 SAMPLES_PER_TICK = 25
 WINDOW_TICKS = 4  # 100 samples = 0.1 s
@@ -96,7 +96,11 @@ class BatchedHoverEnv:
         self.sim.set_scales(mask, drag_scale=rng.uniform(lo, hi, m) if hi > lo else np.full(m, lo))
         pos = self.target + rng.uniform(-sc.init_pos_m, sc.init_pos_m, (m, 3))
         rp = sc.init_roll_pitch_rad
-        quat = _euler_to_quat(rng.uniform(-rp, rp, m), rng.uniform(-rp, rp, m), rng.uniform(-sc.init_yaw_rad, sc.init_yaw_rad, m))
+        quat = _euler_to_quat(
+            rng.uniform(-rp, rp, m),
+            rng.uniform(-rp, rp, m),
+            rng.uniform(-sc.init_yaw_rad, sc.init_yaw_rad, m),
+        )
         self.sim.reset(mask, pos_enu_m=pos, quat_enu_flu=quat)
         self.px4.reset(mask)
         self.gusts.resample(mask, rng, self.ranges)
@@ -122,7 +126,9 @@ class BatchedHoverEnv:
         top = self._tick_max[sl].max(axis=1)
         m = np.hypot(mean[:, 0], mean[:, 1])
         safe = np.where(m > 1e-9, m, 1.0)
-        filtered = np.stack([top * mean[:, 0] / safe * (m > 1e-9), top * mean[:, 1] / safe * (m > 1e-9), mean[:, 2]], -1)
+        filtered = np.stack(
+            [top * mean[:, 0] / safe * (m > 1e-9), top * mean[:, 1] / safe * (m > 1e-9), mean[:, 2]], -1
+        )
         self._hist[sl] = np.roll(self._hist[sl], -1, axis=1)
         self._hist[sl, -1] = filtered
 
@@ -155,7 +161,11 @@ class BatchedHoverEnv:
         out = self.px4.step(sim.pos_enu_m, sim.vel_enu_m_s, sim.quat_enu_flu, self.target, 0.0, self.dt_s)
         spec = self.residual
         rate, thrust = compose(
-            out.rate_sp_flu_rad_s, out.thrust_n, a[:, :3] * spec.rate_scale_rad_s, a[:, 3] * spec.thrust_scale_n, spec
+            out.rate_sp_flu_rad_s,
+            out.thrust_n,
+            a[:, :3] * spec.rate_scale_rad_s,
+            a[:, 3] * spec.thrust_scale_n,
+            spec,
         )
         sim.set_command(rate * np.array([1.0, -1.0, -1.0]), thrust * self.norm_per_n)
         t0 = sim.t_s.copy()
@@ -164,9 +174,12 @@ class BatchedHoverEnv:
         self._push_wind(self._wind_samples(t0))
         self.k += 1
         dist = np.linalg.norm(sim.pos_enu_m - self.target, axis=1)
+        self.last_distance_m = dist  # before any auto-reset
         terminated = (dist > self.scenario.max_distance_m) | sim.crashed
         truncated = (self.k >= self.scenario.n_steps) & ~terminated
-        reward = -dist
+        q = sim.quat_enu_flu
+        yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
+        reward = hover_reward(dist, yaw, a, self.scenario)
         obs = self.observe()
         done = terminated | truncated
         final_obs = obs.copy()
@@ -190,10 +203,11 @@ class BatchedHoverEnv:
         alive = np.ones(self.n_envs, dtype=bool)
         gust_max = np.zeros(self.n_envs)
         for k in range(self.scenario.n_steps):
-            obs, rew, term, trunc, _ = self.step(np.tanh(act(obs)))
-            total += np.where(alive, rew, 0.0)
+            obs, _rew, term, trunc, _ = self.step(np.tanh(act(obs)))
+            dist = self.last_distance_m
+            total += np.where(alive, dist, 0.0)
             in_gust = alive & ((k + 1) * self.dt_s >= start)
-            gust_max = np.where(in_gust, np.maximum(gust_max, -rew), gust_max)
+            gust_max = np.where(in_gust, np.maximum(gust_max, dist), gust_max)
             gust_max = np.where(alive & term, self.scenario.max_distance_m, gust_max)
             alive &= ~(term | trunc)
             if not alive.any():
@@ -201,7 +215,6 @@ class BatchedHoverEnv:
         self.rng = saved
         self.reset()
         return {
-            "eval_return": float(total.mean()),
-            "eval_mean_dist_m": float(-total.mean() / self.scenario.n_steps),
+            "eval_mean_dist_m": float(total.mean() / self.scenario.n_steps),
             "eval_gust_max_m": float(gust_max.mean()),
         }

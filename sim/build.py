@@ -55,7 +55,11 @@ def true_drag_model(cfg: FlowdroneConfig) -> DragModel | None:
         return None
     nominal = drag_model(cfg.vehicle)
     k = cfg.sim.drag_scale
-    return replace(nominal, bluff_coeff_kg_m=nominal.bluff_coeff_kg_m * k, induced_coeff_kg_rad=nominal.induced_coeff_kg_rad * k)
+    return replace(
+        nominal,
+        bluff_coeff_kg_m=nominal.bluff_coeff_kg_m * k,
+        induced_coeff_kg_rad=nominal.induced_coeff_kg_rad * k,
+    )
 
 
 def build_quadrotor(cfg: FlowdroneConfig, wind: WindProfile | None = None) -> QuadrotorSim:

@@ -76,6 +76,8 @@ class SimDaq:
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         wind = self.vehicle.wind.velocities_enu_m_s(t)
         air_body = np.einsum("nji,nj->ni", _rotmats(q), wind - vel)  # R^T (w - v)
-        air_body -= np.cross(rate, self.mast_offset_flu_m)
+        h = self.mast_offset_flu_m[2]  # - omega x (0, 0, h) = (-wy h, wx h, 0)
+        air_body[:, 0] -= rate[:, 1] * h
+        air_body[:, 1] += rate[:, 0] * h
         volts = self.mast.sample(air_body)
         return DaqBlock(seq=seq, t_s=t, volts=volts, truth_air_rel_flu_m_s=air_body, truth_wind_enu_m_s=wind)

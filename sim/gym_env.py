@@ -13,7 +13,7 @@ This env serves checks and evaluation; training uses ``sim.batched_env`` (the sa
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -28,11 +28,11 @@ from flowdrone_app.core.wind_filter import RollingWindFilter, WindHistory
 from flowdrone_app.backends.daq import samples_between
 from sim.build import build_quadrotor, drag_model
 from sim.px4_onboard import OnboardCommand
-from sim.scenario import Scenario
+from sim.scenario import Scenario, hover_reward
 
 
 class HoverGustEnv(gym.Env):
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict[str, list[str]]] = {"render_modes": []}
 
     def __init__(
         self,
@@ -63,7 +63,12 @@ class HoverGustEnv(gym.Env):
         st = self._sim.state()
         hist = self._history.values() if self.layout.wind_axes else None
         return build_observation(
-            self.layout, st.pos_enu_m - self._sp.pos_enu_m, st.quat_enu_flu, st.vel_enu_m_s, st.rate_flu_rad_s, hist
+            self.layout,
+            st.pos_enu_m - self._sp.pos_enu_m,
+            st.quat_enu_flu,
+            st.vel_enu_m_s,
+            st.rate_flu_rad_s,
+            hist,
         )
 
     def _update_wind(self, t_prev: float, t_now: float) -> None:
@@ -97,17 +102,21 @@ class HoverGustEnv(gym.Env):
         st = self._sim.state()
         out = self._px4.step(st, self._sp, self._dt)
         rate, thrust = compose(
-            out.rate_sp_flu_rad_s, out.thrust_n, a[:3] * self.residual.rate_scale_rad_s,
-            float(a[3]) * self.residual.thrust_scale_n, self.residual,
+            out.rate_sp_flu_rad_s,
+            out.thrust_n,
+            a[:3] * self.residual.rate_scale_rad_s,
+            float(a[3]) * self.residual.thrust_scale_n,
+            self.residual,
         )
         self._sim.set_command(OnboardCommand((rate[0], -rate[1], -rate[2]), float(thrust) * self._norm_per_n))
         t_prev = self._sim.t_s
         self._sim.step(self._steps_per_tick)
         self._update_wind(t_prev, self._sim.t_s)
         self._k += 1
-        pos = self._sim.state().pos_enu_m
+        st = self._sim.state()
+        pos = st.pos_enu_m
         dist = float(np.linalg.norm(pos - self._sp.pos_enu_m))
         terminated = bool(dist > self.scenario.max_distance_m or pos[2] < 0.05)
         truncated = self._k >= self.scenario.n_steps
-        reward = -dist
+        reward = float(hover_reward(np.array(dist), np.array(st.euler_rad[2]), a, self.scenario))
         return self._observe(), reward, terminated, truncated, {"distance_m": dist}

@@ -120,7 +120,9 @@ class SyntheticMast:
             # OU drift of each channel's offset, advanced once per block: its time constant (60 s) is
             # so much longer than a block (25 ms) that holding it within the block changes nothing.
             an = self._drift_a**n
-            self._drift = an * self._drift + self._rng.normal(0.0, nz.drift_v * math.sqrt(1 - an * an), N_ELEMENTS)
+            self._drift = an * self._drift + self._rng.normal(
+                0.0, nz.drift_v * math.sqrt(1 - an * an), N_ELEMENTS
+            )
         drift = self._drift
         v = filtered + drift + self._rng.normal(0.0, nz.noise_v, filtered.shape)
         v = np.round(v / self._lsb_v) * self._lsb_v

@@ -142,7 +142,9 @@ class QuadrotorSim:
         self.t_s = t_s
         self.onboard.reset()
         hover_norm = self.hover_thrust_norm
-        self.omega_rad_s = np.full(4, self.params.max_omega_rad_s * math.sqrt(hover_norm) if rotors_at_hover else 0.0)
+        self.omega_rad_s = np.full(
+            4, self.params.max_omega_rad_s * math.sqrt(hover_norm) if rotors_at_hover else 0.0
+        )
         self.command = OnboardCommand((0.0, 0.0, 0.0), hover_norm if rotors_at_hover else 0.0)
 
     # --- physics -----------------------------------------------------------------------------

@@ -3,7 +3,12 @@
 A 10 s hover at [0, 0, 1] m ENU (400 steps at 40 Hz), from a randomized initial state (position +-30 cm,
 roll/pitch +-0.1 rad, yaw +-0.3 rad), in a randomized step-like gust (Low, Slope, High with a dip; the
 authors' ranges: base 0-1 m/s, top 3-6 m/s, slope 5-10 m/s^2), optionally from any direction, with the
-vehicle's drag randomized around the nominal model. Reward: minus the distance to the target.
+vehicle's drag randomized around the nominal model.
+
+Reward: minus the distance to the target (the paper), minus ``yaw_weight_m_per_rad`` times the yaw error
+and ``action_weight`` times the squared residual. The two extra terms are ours: with distance alone a
+policy learned a constant yaw-rate residual that the clipped PX4 yaw loop (0.1 rad/s) cannot oppose; the
+heading drifted 2 rad in a 30 s flight and the body-frame residual then pushed the wrong way.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ class Scenario:
     init_pos_m: float = 0.3
     init_roll_pitch_rad: float = 0.1
     init_yaw_rad: float = 0.3
-    gust_start_s: tuple[float, float] = (1.0, 5.0)
+    gust_start_s: tuple[float, float] = (1.0, 7.0)
     base_m_s: tuple[float, float] = (0.0, 1.0)
     top_m_s: tuple[float, float] = (3.0, 6.0)
     slope_m_s2: tuple[float, float] = (5.0, 10.0)
@@ -35,6 +40,8 @@ class Scenario:
     drag_scale: tuple[float, float] = (0.7, 1.3)  # +-30 % around the nominal drag model
     max_distance_m: float = 3.0  # episode ends (terminated) beyond this
     wind_noise_m_s: float = 0.1  # white noise per 1 kHz wind sample: the sensor model's error
+    yaw_weight_m_per_rad: float = 0.5
+    action_weight: float = 0.01
 
     def as_dict(self) -> dict[str, object]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -50,7 +57,9 @@ class Scenario:
             dip_start_after_high_s=float(rng.uniform(*self.dip_start_after_high_s)),
             dip_depth_m_s=float(rng.uniform(*self.dip_depth_m_s)),
             dip_duration_s=float(rng.uniform(*self.dip_duration_s)),
-            turbulence=Turbulence.sample(rng, self.turbulence_m_s, self.turbulence_time_s, self.episode_s + 1.0),
+            turbulence=Turbulence.sample(
+                rng, self.turbulence_m_s, self.turbulence_time_s, self.episode_s + 1.0
+            ),
         )
 
     def sample_initial(self, rng: np.random.Generator) -> tuple[np.ndarray, tuple[float, float, float]]:
@@ -68,9 +77,16 @@ class Scenario:
 
     @property
     def n_steps(self) -> int:
-        return int(round(self.episode_s * 40.0))
+        return round(self.episode_s * 40.0)
 
 
 PAPER_X_ONLY = Scenario(random_direction=False)
 
 
+def hover_reward(
+    distance_m: np.ndarray, yaw_rad: np.ndarray, action: np.ndarray, scenario: Scenario
+) -> np.ndarray:
+    """Per-step reward (one vehicle or a batch): distance, yaw error and residual effort."""
+    yaw_err = np.abs((np.asarray(yaw_rad) + np.pi) % (2 * np.pi) - np.pi)
+    effort = np.sum(np.square(action), axis=-1)
+    return -distance_m - scenario.yaw_weight_m_per_rad * yaw_err - scenario.action_weight * effort

@@ -57,9 +57,14 @@ class Turbulence:
 
     @classmethod
     def sample(
-        cls, rng: np.random.Generator, std_m_s: float, time_const_s: float, duration_s: float, dt_s: float = 0.01
+        cls,
+        rng: np.random.Generator,
+        std_m_s: float,
+        time_const_s: float,
+        duration_s: float,
+        dt_s: float = 0.01,
     ) -> Turbulence:
-        n = int(math.ceil(duration_s / dt_s)) + 2
+        n = math.ceil(duration_s / dt_s) + 2
         if std_m_s <= 0.0:
             return cls(np.zeros(n), dt_s)
         a = math.exp(-dt_s / time_const_s)

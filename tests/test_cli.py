@@ -16,8 +16,23 @@ from flowdrone_app.runtime.flight_log import read_log
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
     out = tmp_path_factory.mktemp("fly")
-    return out, main_json(["fly", "--backend", "sim", "--controller", "baseline", "--mission", "hover-gust",
-                           "--seed", "3", "--log-dir", str(out), "--plot", str(out / "f.png")])
+    return out, main_json(
+        [
+            "fly",
+            "--backend",
+            "sim",
+            "--controller",
+            "baseline",
+            "--mission",
+            "hover-gust",
+            "--seed",
+            "3",
+            "--log-dir",
+            str(out),
+            "--plot",
+            str(out / "f.png"),
+        ]
+    )
 
 
 def main_json(argv):
@@ -76,8 +91,13 @@ def test_table_output(tmp_path, capsys):
 
 def _run(*args):
     env = {**os.environ, "COLUMNS": "120"}
-    return subprocess.run([sys.executable, "-m", "flowdrone_app.cli", *args], capture_output=True, text=True,
-                          env=env, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "flowdrone_app.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
 
 
 def test_bad_config_value_exits_2_naming_field_and_value(tmp_path):
@@ -103,7 +123,8 @@ def test_console_script_runs(tmp_path):
     exe = Path(sys.executable).with_name("flowdrone")
     if not exe.exists():
         pytest.skip("console script not installed in this environment")
-    r = subprocess.run([str(exe), "fly", "--json", "--log-dir", str(tmp_path)], capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run(
+        [str(exe), "fly", "--json", "--log-dir", str(tmp_path)], capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["controller"] == "baseline"

@@ -49,7 +49,7 @@ def test_bad_files(tmp_path):
         load_config([tmp_path / "missing.toml"])
     bad = tmp_path / "bad.toml"
     bad.write_text("[vehicle\nmass_kg = 1")
-    with pytest.raises(ConfigError, match="bad.toml: not valid TOML"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: not valid TOML"):
         load_config([bad])
     wrong = tmp_path / "wrong.toml"
     wrong.write_text("[vehicle]\nmass_kg = 0\n")

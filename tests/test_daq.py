@@ -3,12 +3,20 @@
 import asyncio
 import sys
 import types
+from typing import ClassVar
 from collections import namedtuple
 
 import numpy as np
 import pytest
 
-from flowdrone_app.backends.daq import DaqBlock, DaqError, DaqRecorder, ReplayDaq, load_recording, samples_between
+from flowdrone_app.backends.daq import (
+    DaqBlock,
+    DaqError,
+    DaqRecorder,
+    ReplayDaq,
+    load_recording,
+    samples_between,
+)
 from flowdrone_app.backends.daq_mcc118 import Mcc118Daq
 from flowdrone_app.runtime.clock import VirtualClock
 
@@ -69,12 +77,14 @@ def test_samples_between_is_the_1khz_grid():
 
 
 # --- a fake of MCC's daqhats, following its documented calls -------------------------------------
-ScanRead = namedtuple("MCC118ScanRead", ["running", "hardware_overrun", "buffer_overrun", "triggered", "timeout", "data"])
+ScanRead = namedtuple(
+    "MCC118ScanRead", ["running", "hardware_overrun", "buffer_overrun", "triggered", "timeout", "data"]
+)
 HatInfo = namedtuple("HatInfo", ["address", "id", "version", "product_name"])
 
 
 class _FakeMcc118:
-    instances: list = []
+    instances: ClassVar[list] = []
 
     def __init__(self, address):
         self.address = address
@@ -145,5 +155,5 @@ def test_mcc118_missing_library_or_board_is_a_clear_error(monkeypatch):
     with pytest.raises(DaqError, match="needs MCC's daqhats library"):
         asyncio.run(enter())
     monkeypatch.setitem(sys.modules, "daqhats", _fake_daqhats([1]))
-    with pytest.raises(DaqError, match="no MCC118 board at address 0 .*found: 1"):
+    with pytest.raises(DaqError, match=r"no MCC118 board at address 0 .*found: 1"):
         asyncio.run(enter())

@@ -14,8 +14,13 @@ from sim.mast import SyntheticMast
 
 
 def _state(t=0.025, vel=(0.0, 0.0, 0.0), yaw=0.0, rate=(0.0, 0.0, 0.0)):
-    return VehicleState(t, np.array([0.0, 0.0, 1.0]), np.array(vel, float), quat_from_euler(0.0, 0.0, yaw),
-                        np.array(rate, float))
+    return VehicleState(
+        t,
+        np.array([0.0, 0.0, 1.0]),
+        np.array(vel, float),
+        quat_from_euler(0.0, 0.0, yaw),
+        np.array(rate, float),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +42,9 @@ def test_world_wind_from_relative_air_and_vehicle_motion(unit, estimator):
     # vehicle flying North at 2 m/s, nose North (yaw 90 deg), in a 4 m/s wind toward East:
     # relative air in the world = (4, -2); in the body (x North, y West): (-2, -4)
     for seq in range(6):
-        est = estimator.update(_block(unit, seq, [-2.0, -4.0, 0.0]), _state(0.025 * (seq + 1), (0, 2, 0), math.pi / 2))
+        est = estimator.update(
+            _block(unit, seq, [-2.0, -4.0, 0.0]), _state(0.025 * (seq + 1), (0, 2, 0), math.pi / 2)
+        )
     assert est.valid and est.source in ("sensor", "sensor-physical")
     assert est.wind_enu_m_s[:2] == pytest.approx([4.0, 0.0], abs=0.25)
     assert est.air_rel_flu_m_s[:2] == pytest.approx([-2.0, -4.0], abs=0.3)
@@ -49,15 +56,21 @@ def test_rotation_at_the_mast_is_removed(unit, estimator):
     rate = np.array([0.0, 1.0, 0.0])
     air = -np.cross(rate, [0.0, 0.0, 0.15])
     for seq in range(6):
-        est = estimator.update(_block(unit, seq, air + [3.0, 0.0, 0.0]), _state(0.025 * (seq + 1), rate=rate))
+        est = estimator.update(_block(unit, seq, air + np.array([3.0, 0.0, 0.0])), _state(0.025 * (seq + 1), rate=rate))
     assert est.wind_enu_m_s[0] == pytest.approx(3.0, abs=0.2)
 
 
 @pytest.mark.parametrize(
     ("corrupt", "reason"),
     [
-        (lambda b: DaqBlock(b.seq, b.t_s, np.where(np.arange(5) == 2, np.nan, b.volts)), "non-finite voltage on v3"),
-        (lambda b: DaqBlock(b.seq, b.t_s, np.where(np.arange(5) == 0, 10.0, b.volts)), "saturated channel v1"),
+        (
+            lambda b: DaqBlock(b.seq, b.t_s, np.where(np.arange(5) == 2, np.nan, b.volts)),
+            "non-finite voltage on v3",
+        ),
+        (
+            lambda b: DaqBlock(b.seq, b.t_s, np.where(np.arange(5) == 0, 10.0, b.volts)),
+            "saturated channel v1",
+        ),
         (lambda b: DaqBlock(b.seq, b.t_s[:0], b.volts[:0]), "dropped block"),
         (lambda b: DaqBlock(b.seq + 3, b.t_s, b.volts), "dropped DAQ block(s): 3 missing"),
         (lambda b: DaqBlock(b.seq, b.t_s, b.volts, overrun=True), "DAQ overrun"),

@@ -33,5 +33,5 @@ def test_bad_rows_and_bad_files(tmp_path):
     log.close()
     broken = tmp_path / "broken.csv"
     broken.write_text("t_s,x\n1,2\n3\n")
-    with pytest.raises(ValueError, match="broken.csv:3"):
+    with pytest.raises(ValueError, match=r"broken\.csv:3"):
         read_log(broken)

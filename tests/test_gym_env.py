@@ -17,14 +17,15 @@ def test_check_env(layout):
     env.close()
 
 
-def test_episode_is_10s_and_reward_is_minus_distance():
+def test_episode_is_10s_and_reward_is_minus_distance_yaw_and_effort():
     env = HoverGustEnv("wind-aware")
     obs, info = env.reset(seed=3)
     assert obs.shape == (22,) and 0.7 <= info["drag_scale"] <= 1.3
     steps, done = 0, False
     while not done:
         obs, reward, term, trunc, info = env.step(np.zeros(4))
-        assert reward == pytest.approx(-info["distance_m"])
+        yaw = env._sim.state().euler_rad[2]
+        assert reward == pytest.approx(-info["distance_m"] - 0.5 * abs(yaw))
         steps += 1
         done = term or trunc
     assert steps == 400 and trunc and not term
@@ -60,7 +61,7 @@ def test_batched_env_auto_resets_and_bootstraps():
     env = BatchedHoverEnv("wind-unaware", 8, seed=1, scenario=Scenario(episode_s=0.5))
     env.reset()
     for k in range(20):
-        obs, rew, term, trunc, final = env.step(np.zeros((8, 4)))
+        obs, _rew, _term, trunc, final = env.step(np.zeros((8, 4)))
         if k == 19:
             assert trunc.all() and np.all(env.k == 0)
             assert not np.allclose(final, obs)  # final observation of the old episode, obs of the new one
@@ -68,4 +69,6 @@ def test_batched_env_auto_resets_and_bootstraps():
     clip_only = BatchedHoverEnv("wind-aware", 16, 5)
     zero = lambda o: np.zeros((len(o), 4))  # noqa: E731
     # the rate clip alone, with no residual, is worse than PX4: what the residual has to make up for
-    assert clip_only.evaluate_policy(zero)["eval_gust_max_m"] > baseline.evaluate_policy(zero)["eval_gust_max_m"]
+    assert (
+        clip_only.evaluate_policy(zero)["eval_gust_max_m"] > baseline.evaluate_policy(zero)["eval_gust_max_m"]
+    )

@@ -24,7 +24,9 @@ def _state(pos=(0.1, -0.2, 1.05), vel=(0.3, 0.0, 0.0), euler=(0.05, -0.02, 0.1),
 
 def _wind(valid=True, hist=None):
     h = np.tile([4.0, 1.0, 0.0], (5, 1)) if hist is None else hist
-    return WindEstimate(1.0, h[0], np.zeros(3), valid, "sensor", "" if valid else "NaN on v3", history_enu_m_s=h)
+    return WindEstimate(
+        1.0, h[0], np.zeros(3), valid, "sensor", "" if valid else "NaN on v3", history_enu_m_s=h
+    )
 
 
 def test_residual_scaling_and_clip():
@@ -40,8 +42,14 @@ def test_residual_scaling_and_clip():
 def test_observation_layout_in_the_world_frame():
     st = _state()
     for name, layout in LAYOUTS.items():
-        obs = build_observation(layout, st.pos_enu_m - SP.pos_enu_m, st.quat_enu_flu, st.vel_enu_m_s,
-                                st.rate_flu_rad_s, _wind().history_enu_m_s)
+        obs = build_observation(
+            layout,
+            st.pos_enu_m - SP.pos_enu_m,
+            st.quat_enu_flu,
+            st.vel_enu_m_s,
+            st.rate_flu_rad_s,
+            _wind().history_enu_m_s,
+        )
         assert obs.shape == (layout.size,) and obs.dtype == np.float32, name
         raw = obs * layout.scales
         assert raw[:3] == pytest.approx([0.1, -0.2, 0.05], abs=1e-6)
@@ -53,15 +61,21 @@ def test_observation_layout_in_the_world_frame():
             assert raw[17:22] == pytest.approx([1.0] * 5)
     assert [LAYOUTS[n].size for n in ("wind-unaware", "wind-aware-x", "wind-aware")] == [12, 17, 22]
     with pytest.raises(ValueError, match="needs the wind history"):
-        build_observation(LAYOUTS["wind-aware"], np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), None)
+        build_observation(
+            LAYOUTS["wind-aware"], np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), None
+        )
 
 
 def _random_policy(layout="wind-aware", seed=0, hidden=(16, 16)):
     rng = np.random.default_rng(seed)
     size = LAYOUTS[layout].size
     sizes = [size, *hidden, 4]
-    weights = [(rng.normal(0, 0.3, (sizes[i + 1], sizes[i])), rng.normal(0, 0.1, sizes[i + 1])) for i in range(3)]
-    return ResidualPolicy(LAYOUTS[layout], weights, "tanh", rng.normal(0, 0.1, size), rng.uniform(0.5, 2, size))
+    weights = [
+        (rng.normal(0, 0.3, (sizes[i + 1], sizes[i])), rng.normal(0, 0.1, sizes[i + 1])) for i in range(3)
+    ]
+    return ResidualPolicy(
+        LAYOUTS[layout], weights, "tanh", rng.normal(0, 0.1, size), rng.uniform(0.5, 2, size)
+    )
 
 
 def test_saved_policy_gives_the_same_actions_and_checks_its_layout(tmp_path):
@@ -115,8 +129,12 @@ def test_invalid_wind_falls_back_to_wind_unaware_or_baseline(cfg):
     assert alone.step(_state(), SP, _wind(valid=False), 0.025).in_charge == "baseline"
     ok = aware.step(_state(), SP, _wind(), 0.025)
     assert ok.in_charge == "wind-aware" and not ok.fallback_reason
-    assert np.all(np.abs(ok.px4.rate_sp_flu_rad_s.clip(-0.1, 0.1) + ok.residual_rate_flu_rad_s
-                         - ok.command.rate_flu_rad_s) < 1e-12)
+    assert np.all(
+        np.abs(
+            ok.px4.rate_sp_flu_rad_s.clip(-0.1, 0.1) + ok.residual_rate_flu_rad_s - ok.command.rate_flu_rad_s
+        )
+        < 1e-12
+    )
 
 
 def test_feedforward_pushes_into_the_wind(cfg):

@@ -331,8 +331,11 @@ def test_shipped_model_loads_and_meets_the_paper_targets():
     assert DEFAULT_MODEL_DIR.name == "mast_unit1" and DEFAULT_MODEL_DIR.parent.name == "sensor"
     assert sum(p.stat().st_size for p in DEFAULT_MODEL_DIR.iterdir()) < 200_000
     c = model.card
-    assert c["training_data"]["rows"] == 57600 and c["training"]["seed"] == 0
+    assert c["training_data"]["rows"] == 108000 and c["training"]["seed"] == 0
     assert all(c["test_metrics"]["ratio"][k] <= 1.2 for k in METRIC_KEYS)
+    # trained 0-7 m/s: still air (hover before the gust) and the gust plus motion stay in range
+    calm_and_fast = random_sweep(np.random.default_rng(7), n_points=50, samples_per_point=2, speed_range_m_s=(0.0, 6.8))
+    assert model.predict(calm_and_fast.volts)[2].mean() > 0.95
     fresh = random_sweep(np.random.default_rng(2024), n_points=400, samples_per_point=5)
     r = evaluate(model, fresh)
     assert all(r["network"][k] <= PAPER_TARGETS[k] for k in METRIC_KEYS)

@@ -36,7 +36,9 @@ def test_hover_equilibrium_at_hover_thrust(cfg):
     assert sim.hover_thrust_norm == pytest.approx(cfg.vehicle.hover_thrust)
 
 
-@pytest.mark.parametrize("v", [np.array([3.0, 0.0, 0.0]), np.array([-1.0, 2.0, 0.5]), np.array([0.0, 0.0, -4.0])])
+@pytest.mark.parametrize(
+    "v", [np.array([3.0, 0.0, 0.0]), np.array([-1.0, 2.0, 0.5]), np.array([0.0, 0.0, -4.0])]
+)
 def test_drag_is_along_relative_air_and_quadratic(cfg, v):
     bluff = DragModel.from_params(**{**cfg.vehicle.aero.model_dump(), "induced_drag": False})
     f1 = np.array(bluff.force_body_n(v, 2800.0))
@@ -58,7 +60,9 @@ def test_drag_pushes_the_hovering_vehicle_downwind(cfg):
         sim.step(24)
         st = sim.state()
     assert st.vel_enu_m_s[0] > 0.05 and abs(st.vel_enu_m_s[1]) < 1e-3
-    expected_acc = np.array(drag_model(cfg.vehicle).force_body_n((5.0, 0.0, 0.0), float(sim.omega_rad_s.sum())))
+    expected_acc = np.array(
+        drag_model(cfg.vehicle).force_body_n((5.0, 0.0, 0.0), float(sim.omega_rad_s.sum()))
+    )
     assert st.vel_enu_m_s[0] / 0.1 == pytest.approx(expected_acc[0] / cfg.vehicle.mass_kg, rel=0.1)
 
 

@@ -13,8 +13,15 @@ def test_trivial_profiles():
 
 
 def test_step_gust_stages():
-    g = StepGust(start_s=12.0, base_m_s=0.5, top_m_s=5.0, slope_m_s2=5.0, dip_start_after_high_s=3.0,
-                 dip_depth_m_s=1.0, dip_duration_s=1.0)
+    g = StepGust(
+        start_s=12.0,
+        base_m_s=0.5,
+        top_m_s=5.0,
+        slope_m_s2=5.0,
+        dip_start_after_high_s=3.0,
+        dip_depth_m_s=1.0,
+        dip_duration_s=1.0,
+    )
     assert g.speed_m_s(11.9) == 0.5  # Low
     assert g.speed_m_s(12.5) == pytest.approx(0.5 + 2.5)  # Slope at 5 m/s^2
     assert g.high_start_s == pytest.approx(12.9)

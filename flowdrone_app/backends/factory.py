@@ -32,7 +32,10 @@ def make_vehicle(
 
         gust_rng, start_rng = rng.spawn(2)
         return SimVehicle(
-            cfg, clock, wind=mission_gust(cfg.mission, gust_rng), start_pos_enu_m=mission.initial_position(start_rng)
+            cfg,
+            clock,
+            wind=mission_gust(cfg.mission, gust_rng),
+            start_pos_enu_m=mission.initial_position(start_rng),
         )
     raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
 

@@ -115,7 +115,10 @@ def load_config(
 ) -> FlowdroneConfig:
     """Resolve the configuration; raise :class:`ConfigError` with a clear message when it is invalid."""
     sources: list[tuple[dict[str, Any], str]] = [
-        (_parse_toml(_packaged_text(DEFAULT_FILE), f"<packaged {DEFAULT_FILE}>"), f"<packaged {DEFAULT_FILE}>")
+        (
+            _parse_toml(_packaged_text(DEFAULT_FILE), f"<packaged {DEFAULT_FILE}>"),
+            f"<packaged {DEFAULT_FILE}>",
+        )
     ]
     sources.extend(_read_source(f) for f in files)
     sources.extend((parse_override(o), f"--set {o}") for o in overrides)

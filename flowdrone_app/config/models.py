@@ -123,7 +123,9 @@ class ControllerConfig(_Strict):
     @model_validator(mode="after")
     def _check(self) -> ControllerConfig:
         if self.MPC_THR_MIN >= self.MPC_THR_MAX:
-            raise ValueError(f"MPC_THR_MIN ({self.MPC_THR_MIN}) must be below MPC_THR_MAX ({self.MPC_THR_MAX})")
+            raise ValueError(
+                f"MPC_THR_MIN ({self.MPC_THR_MIN}) must be below MPC_THR_MAX ({self.MPC_THR_MAX})"
+            )
         return self
 
 
@@ -150,7 +152,8 @@ class SimConfig(_Strict):
     seed: int = Field(0, ge=0)
     drag: bool = True
     drag_scale: Positive = Field(
-        1.0, description="the simulated vehicle's true drag / the nominal model (controllers keep the nominal)"
+        1.0,
+        description="the simulated vehicle's true drag / the nominal model (controllers keep the nominal)",
     )
     rate_loop: RateLoopConfig = Field(default_factory=RateLoopConfig)
 
@@ -185,7 +188,13 @@ class GustConfig(_Strict):
 
     @model_validator(mode="after")
     def _ordered(self) -> GustConfig:
-        for name in ("base_speed_m_s", "slope_m_s2", "dip_depth_m_s", "dip_duration_s", "dip_start_after_high_s"):
+        for name in (
+            "base_speed_m_s",
+            "slope_m_s2",
+            "dip_depth_m_s",
+            "dip_duration_s",
+            "dip_start_after_high_s",
+        ):
             lo, hi = getattr(self, name)
             if lo > hi:
                 raise ValueError(f"{name}: range [{lo}, {hi}] has low > high")

@@ -92,7 +92,9 @@ class ResidualController:
     and to the baseline when the policy raises or returns non-finite values.
     """
 
-    def __init__(self, name: str, px4: Px4Controller, policy: Policy, fallback: ResidualController | None = None):
+    def __init__(
+        self, name: str, px4: Px4Controller, policy: Policy, fallback: ResidualController | None = None
+    ):
         self.name = name
         self.px4 = px4
         self.policy = policy
@@ -111,8 +113,12 @@ class ResidualController:
         if not np.all(np.isfinite(action)):
             raise ValueError(f"non-finite action {action}")
         res_rate, res_thrust = residual_from_action(action, policy.residual)
-        rate, thrust = compose(out.rate_sp_flu_rad_s, out.thrust_n, res_rate, float(res_thrust), policy.residual)
-        return ControlOutput(RateThrustCommand(rate, float(thrust)), out, res_rate, float(res_thrust), name, reason)
+        rate, thrust = compose(
+            out.rate_sp_flu_rad_s, out.thrust_n, res_rate, float(res_thrust), policy.residual
+        )
+        return ControlOutput(
+            RateThrustCommand(rate, float(thrust)), out, res_rate, float(res_thrust), name, reason
+        )
 
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
@@ -125,7 +131,9 @@ class ResidualController:
                 return self._baseline(out, reason)
             policy, name = self.fallback.policy, self.fallback.name
         try:
-            return self._with_residual(policy, name, policy_observation(policy, state, setpoint, wind), out, reason)
+            return self._with_residual(
+                policy, name, policy_observation(policy, state, setpoint, wind), out, reason
+            )
         except Exception as exc:  # a policy that errs must never take the vehicle down
             return self._baseline(out, f"policy error: {type(exc).__name__}: {exc}")
 
@@ -140,7 +148,9 @@ class WindFeedforwardController:
 
     name = "wind-feedforward"
 
-    def __init__(self, px4: Px4Controller, drag: DragModel, mass_kg: float, rotor_speed_sum_rad_s: float) -> None:
+    def __init__(
+        self, px4: Px4Controller, drag: DragModel, mass_kg: float, rotor_speed_sum_rad_s: float
+    ) -> None:
         self.px4 = px4
         self.drag = drag
         self.mass_kg = mass_kg
@@ -160,11 +170,18 @@ class WindFeedforwardController:
     ) -> ControlOutput:
         reason = ""
         if wind.valid:
-            sp = replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + self.feedforward_acc(state, wind.wind_enu_m_s))
+            sp = replace(
+                setpoint,
+                acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + self.feedforward_acc(state, wind.wind_enu_m_s),
+            )
         else:
             sp, reason = setpoint, f"wind estimate invalid ({wind.reason or 'no estimate'}): no feedforward"
         out = self.px4.step(state, sp, dt_s)
         return ControlOutput(
-            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n), out, np.zeros(3), 0.0,
-            self.name if not reason else "baseline", reason,
+            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),
+            out,
+            np.zeros(3),
+            0.0,
+            self.name if not reason else "baseline",
+            reason,
         )

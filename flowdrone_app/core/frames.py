@@ -148,7 +148,7 @@ def quat_from_two_vectors(src: Array, dst: Array) -> Array:
 
 def tilt_rad(q: Array) -> float:
     """Angle between the body z axis and the world vertical."""
-    w, x, y, _z = q
+    _w, x, y, _z = q
     cos_tilt = 1 - 2 * (x * x + y * y)
     return math.acos(max(-1.0, min(1.0, cos_tilt)))
 

@@ -51,10 +51,16 @@ class ObservationLayout:
 
 LAYOUTS = {
     "wind-unaware": ObservationLayout("wind-unaware", BASE_FIELDS),
-    "wind-aware-x": ObservationLayout("wind-aware-x", (*BASE_FIELDS, ("wind_x_hist_enu_m_s", 5, WIND_SCALE_M_S))),
+    "wind-aware-x": ObservationLayout(
+        "wind-aware-x", (*BASE_FIELDS, ("wind_x_hist_enu_m_s", 5, WIND_SCALE_M_S))
+    ),
     "wind-aware": ObservationLayout(
         "wind-aware",
-        (*BASE_FIELDS, ("wind_x_hist_enu_m_s", 5, WIND_SCALE_M_S), ("wind_y_hist_enu_m_s", 5, WIND_SCALE_M_S)),
+        (
+            *BASE_FIELDS,
+            ("wind_x_hist_enu_m_s", 5, WIND_SCALE_M_S),
+            ("wind_y_hist_enu_m_s", 5, WIND_SCALE_M_S),
+        ),
     ),
 }
 

@@ -201,7 +201,9 @@ class Px4Controller:
         self._vel_i = (g.MPC_XY_VEL_I_ACC, g.MPC_XY_VEL_I_ACC, g.MPC_Z_VEL_I_ACC)
         self._vel_d = (g.MPC_XY_VEL_D_ACC, g.MPC_XY_VEL_D_ACC, g.MPC_Z_VEL_D_ACC)
         self._att_p = (g.MC_ROLL_P, g.MC_PITCH_P, g.MC_YAW_P)
-        self._rate_max = tuple(math.radians(v) for v in (g.MC_ROLLRATE_MAX, g.MC_PITCHRATE_MAX, g.MC_YAWRATE_MAX))
+        self._rate_max = tuple(
+            math.radians(v) for v in (g.MC_ROLLRATE_MAX, g.MC_PITCHRATE_MAX, g.MC_YAWRATE_MAX)
+        )
         self._tilt_max_rad = math.radians(g.MPC_TILTMAX_AIR)
         self.reset()
 
@@ -272,7 +274,9 @@ class Px4Controller:
         self.vel_int[2] = max(-GRAVITY_M_S2, min(GRAVITY_M_S2, self.vel_int[2]))
         # attitude setpoint from the thrust direction and yaw; attitude P -> body rates
         thrust_n = math.sqrt(thr[0] ** 2 + thr[1] ** 2 + thr[2] ** 2)
-        body_z = (thr[0] / thrust_n, thr[1] / thrust_n, thr[2] / thrust_n) if thrust_n > 1e-6 else (0.0, 0.0, 1.0)
+        body_z = (
+            (thr[0] / thrust_n, thr[1] / thrust_n, thr[2] / thrust_n) if thrust_n > 1e-6 else (0.0, 0.0, 1.0)
+        )
         q_sp = body_z_to_quat(body_z, sp.yaw_rad)
         q = state.quat_enu_flu.tolist()
         rate = attitude_rate_setpoint((q[0], q[1], q[2], q[3]), q_sp, self._att_p, g.MC_YAW_WEIGHT)

@@ -85,7 +85,9 @@ class ResidualPolicy:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise PolicyError(f"{card_path}: not a JSON model card: {exc}") from None
         if card.get("format_version") != FORMAT_VERSION:
-            raise PolicyError(f"{card_path}: format_version {card.get('format_version')!r}, expected {FORMAT_VERSION}")
+            raise PolicyError(
+                f"{card_path}: format_version {card.get('format_version')!r}, expected {FORMAT_VERSION}"
+            )
         layout = _check_layout(card_path, card.get("layout"), expect_layout)
         try:
             with np.load(npz_path, allow_pickle=False) as z:
@@ -94,7 +96,9 @@ class ResidualPolicy:
             raise PolicyError(f"{npz_path}: not a weights file: {exc}") from None
         n_layers = len([k for k in arrays if k.startswith("w")])
         try:
-            weights = [(arrays[f"w{i}"].astype(float), arrays[f"b{i}"].astype(float)) for i in range(n_layers)]
+            weights = [
+                (arrays[f"w{i}"].astype(float), arrays[f"b{i}"].astype(float)) for i in range(n_layers)
+            ]
             mean, std = arrays["obs_mean"].astype(float), arrays["obs_std"].astype(float)
         except KeyError as exc:
             raise PolicyError(f"{npz_path}: missing array {exc}") from None

@@ -66,6 +66,8 @@ def add_sensor_parser(subparsers: Any) -> argparse.ArgumentParser:
                        help="1 kHz samples recorded per (speed, angle) point (default 20)")
     synth.add_argument("--test", action="store_true",
                        help="held-out sweep: random off-grid points, from a seed stream apart from the grid")
+    synth.add_argument("--speed-range", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                       help="speeds of the sweep, m/s (default: the paper's tunnel, 1.3 5.0)")
     synth.add_argument("--points", type=_positive_int, default=1000,
                        help="number of random points with --test (default 1000)")
     synth.set_defaults(func=cmd_synth)
@@ -91,14 +93,26 @@ def add_sensor_parser(subparsers: Any) -> argparse.ArgumentParser:
 def cmd_synth(args: argparse.Namespace) -> int:
     from sim.tunnel import TunnelGrid, grid_sweep, random_sweep
 
+    from sim.tunnel import TUNNEL_SPEED_MAX_M_S, TUNNEL_SPEED_MIN_M_S
+
     stream = TEST_STREAM if args.test else GRID_STREAM
     rng = np.random.default_rng(np.random.SeedSequence([args.seed, stream]))
+    lo, hi = args.speed_range or (TUNNEL_SPEED_MIN_M_S, TUNNEL_SPEED_MAX_M_S)
+    if not 0.0 <= lo < hi:
+        raise CalibrationError(f"--speed-range {lo} {hi}: need 0 <= LOW < HIGH (m/s)")
     if args.test:
         data = random_sweep(
-            rng, serial=args.serial, n_points=args.points, samples_per_point=args.samples_per_point
+            rng,
+            serial=args.serial,
+            n_points=args.points,
+            samples_per_point=args.samples_per_point,
+            speed_range_m_s=(lo, hi),
         )
     else:
-        data = grid_sweep(rng, serial=args.serial, grid=TunnelGrid(samples_per_point=args.samples_per_point))
+        n_speeds = max(24, round(24 * (hi - lo) / (TUNNEL_SPEED_MAX_M_S - TUNNEL_SPEED_MIN_M_S)))
+        speeds = tuple(float(s) for s in np.linspace(lo, hi, n_speeds))
+        grid = TunnelGrid(speeds_m_s=speeds, samples_per_point=args.samples_per_point)
+        data = grid_sweep(rng, serial=args.serial, grid=grid)
     path = write_calibration_csv(data, args.out)
     Console(highlight=False).print(f"wrote {len(data)} samples to {path}: {data.source}, seed {args.seed}")
     return 0

@@ -61,7 +61,6 @@ class WindEstimator:
         self.model = model
         self.physical = physical
         self.cfg = cfg or EstimatorConfig()
-        self._r_mast = np.array([0.0, 0.0, self.cfg.mast_height_m])
         self.reset()
 
     def reset(self) -> None:
@@ -69,8 +68,8 @@ class WindEstimator:
         self.history = WindHistory(self.cfg.history_n, self.cfg.history_spacing_ticks)
         self._last_seq: int | None = None
         self._last_valid_t: float | None = None
-        self._recent = np.full((self.cfg.frozen_samples, N_CHANNELS), np.nan)
-        self._recent_n = 0
+        self._last_v = np.full(N_CHANNELS, np.nan)
+        self._unchanged = np.zeros(N_CHANNELS, dtype=int)
         self.physical_samples = 0
 
     # --- checks -------------------------------------------------------------------------------
@@ -94,44 +93,44 @@ class WindEstimator:
         return ""
 
     def _check_frozen(self, volts: np.ndarray) -> str:
-        k = self.cfg.frozen_samples
+        """A channel whose value has not changed for ``frozen_samples`` samples is frozen."""
         n = len(volts)
-        if n >= k:
-            self._recent[:] = volts[-k:]
-        else:
-            self._recent = np.roll(self._recent, -n, axis=0)
-            self._recent[-n:] = volts
-        self._recent_n = min(self._recent_n + n, k)
-        if self._recent_n < k:
-            return ""
-        frozen = np.ptp(self._recent, axis=0) == 0.0
+        ext = np.vstack([self._last_v[None, :], volts])
+        changed = ext[1:] != ext[:-1]  # NaN start counts as a change
+        any_changed = changed.any(axis=0)
+        last_change = n - 1 - np.argmax(changed[::-1], axis=0)
+        self._unchanged = np.where(any_changed, n - 1 - last_change, self._unchanged + n)
+        self._last_v = volts[-1].copy()
+        frozen = self._unchanged + 1 >= self.cfg.frozen_samples  # that many identical samples
         if frozen.any():
             chans = ", ".join(f"v{c + 1}" for c in np.flatnonzero(frozen))
-            return f"frozen channel {chans} (no change in {k} samples)"
+            return f"frozen channel {chans} (no change in {self.cfg.frozen_samples} samples)"
         return ""
 
     # --- the estimate ---------------------------------------------------------------------------
     def _air_from_volts(self, volts: np.ndarray) -> tuple[np.ndarray, str]:
         """Relative air (n, 3) in the MAST frame from voltages; rows that cannot be trusted are NaN."""
         n = len(volts)
-        speed = np.full(n, math.nan)
-        angle = np.full(n, math.nan)
-        ok = np.zeros(n, dtype=bool)
         source = "sensor"
         if self.model is not None:
-            s, a, ok = self.model.predict(volts)
-            speed[ok], angle[ok] = s[ok], a[ok]
-        if not ok.all() and self.physical is not None:
-            rest = ~ok
-            s, a, residual = self.physical.predict(volts[rest])
-            good = residual <= self.cfg.max_physical_residual_v
-            idx = np.flatnonzero(rest)[good]
-            speed[idx], angle[idx] = s[good], a[good]
-            ok[idx] = True
-            self.physical_samples += int(good.sum())
-            if good.any():
-                source = "sensor-physical"
-        air = np.stack([speed * np.cos(angle), speed * np.sin(angle), np.zeros(n)], axis=-1)
+            speed, angle, ok = self.model.predict(volts)
+        else:
+            speed, angle, ok = np.full(n, math.nan), np.full(n, math.nan), np.zeros(n, dtype=bool)
+        if not ok.all():
+            speed, angle = np.where(ok, speed, math.nan), np.where(ok, angle, math.nan)
+            if self.physical is not None:
+                rest = ~ok
+                s, a, residual = self.physical.predict(volts[rest])
+                good = residual <= self.cfg.max_physical_residual_v
+                idx = np.flatnonzero(rest)[good]
+                speed[idx], angle[idx] = s[good], a[good]
+                self.physical_samples += int(good.sum())
+                if good.any():
+                    source = "sensor-physical"
+        air = np.empty((n, 3))
+        air[:, 0] = speed * np.cos(angle)
+        air[:, 1] = speed * np.sin(angle)
+        air[:, 2] = 0.0
         return air, source
 
     def update(self, block: DaqBlock | None, state: VehicleState) -> WindEstimate:
@@ -158,7 +157,9 @@ class WindEstimator:
             if not keep.any():
                 return self._invalid(state, "every sample outside the sensor model's range")
             # the MAST feels the rotation too: air at the sensor = R^T (w - v) - omega x r
-            air_body = air_mast[keep] + np.cross(state.rate_flu_rad_s, self._r_mast)
+            wx, wy, _wz = state.rate_flu_rad_s.tolist()
+            h = self.cfg.mast_height_m
+            air_body = air_mast[keep] + np.array([wy * h, -wx * h, 0.0])  # + omega x (0, 0, h)
             wind = air_body @ r.T + state.vel_enu_m_s
             wind[:, 2] = 0.0  # planar sensor: no vertical wind estimate
         self.filter.push(wind)

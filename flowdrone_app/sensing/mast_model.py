@@ -88,7 +88,9 @@ def effective_speed(params: MastParams, speed_m_s: np.ndarray, angle_rad: np.nda
     c = np.cos(alpha)
     s2 = 1.0 - c * c
     uz2 = np.asarray(vertical_m_s, dtype=float).reshape(-1, 1) ** 2
-    ueff2 = u * u * (lee_weight(c, params.lee_factor) * c * c + params.yaw_k**2 * s2) + params.pitch_h**2 * uz2
+    ueff2 = (
+        u * u * (lee_weight(c, params.lee_factor) * c * c + params.yaw_k**2 * s2) + params.pitch_h**2 * uz2
+    )
     return np.sqrt(np.maximum(ueff2, 0.0))
 
 

@@ -58,7 +58,9 @@ class VecEnv(Protocol):
 
     def reset(self) -> np.ndarray: ...
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]: ...
 
 
 def mlp(sizes: list[int], activation: str, out_gain: float) -> nn.Sequential:
@@ -159,7 +161,11 @@ class PpoTrainer:
             raise ValueError(f"{path}: checkpoint of another run (recipe or seed differ); use another --out")
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["opt"])
-        self.norm.mean, self.norm.var, self.norm.count = ck["norm"]["mean"], ck["norm"]["var"], ck["norm"]["count"]
+        self.norm.mean, self.norm.var, self.norm.count = (
+            ck["norm"]["mean"],
+            ck["norm"]["var"],
+            ck["norm"]["count"],
+        )
         self.state = TrainState(**ck["state"])
         torch.set_rng_state(ck["torch_rng"])
         self.rng.bit_generator.state = ck["np_rng"]
@@ -200,7 +206,11 @@ class PpoTrainer:
             raw_obs.append(next_obs)
             self._obs = next_obs
         with torch.no_grad():
-            val_buf[t_len] = self.model.critic(torch.from_numpy(self.norm.normalize(self._obs).astype(np.float32))).squeeze(-1).numpy()
+            val_buf[t_len] = (
+                self.model.critic(torch.from_numpy(self.norm.normalize(self._obs).astype(np.float32)))
+                .squeeze(-1)
+                .numpy()
+            )
         self.norm.update(np.concatenate(raw_obs))
         adv = np.zeros((t_len, n), np.float32)
         last = np.zeros(n, np.float32)
@@ -211,7 +221,13 @@ class PpoTrainer:
             adv[t] = last
         ret = adv + val_buf[:-1]
         flat = lambda a: torch.from_numpy(a.reshape(t_len * n, *a.shape[2:]))  # noqa: E731
-        return {"obs": flat(obs_buf), "act": flat(act_buf), "logp": flat(logp_buf), "adv": flat(adv), "ret": flat(ret)}
+        return {
+            "obs": flat(obs_buf),
+            "act": flat(act_buf),
+            "logp": flat(logp_buf),
+            "adv": flat(adv),
+            "ret": flat(ret),
+        }
 
     def _update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         r = self.recipe
@@ -278,5 +294,8 @@ class PpoTrainer:
     def export_weights(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
         """Actor weights (out, in) per layer and the observation normalization, for ``ResidualPolicy``."""
         layers = [m for m in self.model.actor if isinstance(m, nn.Linear)]
-        weights = [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in layers]
+        weights = [
+            (m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy())
+            for m in layers
+        ]
         return weights, self.norm.mean.copy(), self.norm.std.copy()

@@ -18,14 +18,27 @@ import torch
 from flowdrone_app.models.policy import ResidualPolicy
 from sim.scenario import Scenario
 from sim.training.ppo import PpoRecipe, PpoTrainer
+from sim.training.sac import SacRecipe, SacTrainer
 
-CONTROLLER_LAYOUTS = {"wind-aware": "wind-aware", "wind-unaware": "wind-unaware", "wind-aware-x": "wind-aware-x"}
-RECIPES: dict[str, PpoRecipe] = {
+CONTROLLER_LAYOUTS = {
+    "wind-aware": "wind-aware",
+    "wind-unaware": "wind-unaware",
+    "wind-aware-x": "wind-aware-x",
+}
+RECIPES: dict[str, PpoRecipe | SacRecipe] = {
     # default: fits 20 minutes on 2 cores (docs/TRAINING.md)
     "ppo-fast": PpoRecipe(),
     # a short run for tests and smoke checks
-    "ppo-smoke": PpoRecipe(name="ppo-smoke", total_steps=64 * 50 * 12, n_envs=64, minibatch=800,
-                           eval_every_iters=4, checkpoint_every_iters=4),
+    "ppo-smoke": PpoRecipe(
+        name="ppo-smoke",
+        total_steps=64 * 50 * 12,
+        n_envs=64,
+        minibatch=800,
+        eval_every_iters=4,
+        checkpoint_every_iters=4,
+    ),
+    # the paper's SAC with its [512, 256, 128, 128] ReLU networks and the authors' settings: days here
+    "paper-sac": SacRecipe(),
 }
 
 
@@ -81,31 +94,43 @@ def train(
     scenario = scenario_for(controller)
     env = BatchedHoverEnv(layout, recipe.n_envs, seed, scenario)
     eval_env = BatchedHoverEnv(layout, 128, seed + 1_000_003, scenario)
-    trainer = PpoTrainer(env, recipe, seed)
     ckpt = out_dir / "checkpoint.pt"
-    resumed = ckpt.is_file()
-    if resumed:
-        trainer.load_checkpoint(ckpt)
+    trainer: PpoTrainer | SacTrainer
+    resumed = False
+    if isinstance(recipe, SacRecipe):
+        trainer = SacTrainer(env, recipe, seed)  # no resume: the 2 M-sample replay buffer is not saved
+        act = trainer.act_mean
+    else:
+        ppo = trainer = PpoTrainer(env, recipe, seed)
+        resumed = ckpt.is_file()
+        if resumed:
+            ppo.load_checkpoint(ckpt)
 
-    def act(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            o = torch.from_numpy(trainer.norm.normalize(obs).astype(np.float32))
-            return trainer.model.actor(o).numpy()
+        def act(obs: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                o = torch.from_numpy(ppo.norm.normalize(obs).astype(np.float32))
+                return ppo.model.actor(o).numpy()
 
-    def evaluate(_t: PpoTrainer) -> dict[str, float]:
+    def evaluate(_t: object) -> dict[str, float]:
         return eval_env.evaluate_policy(act)
 
     t_start = time.perf_counter()
     if progress:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-        bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
-                       TimeElapsedColumn(), TimeRemainingColumn())
+        bar = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+        )
         with bar:
-            task = bar.add_task(f"train {controller}", total=recipe.total_steps, completed=trainer.state.env_steps,
-                                info="")
+            task = bar.add_task(
+                f"train {controller}", total=recipe.total_steps, completed=trainer.state.env_steps, info=""
+            )
 
-            def show(t: PpoTrainer, stats: dict[str, float]) -> None:
+            def show(t: PpoTrainer | SacTrainer, stats: dict[str, float]) -> None:
                 info = f"return {stats['mean_return']:.1f}"
                 if "eval_mean_dist_m" in stats:
                     info += f" | eval mean {stats['eval_mean_dist_m']:.3f} m, gust max {stats['eval_gust_max_m']:.3f} m"
@@ -120,7 +145,7 @@ def train(
     card = {
         "controller": controller,
         "recipe": recipe.as_dict(),
-        "algorithm": "PPO",
+        "algorithm": "SAC" if isinstance(recipe, SacRecipe) else "PPO",
         "seed": seed,
         "env_steps": state.env_steps,
         "train_wall_s": round(state.wall_s, 1),

@@ -1,0 +1,104 @@
+"""Training: PPO learns, runs resume, the SAC recipe runs, and a policy file flies."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import sim.training.run as run
+from flowdrone_app.cli import main
+from flowdrone_app.models.policy import ResidualPolicy
+from flowdrone_app.runtime.flight_log import read_log
+from sim.batched_env import BatchedHoverEnv
+from sim.training.ppo import PpoTrainer
+
+
+def test_short_ppo_run_improves_on_the_untrained_policy():
+    recipe = replace(run.RECIPES["ppo-smoke"], total_steps=64 * 50 * 16)
+    torch.set_num_threads(1)
+    env = BatchedHoverEnv("wind-unaware", recipe.n_envs, seed=3)
+    eval_env = BatchedHoverEnv("wind-unaware", 64, seed=99)
+    trainer = PpoTrainer(env, recipe, seed=3)
+
+    def act(obs):
+        with torch.no_grad():
+            return trainer.model.actor(torch.from_numpy(trainer.norm.normalize(obs).astype(np.float32))).numpy()
+
+    before = eval_env.evaluate_policy(act)["eval_mean_dist_m"]
+    trainer.train()
+    after = eval_env.evaluate_policy(act)["eval_mean_dist_m"]
+    assert after < before, (before, after)
+
+
+def test_training_is_reproducible_from_the_seed():
+    recipe = replace(run.RECIPES["ppo-smoke"], total_steps=64 * 50 * 2)
+    weights = []
+    for _ in range(2):
+        t = PpoTrainer(BatchedHoverEnv("wind-aware", recipe.n_envs, seed=5), recipe, seed=5)
+        t.train()
+        weights.append(t.export_weights()[0][-1][0])
+    assert np.array_equal(weights[0], weights[1])
+
+
+def test_cli_train_writes_policy_card_curve_and_resumes(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--controller", "wind-aware", "--recipe", "ppo-smoke", "--steps", str(64 * 50 * 8),
+            "--out", str(out)]
+    assert main(args) == 0
+    assert "trained wind-aware" in capsys.readouterr().out
+    for f in ("policy.npz", "card.json", "checkpoint.pt", "curve.json", "learning_curve.png"):
+        assert (out / f).is_file(), f
+    card = json.loads((out / "card.json").read_text())
+    assert card["layout"]["name"] == "wind-aware" and card["recipe"]["name"] == "ppo-smoke"
+    assert card["env_steps"] == 64 * 50 * 8 and not card["resumed"]
+    # twice the steps: resumes from the checkpoint instead of starting over
+    assert main([*args[:-4], "--steps", str(64 * 50 * 16), "--out", str(out)]) == 0
+    card2 = json.loads((out / "card.json").read_text())
+    assert card2["resumed"] and card2["env_steps"] == 64 * 50 * 16
+    ResidualPolicy.load(out, expect_layout="wind-aware")
+
+
+def test_sac_recipe_trains_the_papers_network(tmp_path, monkeypatch):
+    tiny = replace(run.RECIPES["paper-sac"], name="sac-tiny", n_envs=10, total_steps=10 * 50 * 3,
+                   learning_starts=500, gradient_steps=5, eval_every_iters=3, checkpoint_every_iters=3)
+    monkeypatch.setitem(run.RECIPES, "sac-tiny", tiny)
+    card = run.train("wind-unaware", tmp_path, recipe_name="sac-tiny", progress=False)
+    assert card["algorithm"] == "SAC"
+    policy = ResidualPolicy.load(tmp_path, "wind-unaware")
+    assert policy.card["hidden_sizes"] == [512, 256, 128, 128] and policy.activation == "relu"
+
+
+def test_bad_training_arguments(tmp_path):
+    assert main(["train", "--controller", "wind-aware", "--recipe", "magic", "--out", str(tmp_path)]) == 2
+    assert main(["train", "--controller", "wind-aware", "--steps", "0", "--out", str(tmp_path)]) == 2
+
+
+def test_a_nan_policy_flies_on_the_baseline_and_the_log_says_so(tmp_path, capsys):
+    pol_dir = tmp_path / "nan"
+    rng = np.random.default_rng(0)
+    from flowdrone_app.core.observation import LAYOUTS
+
+    size = LAYOUTS["wind-unaware"].size
+    weights = [(rng.normal(size=(8, size)), np.zeros(8)), (np.full((4, 8), np.nan), np.zeros(4))]
+    ResidualPolicy(LAYOUTS["wind-unaware"], weights, "tanh", np.zeros(size), np.ones(size)).save(pol_dir, {})
+    rc = main(["fly", "--controller", "wind-unaware", "--policy", str(pol_dir), "--json", "--log-dir",
+               str(tmp_path), "--set", "mission.calm_time_s=1", "--set", "mission.gust_time_s=1"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["loop"]["fallback_ticks"] == 80
+    cols = read_log(Path(res["log_path"]))
+    assert set(cols["fallback"]) == {1.0} and set(cols["in_charge"]) == {0.0}  # baseline in charge
+
+
+@pytest.mark.parametrize("controller", ["wind-aware", "wind-unaware"])
+def test_a_policy_for_another_layout_is_refused(tmp_path, capsys, controller):
+    other = "wind-unaware" if controller == "wind-aware" else "wind-aware"
+    size = __import__("flowdrone_app.core.observation", fromlist=["LAYOUTS"]).LAYOUTS[other].size
+    w = [(np.zeros((4, size)), np.zeros(4))]
+    ResidualPolicy(__import__("flowdrone_app.core.observation", fromlist=["LAYOUTS"]).LAYOUTS[other], w, "tanh",
+                   np.zeros(size), np.ones(size)).save(tmp_path / "p", {})
+    assert main(["fly", "--controller", controller, "--policy", str(tmp_path / "p")]) == 2
+    assert "wind" in capsys.readouterr().err
