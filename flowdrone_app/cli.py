@@ -202,7 +202,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError(f"--recipe {args.recipe!r}: unknown; known: {', '.join(RECIPES)}")
     if args.steps is not None and args.steps <= 0:
         raise ConfigError(f"--steps {args.steps}: must be positive")
-    card = train(args.controller, args.out, recipe_name=args.recipe, steps=args.steps, seed=args.seed)
+    try:
+        card = train(args.controller, args.out, recipe_name=args.recipe, steps=args.steps, seed=args.seed)
+    except ValueError as exc:  # e.g. a checkpoint in --out from another run
+        raise ConfigError(str(exc)) from None
     ev = card.get("final_eval", {})
     Console().print(
         f"trained {args.controller} ({card['recipe']['name']}, seed {args.seed}): {card['env_steps']:,} steps in "

@@ -102,3 +102,22 @@ def test_a_policy_for_another_layout_is_refused(tmp_path, capsys, controller):
                    np.zeros(size), np.ones(size)).save(tmp_path / "p", {})
     assert main(["fly", "--controller", controller, "--policy", str(tmp_path / "p")]) == 2
     assert "wind" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("controller", ["wind-aware", "wind-unaware"])
+def test_shipped_policy_loads_with_its_card(controller):
+    from flowdrone_app.models.policy import shipped_policy_dir
+
+    policy = ResidualPolicy.load(shipped_policy_dir(controller), expect_layout=controller)
+    for key in ("recipe", "env_steps", "train_wall_s", "seed", "layout", "evaluation"):
+        assert key in policy.card, key
+
+
+def test_shipped_wind_aware_policy_beats_the_baseline_on_a_seeded_gust_flight(tmp_path, capsys):
+    results = {}
+    for controller in ("baseline", "wind-aware"):
+        assert main(["fly", "--controller", controller, "--seed", "7", "--json", "--log-dir", str(tmp_path)]) == 0
+        results[controller] = json.loads(capsys.readouterr().out)
+    assert results["wind-aware"]["loop"]["fallback_ticks"] == 0
+    for m in ("max_error_m", "mse_m2", "range_m"):
+        assert results["wind-aware"]["metrics"][m] < results["baseline"]["metrics"][m], m

@@ -157,8 +157,11 @@ class PpoTrainer:
 
     def load_checkpoint(self, path: Path) -> None:
         ck = torch.load(path, weights_only=False)
-        if ck["recipe"] != self.recipe.as_dict() or ck["seed"] != self.seed:
-            raise ValueError(f"{path}: checkpoint of another run (recipe or seed differ); use another --out")
+        saved = {k: v for k, v in ck["recipe"].items() if k != "total_steps"}  # more steps may be asked for
+        mine = {k: v for k, v in self.recipe.as_dict().items() if k != "total_steps"}
+        if saved != mine or ck["seed"] != self.seed:
+            diff = sorted(k for k in mine if saved.get(k) != mine[k]) + (["seed"] if ck["seed"] != self.seed else [])
+            raise ValueError(f"{path}: checkpoint of another run ({', '.join(diff)} differ); use another --out")
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["opt"])
         self.norm.mean, self.norm.var, self.norm.count = (

@@ -1,0 +1,69 @@
+"""Throughput of the training pieces on this machine: why the default recipe is PPO on the batched twin.
+
+    .venv/bin/python benchmarks/bench_training.py
+
+Measures (one thread each): vehicle control steps per second of the pybullet Gymnasium env and of the
+batched env at 256 vehicles, PPO iterations (rollout + update) per second with the default recipe, and
+SAC gradient updates per second with the paper's [512, 256, 128, 128] networks at the authors' batch of
+128, and what 10 M steps would cost each way.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from sim.batched_env import BatchedHoverEnv
+from sim.gym_env import HoverGustEnv
+from sim.training.ppo import PpoRecipe, PpoTrainer
+from sim.training.sac import SacRecipe, SacTrainer
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    env = HoverGustEnv("wind-aware")
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(400):
+        env.step(np.zeros(4))
+    gym_sps = 400 / (time.perf_counter() - t0)
+    env.close()
+
+    benv = BatchedHoverEnv("wind-aware", 256, 0)
+    benv.reset()
+    t0 = time.perf_counter()
+    for _ in range(50):
+        benv.step(np.zeros((256, 4)))
+    batched_sps = 256 * 50 / (time.perf_counter() - t0)
+
+    recipe = replace(PpoRecipe(), total_steps=256 * 50 * 4)
+    ppo = PpoTrainer(BatchedHoverEnv("wind-aware", 256, 1), recipe, 1)
+    t0 = time.perf_counter()
+    ppo.train()
+    ppo_sps = recipe.total_steps / (time.perf_counter() - t0)
+
+    sac = SacTrainer(BatchedHoverEnv("wind-aware", 50, 2), replace(SacRecipe(), total_steps=5000), 2)
+    for _ in range(20):
+        o = sac.env.step(np.zeros((50, 4)))
+        sac._store(sac._o, np.zeros((50, 4), np.float32), o[1], o[4], o[2].astype(np.float32))
+        sac._o = o[0]
+    t0 = time.perf_counter()
+    for _ in range(50):
+        sac._train_step()
+    sac_ups = 50 / (time.perf_counter() - t0)
+    ratio = SacRecipe().gradient_steps / (SacRecipe().train_freq * SacRecipe().n_envs)
+
+    print("| what | rate | 10 M steps |")
+    print("| --- | --- | --- |")
+    print(f"| pybullet Gymnasium env, 1 vehicle | {gym_sps:,.0f} steps/s | {1e7 / gym_sps / 3600:.1f} h |")
+    print(f"| batched env, 256 vehicles | {batched_sps:,.0f} steps/s | {1e7 / batched_sps / 60:.1f} min |")
+    print(f"| PPO ppo-fast (rollout + update) | {ppo_sps:,.0f} steps/s | {1e7 / ppo_sps / 60:.1f} min |")
+    print(f"| SAC paper-sac gradient updates (batch 128) | {sac_ups:,.1f} updates/s | "
+          f"{1e7 * ratio / sac_ups / 3600:.1f} h at the authors' {ratio:.2f} updates per step |")
+
+
+if __name__ == "__main__":
+    main()
