@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 from flowdrone_app.config import FlowdroneConfig, load_config
-from flowdrone_app.core.observation import LAYOUTS, build_observation
+from flowdrone_app.core.observation import LAYOUTS, build_observation, quat_from_euler_batch
 from flowdrone_app.core.residual import ResidualSpec, compose
 from sim.batched import BatchedGusts, GustRanges, build_batched_px4, build_batched_quadrotor
 from sim.scenario import Scenario, hover_reward
@@ -27,21 +27,6 @@ from sim.scenario import Scenario, hover_reward
 SAMPLES_PER_TICK = 25
 WINDOW_TICKS = 4  # 100 samples = 0.1 s
 HISTORY_TICKS = 21  # now and 4 earlier values, 5 ticks apart
-
-
-def _euler_to_quat(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
-    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
-    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    return np.stack(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ],
-        axis=-1,
-    )
 
 
 class BatchedHoverEnv:
@@ -96,7 +81,7 @@ class BatchedHoverEnv:
         self.sim.set_scales(mask, drag_scale=rng.uniform(lo, hi, m) if hi > lo else np.full(m, lo))
         pos = self.target + rng.uniform(-sc.init_pos_m, sc.init_pos_m, (m, 3))
         rp = sc.init_roll_pitch_rad
-        quat = _euler_to_quat(
+        quat = quat_from_euler_batch(
             rng.uniform(-rp, rp, m),
             rng.uniform(-rp, rp, m),
             rng.uniform(-sc.init_yaw_rad, sc.init_yaw_rad, m),

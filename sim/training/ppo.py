@@ -296,9 +296,11 @@ class PpoTrainer:
 
     def export_weights(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
         """Actor weights (out, in) per layer and the observation normalization, for ``ResidualPolicy``."""
-        layers = [m for m in self.model.actor if isinstance(m, nn.Linear)]
-        weights = [
-            (m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy())
-            for m in layers
-        ]
-        return weights, self.norm.mean.copy(), self.norm.std.copy()
+        return export_mlp(self.model.actor, self.norm)
+
+
+def export_mlp(net: nn.Sequential, norm: RunningNorm) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+    """An MLP's (weight (out, in), bias) per layer as float64 arrays, with the normalization it expects."""
+    layers = [m for m in net if isinstance(m, nn.Linear)]
+    weights = [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in layers]
+    return weights, norm.mean.copy(), norm.std.copy()

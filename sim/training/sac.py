@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from sim.training.ppo import RunningNorm, TrainState, VecEnv, mlp
+from sim.training.ppo import RunningNorm, TrainState, VecEnv, export_mlp, mlp
 
 
 @dataclass(frozen=True)
@@ -163,8 +163,5 @@ class SacTrainer:
             return self.actor.mean(torch.from_numpy(self.norm.normalize(obs).astype(np.float32))).numpy()
 
     def export_weights(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
-        layers = [m for m in self.actor.mean if isinstance(m, nn.Linear)]
-        weights = [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in layers]
-        return weights, self.norm.mean.copy(), self.norm.std.copy()
-
-
+        """The actor's mean network: the deterministic policy ``flowdrone fly`` runs."""
+        return export_mlp(self.actor.mean, self.norm)
