@@ -61,8 +61,10 @@ def main() -> None:
     print(f"| pybullet Gymnasium env, 1 vehicle | {gym_sps:,.0f} steps/s | {1e7 / gym_sps / 3600:.1f} h |")
     print(f"| batched env, 256 vehicles | {batched_sps:,.0f} steps/s | {1e7 / batched_sps / 60:.1f} min |")
     print(f"| PPO ppo-fast (rollout + update) | {ppo_sps:,.0f} steps/s | {1e7 / ppo_sps / 60:.1f} min |")
-    print(f"| SAC paper-sac gradient updates (batch 128) | {sac_ups:,.1f} updates/s | "
-          f"{1e7 * ratio / sac_ups / 3600:.1f} h at the authors' {ratio:.2f} updates per step |")
+    print(
+        f"| SAC paper-sac gradient updates (batch 128) | {sac_ups:,.1f} updates/s | "
+        f"{1e7 * ratio / sac_ups / 3600:.1f} h at the authors' {ratio:.2f} updates per step |"
+    )
 
 
 if __name__ == "__main__":

@@ -26,7 +26,9 @@ def plot_flight(columns: dict[str, list[float]], out_png: Path, title: str = "")
         ax.legend(loc="upper right", fontsize=8)
     wind_ax = axes[3]
     for axis, color in zip("xy", ("tab:blue", "tab:orange"), strict=True):
-        wind_ax.plot(t, columns[f"wind_true_enu_{axis}_m_s"], color=color, label=f"wind {axis.upper()} (truth)")
+        wind_ax.plot(
+            t, columns[f"wind_true_enu_{axis}_m_s"], color=color, label=f"wind {axis.upper()} (truth)"
+        )
         est = np.asarray(columns[f"wind_est_enu_{axis}_m_s"])
         if np.isfinite(est).any():
             wind_ax.plot(t, est, color=color, ls=":", label=f"wind {axis.upper()} (estimate)")

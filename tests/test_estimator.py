@@ -56,7 +56,9 @@ def test_rotation_at_the_mast_is_removed(unit, estimator):
     rate = np.array([0.0, 1.0, 0.0])
     air = -np.cross(rate, [0.0, 0.0, 0.15])
     for seq in range(6):
-        est = estimator.update(_block(unit, seq, air + np.array([3.0, 0.0, 0.0])), _state(0.025 * (seq + 1), rate=rate))
+        est = estimator.update(
+            _block(unit, seq, air + np.array([3.0, 0.0, 0.0])), _state(0.025 * (seq + 1), rate=rate)
+        )
     assert est.wind_enu_m_s[0] == pytest.approx(3.0, abs=0.2)
 
 

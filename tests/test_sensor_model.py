@@ -25,8 +25,9 @@ from flowdrone_app.sensing.training import TrainingRecipe, train_sensor_model
 from sim.mast import SyntheticMast
 from sim.tunnel import TunnelGrid, grid_sweep, random_sweep
 
-SMALL_GRID = TunnelGrid(speeds_m_s=tuple(np.linspace(1.3, 5.0, 10)), angles_deg=tuple(range(0, 360, 5)),
-                        samples_per_point=10)  # 7200 samples
+SMALL_GRID = TunnelGrid(
+    speeds_m_s=tuple(np.linspace(1.3, 5.0, 10)), angles_deg=tuple(range(0, 360, 5)), samples_per_point=10
+)  # 7200 samples
 TINY_GRID = TunnelGrid(speeds_m_s=(1.3, 3.0, 5.0), angles_deg=tuple(range(0, 360, 20)), samples_per_point=4)
 
 
@@ -70,8 +71,9 @@ def test_angle_error_wraps_around():
     assert angle_error_deg(np.radians(359.0), np.radians(1.0)) == pytest.approx(2.0)
     assert angle_error_deg(np.radians(1.0), np.radians(359.0)) == pytest.approx(2.0)
     assert angle_error_deg(np.radians(180.0), np.radians(0.0)) == pytest.approx(180.0)
-    m = accuracy_metrics(np.array([3.0, 3.1]), np.radians([359.0, 0.5]), np.array([3.0, 3.0]),
-                         np.radians([1.0, 0.0]))
+    m = accuracy_metrics(
+        np.array([3.0, 3.1]), np.radians([359.0, 0.5]), np.array([3.0, 3.0]), np.radians([1.0, 0.0])
+    )
     assert m["angle_mean_deg"] == pytest.approx(1.25) and m["speed_mean_m_s"] == pytest.approx(0.05)
     assert set(m) == set(METRIC_KEYS)
 
@@ -227,6 +229,7 @@ def _del(path):
         for key in parents:
             node = node[key]
         del node[last]
+
     return edit
 
 
@@ -334,7 +337,9 @@ def test_shipped_model_loads_and_meets_the_paper_targets():
     assert c["training_data"]["rows"] == 108000 and c["training"]["seed"] == 0
     assert all(c["test_metrics"]["ratio"][k] <= 1.2 for k in METRIC_KEYS)
     # trained 0-7 m/s: still air (hover before the gust) and the gust plus motion stay in range
-    calm_and_fast = random_sweep(np.random.default_rng(7), n_points=50, samples_per_point=2, speed_range_m_s=(0.0, 6.8))
+    calm_and_fast = random_sweep(
+        np.random.default_rng(7), n_points=50, samples_per_point=2, speed_range_m_s=(0.0, 6.8)
+    )
     assert model.predict(calm_and_fast.volts)[2].mean() > 0.95
     fresh = random_sweep(np.random.default_rng(2024), n_points=400, samples_per_point=5)
     r = evaluate(model, fresh)
@@ -353,13 +358,45 @@ def _cli(argv):
 def test_cli_synth_train_evaluate(tmp_path, capsys):
     grid_csv, test_csv, model_dir = tmp_path / "grid.csv", tmp_path / "test.csv", tmp_path / "m"
     assert _cli(["sensor", "synth", "--out", str(grid_csv), "--seed", "3", "--samples-per-point", "1"]) == 0
-    assert _cli(["sensor", "synth", "--out", str(test_csv), "--seed", "3", "--test", "--points", "50",
-                 "--samples-per-point", "2"]) == 0
+    assert (
+        _cli(
+            [
+                "sensor",
+                "synth",
+                "--out",
+                str(test_csv),
+                "--seed",
+                "3",
+                "--test",
+                "--points",
+                "50",
+                "--samples-per-point",
+                "2",
+            ]
+        )
+        == 0
+    )
     grid_lines = grid_csv.read_text().splitlines()
     assert grid_lines[0] == "speed_m_s,angle_deg,v1,v2,v3,v4,v5" and len(grid_lines) == 1 + 24 * 120
     assert len(test_csv.read_text().splitlines()) == 1 + 100
-    assert _cli(["sensor", "train", str(grid_csv), "--out", str(model_dir), "--epochs", "2", "--seed", "1",
-                 "--source", "a test sweep"]) == 0
+    assert (
+        _cli(
+            [
+                "sensor",
+                "train",
+                str(grid_csv),
+                "--out",
+                str(model_dir),
+                "--epochs",
+                "2",
+                "--seed",
+                "1",
+                "--source",
+                "a test sweep",
+            ]
+        )
+        == 0
+    )
     assert "speed error, p95" in capsys.readouterr().out
     assert SensorModel.load(model_dir).card["training"]["epochs"] == 2
     assert _cli(["sensor", "evaluate", str(model_dir), str(test_csv), "--json"]) == 0
@@ -380,8 +417,9 @@ def test_cli_synth_streams_differ(tmp_path):
 
 
 def test_cli_errors_are_raised_for_main_to_report(tmp_path, saved):
-    csv = write_calibration_csv(random_sweep(np.random.default_rng(0), n_points=5, samples_per_point=1),
-                                tmp_path / "ok.csv")
+    csv = write_calibration_csv(
+        random_sweep(np.random.default_rng(0), n_points=5, samples_per_point=1), tmp_path / "ok.csv"
+    )
     with pytest.raises(SensorModelError, match="no such directory"):
         _cli(["sensor", "evaluate", str(tmp_path / "nomodel"), str(csv)])
     with pytest.raises(CalibrationError, match="no such file"):
@@ -390,3 +428,12 @@ def test_cli_errors_are_raised_for_main_to_report(tmp_path, saved):
         _cli(["sensor", "train", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "m")])
     with pytest.raises(SystemExit):
         _cli(["sensor", "synth", "--out", str(tmp_path / "x.csv"), "--seed", "-1"])
+
+
+def test_cli_synth_speed_range(tmp_path):
+    out = tmp_path / "wide.csv"
+    assert _cli(["sensor", "synth", "--out", str(out), "--samples-per-point", "1", "--speed-range", "0", "7"]) == 0
+    speeds = [float(line.split(",")[0]) for line in out.read_text().splitlines()[1:]]
+    assert min(speeds) == 0.0 and max(speeds) == 7.0
+    with pytest.raises(CalibrationError, match="speed-range"):
+        _cli(["sensor", "synth", "--out", str(out), "--speed-range", "3", "1"])

@@ -25,7 +25,9 @@ def test_short_ppo_run_improves_on_the_untrained_policy():
 
     def act(obs):
         with torch.no_grad():
-            return trainer.model.actor(torch.from_numpy(trainer.norm.normalize(obs).astype(np.float32))).numpy()
+            return trainer.model.actor(
+                torch.from_numpy(trainer.norm.normalize(obs).astype(np.float32))
+            ).numpy()
 
     before = eval_env.evaluate_policy(act)["eval_mean_dist_m"]
     trainer.train()
@@ -45,8 +47,17 @@ def test_training_is_reproducible_from_the_seed():
 
 def test_cli_train_writes_policy_card_curve_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["train", "--controller", "wind-aware", "--recipe", "ppo-smoke", "--steps", str(64 * 50 * 8),
-            "--out", str(out)]
+    args = [
+        "train",
+        "--controller",
+        "wind-aware",
+        "--recipe",
+        "ppo-smoke",
+        "--steps",
+        str(64 * 50 * 8),
+        "--out",
+        str(out),
+    ]
     assert main(args) == 0
     assert "trained wind-aware" in capsys.readouterr().out
     for f in ("policy.npz", "card.json", "checkpoint.pt", "curve.json", "learning_curve.png"):
@@ -62,8 +73,16 @@ def test_cli_train_writes_policy_card_curve_and_resumes(tmp_path, capsys):
 
 
 def test_sac_recipe_trains_the_papers_network(tmp_path, monkeypatch):
-    tiny = replace(run.RECIPES["paper-sac"], name="sac-tiny", n_envs=10, total_steps=10 * 50 * 3,
-                   learning_starts=500, gradient_steps=5, eval_every_iters=3, checkpoint_every_iters=3)
+    tiny = replace(
+        run.RECIPES["paper-sac"],
+        name="sac-tiny",
+        n_envs=10,
+        total_steps=10 * 50 * 3,
+        learning_starts=500,
+        gradient_steps=5,
+        eval_every_iters=3,
+        checkpoint_every_iters=3,
+    )
     monkeypatch.setitem(run.RECIPES, "sac-tiny", tiny)
     card = run.train("wind-unaware", tmp_path, recipe_name="sac-tiny", progress=False)
     assert card["algorithm"] == "SAC"
@@ -84,8 +103,22 @@ def test_a_nan_policy_flies_on_the_baseline_and_the_log_says_so(tmp_path, capsys
     size = LAYOUTS["wind-unaware"].size
     weights = [(rng.normal(size=(8, size)), np.zeros(8)), (np.full((4, 8), np.nan), np.zeros(4))]
     ResidualPolicy(LAYOUTS["wind-unaware"], weights, "tanh", np.zeros(size), np.ones(size)).save(pol_dir, {})
-    rc = main(["fly", "--controller", "wind-unaware", "--policy", str(pol_dir), "--json", "--log-dir",
-               str(tmp_path), "--set", "mission.calm_time_s=1", "--set", "mission.gust_time_s=1"])
+    rc = main(
+        [
+            "fly",
+            "--controller",
+            "wind-unaware",
+            "--policy",
+            str(pol_dir),
+            "--json",
+            "--log-dir",
+            str(tmp_path),
+            "--set",
+            "mission.calm_time_s=1",
+            "--set",
+            "mission.gust_time_s=1",
+        ]
+    )
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
     assert res["loop"]["fallback_ticks"] == 80
@@ -98,8 +131,13 @@ def test_a_policy_for_another_layout_is_refused(tmp_path, capsys, controller):
     other = "wind-unaware" if controller == "wind-aware" else "wind-aware"
     size = __import__("flowdrone_app.core.observation", fromlist=["LAYOUTS"]).LAYOUTS[other].size
     w = [(np.zeros((4, size)), np.zeros(4))]
-    ResidualPolicy(__import__("flowdrone_app.core.observation", fromlist=["LAYOUTS"]).LAYOUTS[other], w, "tanh",
-                   np.zeros(size), np.ones(size)).save(tmp_path / "p", {})
+    ResidualPolicy(
+        __import__("flowdrone_app.core.observation", fromlist=["LAYOUTS"]).LAYOUTS[other],
+        w,
+        "tanh",
+        np.zeros(size),
+        np.ones(size),
+    ).save(tmp_path / "p", {})
     assert main(["fly", "--controller", controller, "--policy", str(tmp_path / "p")]) == 2
     assert "wind" in capsys.readouterr().err
 
@@ -116,7 +154,10 @@ def test_shipped_policy_loads_with_its_card(controller):
 def test_shipped_wind_aware_policy_beats_the_baseline_on_a_seeded_gust_flight(tmp_path, capsys):
     results = {}
     for controller in ("baseline", "wind-aware"):
-        assert main(["fly", "--controller", controller, "--seed", "7", "--json", "--log-dir", str(tmp_path)]) == 0
+        assert (
+            main(["fly", "--controller", controller, "--seed", "7", "--json", "--log-dir", str(tmp_path)])
+            == 0
+        )
         results[controller] = json.loads(capsys.readouterr().out)
     assert results["wind-aware"]["loop"]["fallback_ticks"] == 0
     for m in ("max_error_m", "mse_m2", "range_m"):

@@ -21,7 +21,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from flowdrone_app.sensing.calibration import read_calibration_csv, write_calibration_csv
+from flowdrone_app.sensing.calibration import CalibrationError, read_calibration_csv, write_calibration_csv
 from flowdrone_app.sensing.sensor_model import METRIC_KEYS, SensorModel, evaluate
 
 # The paper's MAST (Sec. III-C): mean and empirical 95 % bound of the angle and speed errors.
@@ -62,14 +62,32 @@ def add_sensor_parser(subparsers: Any) -> argparse.ArgumentParser:
     synth.add_argument("--out", type=Path, required=True, metavar="FILE", help="CSV to write")
     synth.add_argument("--seed", type=_non_negative_int, default=0, help="noise seed (default 0)")
     synth.add_argument("--serial", type=_positive_int, default=1, help="MAST unit serial (default 1)")
-    synth.add_argument("--samples-per-point", type=_positive_int, default=20, metavar="K",
-                       help="1 kHz samples recorded per (speed, angle) point (default 20)")
-    synth.add_argument("--test", action="store_true",
-                       help="held-out sweep: random off-grid points, from a seed stream apart from the grid")
-    synth.add_argument("--speed-range", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
-                       help="speeds of the sweep, m/s (default: the paper's tunnel, 1.3 5.0)")
-    synth.add_argument("--points", type=_positive_int, default=1000,
-                       help="number of random points with --test (default 1000)")
+    synth.add_argument(
+        "--samples-per-point",
+        type=_positive_int,
+        default=20,
+        metavar="K",
+        help="1 kHz samples recorded per (speed, angle) point (default 20)",
+    )
+    synth.add_argument(
+        "--test",
+        action="store_true",
+        help="held-out sweep: random off-grid points, from a seed stream apart from the grid",
+    )
+    synth.add_argument(
+        "--speed-range",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="speeds of the sweep, m/s (default: the paper's tunnel, 1.3 5.0)",
+    )
+    synth.add_argument(
+        "--points",
+        type=_positive_int,
+        default=1000,
+        help="number of random points with --test (default 1000)",
+    )
     synth.set_defaults(func=cmd_synth)
 
     train = sub.add_parser("train", help="train the sensor model on a tunnel CSV; write the model directory")
@@ -77,8 +95,12 @@ def add_sensor_parser(subparsers: Any) -> argparse.ArgumentParser:
     train.add_argument("--out", type=Path, required=True, metavar="DIR", help="model directory to write")
     train.add_argument("--seed", type=_non_negative_int, default=0, help="training seed (default 0)")
     train.add_argument("--epochs", type=_positive_int, default=None, help="epochs (default: the recipe's)")
-    train.add_argument("--source", default=None, metavar="TEXT",
-                       help="what the data are, for the model card (default: the CSV's path)")
+    train.add_argument(
+        "--source",
+        default=None,
+        metavar="TEXT",
+        help="what the data are, for the model card (default: the CSV's path)",
+    )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=cmd_train)
 
@@ -129,8 +151,11 @@ def metrics_table(title: str, result: dict[str, Any], caption: str | None = None
         ok_net = "" if net <= PAPER_TARGETS[key] else " [red](over)[/red]"
         ok_ratio = "" if ratio is not None and ratio <= MAX_RATIO_TO_PHYSICAL else " [red](over)[/red]"
         table.add_row(
-            METRIC_LABELS[key], fmt.format(net) + ok_net, fmt.format(phys),
-            ("-" if ratio is None else f"{ratio:.2f}") + ok_ratio, fmt.format(PAPER_TARGETS[key]),
+            METRIC_LABELS[key],
+            fmt.format(net) + ok_net,
+            fmt.format(phys),
+            ("-" if ratio is None else f"{ratio:.2f}") + ok_ratio,
+            fmt.format(PAPER_TARGETS[key]),
         )
     return table
 
@@ -148,11 +173,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
     model_dir = model.save(args.out)
     console = Console(highlight=False)
-    console.print(metrics_table(
-        f"sensor model test split ({report['n_samples']} held-out rows of {args.csv.name})", report,
-        caption=f"ratio limit {MAX_RATIO_TO_PHYSICAL}; trained in {report['train_wall_time_s']:.1f} s "
-        f"({report['epochs']} epochs), {report['wall_time_s']:.1f} s with the physical fit",
-    ))
+    console.print(
+        metrics_table(
+            f"sensor model test split ({report['n_samples']} held-out rows of {args.csv.name})",
+            report,
+            caption=f"ratio limit {MAX_RATIO_TO_PHYSICAL}; trained in {report['train_wall_time_s']:.1f} s "
+            f"({report['epochs']} epochs), {report['wall_time_s']:.1f} s with the physical fit",
+        )
+    )
     console.print(f"model written to {model_dir}")
     return 0
 
@@ -180,9 +208,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(json.dumps(out))
         return 0
     console = Console(highlight=False)
-    console.print(metrics_table(
-        f"{args.model_dir} on {args.csv.name} ({out['n_samples']} samples)", result,
-        caption=f"{out['in_range_fraction']:.1%} of the rows within the training input range; "
-        f"physical inversion with the card's fitted parameters",
-    ))
+    console.print(
+        metrics_table(
+            f"{args.model_dir} on {args.csv.name} ({out['n_samples']} samples)",
+            result,
+            caption=f"{out['in_range_fraction']:.1%} of the rows within the training input range; "
+            f"physical inversion with the card's fitted parameters",
+        )
+    )
     return 0

@@ -160,8 +160,12 @@ class PpoTrainer:
         saved = {k: v for k, v in ck["recipe"].items() if k != "total_steps"}  # more steps may be asked for
         mine = {k: v for k, v in self.recipe.as_dict().items() if k != "total_steps"}
         if saved != mine or ck["seed"] != self.seed:
-            diff = sorted(k for k in mine if saved.get(k) != mine[k]) + (["seed"] if ck["seed"] != self.seed else [])
-            raise ValueError(f"{path}: checkpoint of another run ({', '.join(diff)} differ); use another --out")
+            diff = sorted(k for k in mine if saved.get(k) != mine[k]) + (
+                ["seed"] if ck["seed"] != self.seed else []
+            )
+            raise ValueError(
+                f"{path}: checkpoint of another run ({', '.join(diff)} differ); use another --out"
+            )
         self.model.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["opt"])
         self.norm.mean, self.norm.var, self.norm.count = (
@@ -299,8 +303,12 @@ class PpoTrainer:
         return export_mlp(self.model.actor, self.norm)
 
 
-def export_mlp(net: nn.Sequential, norm: RunningNorm) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+def export_mlp(
+    net: nn.Sequential, norm: RunningNorm
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
     """An MLP's (weight (out, in), bias) per layer as float64 arrays, with the normalization it expects."""
     layers = [m for m in net if isinstance(m, nn.Linear)]
-    weights = [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in layers]
+    weights = [
+        (m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in layers
+    ]
     return weights, norm.mean.copy(), norm.std.copy()

@@ -99,7 +99,11 @@ class SacTrainer:
         i = self.rng.integers(0, high, r.batch)
         o = torch.from_numpy(self.norm.normalize(self._obs[i]).astype(np.float32))
         o2 = torch.from_numpy(self.norm.normalize(self._next[i]).astype(np.float32))
-        a, rew, done = torch.from_numpy(self._act[i]), torch.from_numpy(self._rew[i]), torch.from_numpy(self._done[i])
+        a, rew, done = (
+            torch.from_numpy(self._act[i]),
+            torch.from_numpy(self._rew[i]),
+            torch.from_numpy(self._done[i]),
+        )
         with torch.no_grad():
             _, a2, logp2 = self.actor.sample(o2)
             q2 = torch.min(*(q(torch.cat([o2, a2], -1)).squeeze(-1) for q in self.q_targ))
@@ -135,7 +139,7 @@ class SacTrainer:
                     o = torch.from_numpy(self.norm.normalize(self._o).astype(np.float32))
                     raw, _, _ = self.actor.sample(o)
                 a = np.tanh(raw.numpy())
-                o2, rew, term, trunc, final = self.env.step(a)
+                o2, rew, term, _trunc, final = self.env.step(a)
                 self._store(self._o, a, rew, final, term.astype(np.float32))
                 self._o = o2
             self.norm.update(self._o)
@@ -145,15 +149,26 @@ class SacTrainer:
                     self._train_step()
             self.state.iteration += 1
             self.state.wall_s += time.perf_counter() - t0
-            stats: dict[str, float] = {"env_steps": self.state.env_steps, "wall_s": self.state.wall_s,
-                                       "mean_return": float("nan")}
+            stats: dict[str, float] = {
+                "env_steps": self.state.env_steps,
+                "wall_s": self.state.wall_s,
+                "mean_return": float("nan"),
+            }
             last = self.state.iteration == n_iters
             if evaluate is not None and (self.state.iteration % r.eval_every_iters == 0 or last):
                 stats.update(evaluate(self))
                 self.state.curve.append({k: float(v) for k, v in stats.items()})
             if checkpoint is not None and (self.state.iteration % r.checkpoint_every_iters == 0 or last):
-                torch.save({"actor": self.actor.state_dict(), "q": self.q.state_dict(),
-                            "state": asdict(self.state), "recipe": r.as_dict(), "seed": self.seed}, checkpoint)
+                torch.save(
+                    {
+                        "actor": self.actor.state_dict(),
+                        "q": self.q.state_dict(),
+                        "state": asdict(self.state),
+                        "recipe": r.as_dict(),
+                        "seed": self.seed,
+                    },
+                    checkpoint,
+                )
             if progress is not None:
                 progress(self, stats)
         return self.state
