@@ -1,8 +1,8 @@
 """``SimDaq``: the MAST's voltages in simulation, sampled at 1 kHz in lockstep with the vehicle.
 
 Each ``read_new()`` catches the simulator up to the clock and produces the samples in (last, now]:
-the vehicle's velocity, attitude and body rates are interpolated between the states at the two ends
-(they are smooth over 25 ms), the wind is evaluated at each sample instant from the simulator's wind
+the vehicle's velocity and body rates are interpolated between the states at the two ends (they are
+smooth over 25 ms), the attitude is the end state's, the wind is evaluated at each sample instant from the simulator's wind
 profile, and the synthetic MAST (``sim.mast``) turns the air velocity relative to the sensor into
 voltages. The sensor stands ``mast_height_m`` above the centre of mass, so body rotation adds
 ``-omega x r`` to the air it feels. The block also carries the true per-sample wind and relative air,
@@ -22,16 +22,14 @@ from sim.backend import SimVehicle
 from sim.mast import SyntheticMast
 
 
-def _rotmats(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (n, 3, 3) of unit quaternions (n, 4), scalar first."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack(
+def _rotmat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q.tolist()
+    return np.array(
         [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
     )
 
 
@@ -71,11 +69,10 @@ class SimDaq:
         f = ((t - prev.t_s) / span)[:, None] if span > 0 else np.ones((len(t), 1))
         vel = prev.vel_enu_m_s + f * (now.vel_enu_m_s - prev.vel_enu_m_s)
         rate = prev.rate_flu_rad_s + f * (now.rate_flu_rad_s - prev.rate_flu_rad_s)
-        q1 = now.quat_enu_flu if prev.quat_enu_flu @ now.quat_enu_flu >= 0 else -now.quat_enu_flu
-        q = prev.quat_enu_flu + f * (q1 - prev.quat_enu_flu)
-        q /= np.linalg.norm(q, axis=1, keepdims=True)
         wind = self.vehicle.wind.velocities_enu_m_s(t)
-        air_body = np.einsum("nji,nj->ni", _rotmats(q), wind - vel)  # R^T (w - v)
+        # attitude held at the tick's end: it turns by well under a degree in 25 ms of hover or gust,
+        # while the velocity and the wind, which set the flow, are taken at every sample
+        air_body = (wind - vel) @ _rotmat(now.quat_enu_flu)  # R^T (w - v), row by row
         h = self.mast_offset_flu_m[2]  # - omega x (0, 0, h) = (-wy h, wx h, 0)
         air_body[:, 0] -= rate[:, 1] * h
         air_body[:, 1] += rate[:, 0] * h

@@ -90,7 +90,10 @@ class Turbulence:
         return s[i] * (1 - f) + s[i + 1] * f
 
     def at_many(self, t_s: np.ndarray) -> np.ndarray:
-        grid = np.arange(len(self.samples_m_s)) * self.dt_s
+        grid = self.__dict__.get("_grid")
+        if grid is None:  # built once: the sample instants of the grid
+            grid = np.arange(len(self.samples_m_s)) * self.dt_s
+            object.__setattr__(self, "_grid", grid)
         return np.interp(t_s, grid, self.samples_m_s)
 
 
