@@ -30,11 +30,16 @@ def main() -> None:
     args = ap.parse_args()
     cfg = load_config()
     with tempfile.TemporaryDirectory() as tmp:
-        walls, p99s = [], []
-        for seed in range(args.repeats):
-            res = asyncio.run(fly(FlightRequest(seed=seed, log_dir=Path(tmp)), cfg))
-            walls.append(res.wall_time_s)
-            p99s.append(res.loop["compute_us_p99"])
+        for label, daq in (("no sensing pipeline (--daq none)", "none"), ("default: MAST pipeline", None)):
+            walls, p99s = [], []
+            for seed in range(args.repeats):
+                res = asyncio.run(fly(FlightRequest(seed=seed, log_dir=Path(tmp), daq=daq), cfg))
+                walls.append(res.wall_time_s)
+                p99s.append(res.loop["compute_us_p99"])
+            w = np.array(walls)
+            print(f"{label}: in-process mission wall time over {len(w)} flights: median {np.median(w):.3f} s "
+                  f"(min {w.min():.3f}, max {w.max():.3f}) -> {30.0 / np.median(w):.0f}x real time; "
+                  f"per-tick loop cost p99 (median over flights) {np.median(p99s):.0f} us")
         t0 = time.perf_counter()
         out = subprocess.run(
             [sys.executable, "-m", "flowdrone_app.cli", "fly", "--json", "--log-dir", tmp],
@@ -43,17 +48,8 @@ def main() -> None:
             check=True,
         )
         proc_s = time.perf_counter() - t0
-        sim_s = json.loads(out.stdout)["sim_time_s"]
-    w = np.array(walls)
-    print(
-        f"in-process mission wall time over {len(w)} flights: median {np.median(w):.3f} s, "
-        f"min {w.min():.3f} s, max {w.max():.3f} s -> {sim_s / np.median(w):.0f}x real time"
-    )
-    print(
-        f"per-tick loop cost (physics catch-up + controller + log row) p99, median over flights: "
-        f"{np.median(p99s):.0f} us"
-    )
-    print(f"whole 'flowdrone fly --json' process (interpreter start and imports included): {proc_s:.3f} s")
+        assert json.loads(out.stdout)["sim_time_s"] == 30.0
+    print(f"whole default 'flowdrone fly --json' process (interpreter start, imports): {proc_s:.3f} s")
 
 
 if __name__ == "__main__":
