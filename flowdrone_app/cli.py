@@ -150,6 +150,14 @@ def _metrics_table(result: dict, console: Console) -> None:
         f"({result['sim_time_s'] / max(result['wall_time_s'], 1e-9):.0f}x real time); "
         f"tick compute p99 {loop['compute_us_p99']:.0f} us; overruns {loop['overruns']}[/dim]"
     )
+    sensing = result.get("sensing")
+    if sensing:
+        reasons = ", ".join(f"{k} x{v}" for k, v in sensing["invalid_reasons"].items()) or "none"
+        console.print(
+            f"[dim]wind: {result.get('wind_source', 'sensor')} via the MAST pipeline, {sensing['samples']} samples "
+            f"at 1 kHz; invalid ticks {sensing['invalid_ticks']} ({reasons}); "
+            f"physical-inversion samples {sensing['physical_fallback_samples']}[/dim]"
+        )
     console.print(f"flight log: {result['log_path']}")
 
 
@@ -178,6 +186,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     console = Console(stderr=args.json)
     result = fly_sync(req, cfg)
     out = result.as_dict()
+    out["wind_source"] = req.wind_source
     if args.plot is not None:
         from flowdrone_app.plotting import plot_flight
         from flowdrone_app.runtime.flight_log import read_log
