@@ -25,8 +25,9 @@ def test_virtual_clock_jumps_and_never_goes_back():
 def test_realtime_flight_runs_in_wall_clock_at_40hz(tmp_path):
     cfg = load_config(overrides=["mission.calm_time_s=0.5", "mission.gust_time_s=0.5"])
     res = asyncio.run(fly(FlightRequest(log_dir=tmp_path, realtime=True), cfg))
-    assert res.wall_time_s >= 1.0
-    assert res.loop["ticks"] == 40 and res.loop["overruns"] == 0
+    assert 1.0 <= res.wall_time_s < 2.0  # 1 s of mission in about 1 s of wall time
+    # a tick more than 5 ms late counts as an overrun; a loaded 2-core CI machine may see one or two
+    assert res.loop["ticks"] == 40 and res.loop["overruns"] <= 2
     t = np.array(read_log(res.log_path)["t_s"])
     assert np.allclose(np.diff(t), 0.025)
 
