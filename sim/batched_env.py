@@ -19,7 +19,8 @@ import math
 import numpy as np
 
 from flowdrone_app.config import FlowdroneConfig, load_config
-from flowdrone_app.core.observation import LAYOUTS, build_observation, quat_from_euler_batch
+from flowdrone_app.core.frames import quat_from_euler_batch
+from flowdrone_app.core.observation import LAYOUTS, build_observation
 from flowdrone_app.core.residual import ResidualSpec, compose
 from sim.batched import BatchedGusts, GustRanges, build_batched_px4, build_batched_quadrotor
 from sim.scenario import Scenario, hover_reward

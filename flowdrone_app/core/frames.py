@@ -93,19 +93,25 @@ def world_to_body(q: Array, v_world: Array) -> Array:
     )
 
 
-def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Array:
-    """Quaternion of intrinsic Z-Y-X Euler angles (yaw, then pitch, then roll)."""
-    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
-    return np.array(
+def quat_from_euler_batch(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4), scalar first, of intrinsic Z-Y-X Euler angles (arrays of any shape)."""
+    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
+    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
+    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
+    return np.stack(
         [
             cr * cp * cy + sr * sp * sy,
             sr * cp * cy - cr * sp * sy,
             cr * sp * cy + sr * cp * sy,
             cr * cp * sy - sr * sp * cy,
-        ]
+        ],
+        axis=-1,
     )
+
+
+def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Array:
+    """Quaternion of intrinsic Z-Y-X Euler angles (yaw, then pitch, then roll)."""
+    return quat_from_euler_batch(np.float64(roll_rad), np.float64(pitch_rad), np.float64(yaw_rad))
 
 
 def quat_to_euler(q: Array) -> tuple[float, float, float]:

@@ -74,23 +74,6 @@ def euler_from_quat_batch(q: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
-def quat_from_euler_batch(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """Quaternions (..., 4), scalar first, of intrinsic Z-Y-X Euler angles (``frames.quat_from_euler``
-    for arrays)."""
-    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
-    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
-    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    return np.stack(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ],
-        axis=-1,
-    )
-
-
 def body_to_world_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate body vectors (..., 3) into the world frame with quaternions (..., 4)."""
     w = q[..., :1]
