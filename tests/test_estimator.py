@@ -104,3 +104,32 @@ def test_truth_source_needs_the_simulator():
     assert not est.valid and "ground truth" in est.reason
     with pytest.raises(ValueError, match="'sensor' or 'truth'"):
         WindEstimator("magic")
+
+
+def test_history_keeps_its_tick_spacing_through_invalid_ticks(unit, estimator):
+    for seq in range(3):
+        estimator.update(_block(unit, seq, [3.0, 0.0, 0.0]), _state(0.025 * (seq + 1)))
+    n_before = len(estimator.history._ticks)
+    est = estimator.update(None, _state(0.1))
+    assert not est.valid and len(estimator.history._ticks) == n_before + 1
+
+
+class _FailingDaq:
+    name = "broken"
+
+    def start(self):
+        pass
+
+    async def read_new(self):
+        raise OSError("SPI bus gone")
+
+
+def test_a_failing_daq_gives_an_invalid_estimate_not_a_crash(estimator):
+    import asyncio
+
+    from flowdrone_app.runtime.sensing import SensingPipeline
+
+    pipe = SensingPipeline(_FailingDaq(), estimator)
+    est = asyncio.run(pipe.tick(_state()))
+    assert not est.valid and "DAQ read failed: OSError: SPI bus gone" in est.reason
+    assert pipe.summary()["daq_errors"] == 1 and pipe.summary()["invalid_ticks"] == 1

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flowdrone_app.backends.daq import DaqBlock, DaqRecorder, DaqSource
+from flowdrone_app.backends.daq import DaqRecorder, DaqSource
 from flowdrone_app.core.types import VehicleState, WindEstimate
 from flowdrone_app.sensing.estimator import WindEstimator
 
@@ -43,27 +43,22 @@ class SensingPipeline:
         self.estimator.reset()
 
     async def tick(self, state: VehicleState) -> WindEstimate:
-        block: DaqBlock | None
         try:
             block = await self.daq.read_new()
         except Exception as exc:  # a DAQ failure must not stop the flight
             self.stats.daq_errors += 1
-            block = None
-            reason = f"DAQ read failed: {type(exc).__name__}: {exc}"
+            est = self.estimator.invalid(state, f"DAQ read failed: {type(exc).__name__}: {exc}")
         else:
-            reason = ""
             self.stats.blocks += 1
             self.stats.samples += block.n
             if block.n:
                 self.last_volts = block.volts[-1]
             if self.recorder is not None:
                 self.recorder.append(block)
-        try:
-            est = self.estimator.update(block, state)
-        except Exception as exc:
-            est = self.estimator._invalid(state, f"estimator failed: {type(exc).__name__}: {exc}")
-        if reason:
-            est = self.estimator._invalid(state, reason)
+            try:
+                est = self.estimator.update(block, state)
+            except Exception as exc:
+                est = self.estimator.invalid(state, f"estimator failed: {type(exc).__name__}: {exc}")
         if not est.valid:
             self.stats.note_invalid(est.reason)
         return est

@@ -136,26 +136,26 @@ class WindEstimator:
     def update(self, block: DaqBlock | None, state: VehicleState) -> WindEstimate:
         """The wind estimate for this tick. Never raises on bad data: returns ``valid=False``."""
         if block is None:
-            return self._invalid(state, "no DAQ block")
+            return self.invalid(state, "no DAQ block")
         reason = self._check_block(block)
         if block.n:
             self._last_seq = block.seq
         if not reason and self.source == "sensor":
             reason = self._check_frozen(block.volts)
         if reason:
-            return self._invalid(state, reason)
+            return self.invalid(state, reason)
 
         r = quat_to_rotmat(state.quat_enu_flu)
         if self.source == "truth":
             if block.truth_wind_enu_m_s is None:
-                return self._invalid(state, "this DAQ has no ground truth (truth needs the simulator)")
+                return self.invalid(state, "this DAQ has no ground truth (truth needs the simulator)")
             wind = block.truth_wind_enu_m_s
             source = "truth"
         else:
             air_mast, source = self._air_from_volts(block.volts)
             keep = np.isfinite(air_mast[:, 0])
             if not keep.any():
-                return self._invalid(state, "every sample outside the sensor model's range")
+                return self.invalid(state, "every sample outside the sensor model's range")
             # the MAST feels the rotation too: air at the sensor = R^T (w - v) - omega x r
             wx, wy, _wz = state.rate_flu_rad_s.tolist()
             h = self.cfg.mast_height_m
@@ -177,13 +177,18 @@ class WindEstimator:
             history_enu_m_s=self.history.values(),
         )
 
-    def _invalid(self, state: VehicleState, reason: str) -> WindEstimate:
+    def invalid(self, state: VehicleState, reason: str) -> WindEstimate:
+        """This tick's estimate is not to be used, for ``reason``. The history still advances one tick
+        (holding the last filtered value) so that its values stay 5 ticks apart."""
+        held = self.filter.value()
+        if np.isfinite(held).all():
+            self.history.push(held)
         stale = self._last_valid_t is None or state.t_s - self._last_valid_t > self.cfg.stale_after_s
         if stale and self._last_valid_t is not None:
             reason = f"{reason}; stale: no valid sample for {state.t_s - self._last_valid_t:.2f} s"
         return WindEstimate(
             t_s=state.t_s,
-            wind_enu_m_s=self.filter.value(),
+            wind_enu_m_s=held,
             air_rel_flu_m_s=np.full(3, math.nan),
             valid=False,
             source=self.source,
