@@ -101,6 +101,3 @@ class SimVehicle:
 
     def hover_thrust_n(self) -> float:
         return self.cfg.vehicle.mass_kg * GRAVITY_M_S2
-
-    def rotor_speeds_rad_s(self) -> np.ndarray | None:
-        return self.sim.omega_rad_s.copy()

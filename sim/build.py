@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from flowdrone_app.config.models import FlowdroneConfig, MissionConfig, VehicleConfig
@@ -53,13 +51,7 @@ def true_drag_model(cfg: FlowdroneConfig) -> DragModel | None:
     """The simulated vehicle's drag: the nominal model times ``sim.drag_scale`` (None with drag off)."""
     if not cfg.sim.drag:
         return None
-    nominal = drag_model(cfg.vehicle)
-    k = cfg.sim.drag_scale
-    return replace(
-        nominal,
-        bluff_coeff_kg_m=nominal.bluff_coeff_kg_m * k,
-        induced_coeff_kg_rad=nominal.induced_coeff_kg_rad * k,
-    )
+    return drag_model(cfg.vehicle).scaled(cfg.sim.drag_scale)
 
 
 def build_quadrotor(cfg: FlowdroneConfig, wind: WindProfile | None = None) -> QuadrotorSim:

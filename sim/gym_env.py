@@ -12,7 +12,6 @@ This env serves checks and evaluation; training uses ``sim.batched_env`` (the sa
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -82,11 +81,7 @@ class HoverGustEnv(gym.Env):
         self._gust = self.scenario.sample_gust(rng)
         scale = self.scenario.sample_drag_scale(rng)
         self.drag_scale = scale
-        self._sim.drag = replace(
-            self._nominal_drag,
-            bluff_coeff_kg_m=self._nominal_drag.bluff_coeff_kg_m * scale,
-            induced_coeff_kg_rad=self._nominal_drag.induced_coeff_kg_rad * scale,
-        )
+        self._sim.drag = self._nominal_drag.scaled(scale)
         self._sim.wind = self._gust
         pos, euler = self.scenario.sample_initial(rng)
         self._sim.reset(pos_enu_m=pos, quat_enu_flu=quat_from_euler(*euler))

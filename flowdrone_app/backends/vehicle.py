@@ -9,7 +9,6 @@ from __future__ import annotations
 from types import TracebackType
 from typing import Protocol, Self
 
-import numpy as np
 
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 
@@ -43,5 +42,3 @@ class VehicleBackend(Protocol):
         """Ground-truth wind where the backend knows it (the simulator); None otherwise."""
 
     def hover_thrust_n(self) -> float: ...
-
-    def rotor_speeds_rad_s(self) -> np.ndarray | None: ...

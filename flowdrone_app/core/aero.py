@@ -63,3 +63,7 @@ class DragModel:
         k_bluff = self.bluff_coeff_kg_m * math.sqrt(vx * vx + vy * vy + vz * vz)
         k_ind = self.induced_coeff_kg_rad * rotor_omega_sum_rad_s
         return ((k_bluff + k_ind) * vx, (k_bluff + k_ind) * vy, k_bluff * vz)
+
+    def scaled(self, factor: float) -> DragModel:
+        """This model with both drag terms multiplied by ``factor`` (a vehicle draggier than nominal)."""
+        return DragModel(self.bluff_coeff_kg_m * factor, self.induced_coeff_kg_rad * factor)

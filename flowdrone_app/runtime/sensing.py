@@ -6,10 +6,8 @@ invalid wind estimate with the reason, and the controllers fall back (issue 4's 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
-import numpy as np
 
 from flowdrone_app.backends.daq import DaqRecorder, DaqSource
 from flowdrone_app.core.types import VehicleState, WindEstimate
@@ -36,7 +34,6 @@ class SensingPipeline:
         self.estimator = estimator
         self.recorder = recorder
         self.stats = SensingStats()
-        self.last_volts = np.full(5, math.nan)
 
     def start(self) -> None:
         self.daq.start()
@@ -51,8 +48,6 @@ class SensingPipeline:
         else:
             self.stats.blocks += 1
             self.stats.samples += block.n
-            if block.n:
-                self.last_volts = block.volts[-1]
             if self.recorder is not None:
                 self.recorder.append(block)
             try:

@@ -27,6 +27,7 @@ from flowdrone_app.backends.daq import N_CHANNELS, DaqBlock
 from flowdrone_app.core.frames import quat_to_rotmat
 from flowdrone_app.core.types import VehicleState, WindEstimate
 from flowdrone_app.core.wind_filter import RollingWindFilter, WindHistory
+from flowdrone_app.sensing.mast_model import speed_angle_to_air
 
 
 class SpeedAngleModel(Protocol):
@@ -127,11 +128,7 @@ class WindEstimator:
                 self.physical_samples += int(good.sum())
                 if good.any():
                     source = "sensor-physical"
-        air = np.empty((n, 3))
-        air[:, 0] = speed * np.cos(angle)
-        air[:, 1] = speed * np.sin(angle)
-        air[:, 2] = 0.0
-        return air, source
+        return speed_angle_to_air(speed, angle), source
 
     def update(self, block: DaqBlock | None, state: VehicleState) -> WindEstimate:
         """The wind estimate for this tick. Never raises on bad data: returns ``valid=False``."""

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from flowdrone_app.models.policy import ResidualPolicy
-from sim.scenario import Scenario
+from sim.scenario import PAPER_X_ONLY, Scenario
 from sim.training.ppo import PpoRecipe, PpoTrainer
 from sim.training.sac import SacRecipe, SacTrainer
 
@@ -44,7 +44,7 @@ RECIPES: dict[str, PpoRecipe | SacRecipe] = {
 
 def scenario_for(controller: str) -> Scenario:
     # the paper's faithful comparison: +X gusts only; ours: gusts from any direction
-    return Scenario(random_direction=controller != "wind-aware-x")
+    return PAPER_X_ONLY if controller == "wind-aware-x" else Scenario()
 
 
 def plot_curve(curve: list[dict[str, float]], out_png: Path, title: str) -> None:
