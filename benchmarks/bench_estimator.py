@@ -32,7 +32,10 @@ def main() -> None:
         rows = load_recording(Path(res.sensing["daq_recording"]))
         c = read_log(res.log_path)
     cuts = np.flatnonzero(np.diff(rows[:, 1])) + 1
-    blocks = [DaqBlock(int(b[0, 1]), b[:, 0], b[:, 2:7]) for b in np.split(rows, cuts)]
+    # contiguous (n, 5) volts per block, as the DAQ backends deliver them
+    blocks = [
+        DaqBlock(int(b[0, 1]), b[:, 0].copy(), np.ascontiguousarray(b[:, 2:7])) for b in np.split(rows, cuts)
+    ]
     states = [
         VehicleState(
             c["t_s"][i],
@@ -54,11 +57,23 @@ def main() -> None:
             est.update(block, state)
             dt = (time.perf_counter() - t0) * 1e6
             (with_fallback if est.physical_samples > before else net_only).append(dt)
-    for name, v in (("network only", net_only), ("with physical fallback", with_fallback)):
+    nets = []
+    out = np.ones((3, 25))
+    for block in blocks:
+        if block.n == 25:
+            t0 = time.perf_counter()
+            model.predict_air_xy(block.volts, out=out)
+            nets.append((time.perf_counter() - t0) * 1e6)
+    for name, v in (
+        ("network only", net_only),
+        ("with physical fallback", with_fallback),
+        ("(the networks alone)", nets),
+    ):
         if v:
             a = np.array(v)
             print(
-                f"{name:24s} {len(a):5d} ticks: p50 {np.percentile(a, 50):6.1f} us, p99 {np.percentile(a, 99):6.1f} us"
+                f"{name:24s} {len(a):5d} ticks: p50 {np.percentile(a, 50):6.1f} us, "
+                f"p99 {np.percentile(a, 99):6.1f} us"
             )
 
 

@@ -109,9 +109,9 @@ def test_truth_source_needs_the_simulator():
 def test_history_keeps_its_tick_spacing_through_invalid_ticks(unit, estimator):
     for seq in range(3):
         estimator.update(_block(unit, seq, [3.0, 0.0, 0.0]), _state(0.025 * (seq + 1)))
-    n_before = len(estimator.history._ticks)
+    n_before = estimator.history.count
     est = estimator.update(None, _state(0.1))
-    assert not est.valid and len(estimator.history._ticks) == n_before + 1
+    assert not est.valid and estimator.history.count == n_before + 1
 
 
 class _FailingDaq:

@@ -105,6 +105,24 @@ def test_numpy_inference_matches_the_trained_networks(trained, test_sweep):
     assert angle.min() >= 0.0 and angle.max() < 2 * math.pi
 
 
+def test_control_loop_form_equals_predict(trained, test_sweep):
+    """predict_air_xy (the estimator's fast form) gives predict's air velocity and range verdict."""
+    _, model, _ = trained
+    p = SyntheticMast.unit_params(1)
+    volts = np.vstack(
+        [test_sweep.volts[:200], element_volts(p, np.array([0.3, 8.0]), np.radians([0.0, 90.0]))]
+    )
+    speed, angle, in_range = model.predict(volts)
+    out = np.ones((3, len(volts)))
+    air, mask = model.predict_air_xy(volts, out=out)
+    assert air is out and (out[2] == 1.0).all()  # the row of ones is left alone
+    assert np.allclose(air[0], speed * np.cos(angle), atol=2e-4)
+    assert np.allclose(air[1], speed * np.sin(angle), atol=2e-4)
+    assert mask is not None and np.array_equal(mask, in_range) and not mask[-2:].any()
+    air2, mask2 = model.predict_air_xy(test_sweep.volts[:25])
+    assert mask2 is None and air2.shape == (2, 25)  # None: every row in range
+
+
 def test_predictions_are_fresh_arrays(trained, test_sweep):
     _, model, _ = trained
     s1, a1, r1 = model.predict(test_sweep.volts[:25])
@@ -432,7 +450,10 @@ def test_cli_errors_are_raised_for_main_to_report(tmp_path, saved):
 
 def test_cli_synth_speed_range(tmp_path):
     out = tmp_path / "wide.csv"
-    assert _cli(["sensor", "synth", "--out", str(out), "--samples-per-point", "1", "--speed-range", "0", "7"]) == 0
+    assert (
+        _cli(["sensor", "synth", "--out", str(out), "--samples-per-point", "1", "--speed-range", "0", "7"])
+        == 0
+    )
     speeds = [float(line.split(",")[0]) for line in out.read_text().splitlines()[1:]]
     assert min(speeds) == 0.0 and max(speeds) == 7.0
     with pytest.raises(CalibrationError, match="speed-range"):

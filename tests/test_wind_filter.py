@@ -44,3 +44,31 @@ def test_history_is_five_values_five_ticks_apart():
     h2.push(np.array([1.0, 0, 0]))
     h2.push(np.array([2.0, 0, 0]))
     assert h2.values()[:, 0].tolist() == [2.0, 1.0, 1.0, 1.0, 1.0]
+
+
+def test_uneven_blocks_keep_at_least_the_window():
+    # the window is made of whole blocks, newest first, until they cover 100 samples
+    f = RollingWindFilter(window_samples=100)
+    f.push(np.tile([5.0, 0.0, 0.0], (30, 1)))  # oldest
+    for _ in range(3):
+        f.push(np.tile([1.0, 0.0, 0.0], (24, 1)))  # 72 samples: the 5.0 block is still needed
+    assert f.value()[0] == pytest.approx(5.0)
+    f.push(np.tile([1.0, 0.0, 0.0], (26, 1)))  # 98 + ... the 30-sample block no longer is
+    assert f.value()[0] == pytest.approx(5.0)  # 24 * 3 + 26 = 98 < 100: still needed
+    f.push(np.tile([1.0, 0.0, 0.0], (2, 1)))
+    assert f.value()[0] == pytest.approx(1.0)
+
+
+def test_a_block_longer_than_the_window_counts_by_its_newest_samples():
+    f = RollingWindFilter(window_samples=10)
+    f.push(np.vstack([np.tile([9.0, 0.0, 0.0], (5, 1)), np.tile([2.0, 0.0, 0.0], (10, 1))]))
+    assert f.value()[0] == pytest.approx(2.0)
+
+
+def test_planar_columns_and_nan():
+    f = RollingWindFilter(window_samples=4)
+    f.push_columns(np.array([[3.0, 4.0], [4.0, 3.0]]))  # (2, n): x, y rows, no vertical wind
+    v = f.value()
+    assert np.hypot(v[0], v[1]) == pytest.approx(5.0) and v[2] == 0.0
+    f.push_columns(np.array([[np.nan], [0.0]]))
+    assert np.isnan(f.value()).all()  # never a silent number

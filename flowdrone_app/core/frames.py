@@ -62,6 +62,17 @@ def quat_to_rotmat(q: Array) -> Array:
     )
 
 
+def quat_to_rotmat_rows(q: Array) -> tuple[tuple[float, float, float], ...]:
+    """:func:`quat_to_rotmat` as nested tuples of Python floats: for the control loop's scalar code,
+    where building a 3x3 array costs more than the arithmetic."""
+    w, x, y, z = q.tolist()
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+
+
 def rotmat_to_quat(m: Array) -> Array:
     """Unit quaternion (scalar first, canonical) of a rotation matrix (Shepperd's method)."""
     tr = m[0, 0] + m[1, 1] + m[2, 2]

@@ -6,6 +6,9 @@ and whose direction is that of the window's mean vector: for the paper's steady 
 rolling maximum of the X component; for gusts from any direction it keeps the direction stable.
 ``WindHistory`` keeps the filtered value of every tick and returns the current one and four earlier
 ones, five ticks apart (about 0.5 s at 40 Hz), as the residual policy takes them.
+
+Both run every control tick, so they keep preallocated ring buffers and cost a handful of numpy
+calls per tick whatever the block size (see ``benchmarks/bench_estimator.py``).
 """
 
 from __future__ import annotations
@@ -17,6 +20,15 @@ import numpy as np
 
 
 class RollingWindFilter:
+    """The rolling maximum over the newest ``window_samples`` samples, kept per block.
+
+    The control loop pushes one block per tick (25 samples at 1 kHz / 40 Hz), so the filter keeps
+    each block's maximum speed and vector sum and combines the newest blocks that together cover the
+    window: exactly the last 100 samples at 25 per tick. With uneven blocks the oldest block taken
+    counts whole (the window then reaches up to one block further back), and a block longer than the
+    window counts by its last ``window_samples`` samples. Three numpy calls per push, none per value.
+    """
+
     def __init__(self, window_samples: int = 100) -> None:
         if window_samples < 1:
             raise ValueError(f"window_samples must be >= 1, got {window_samples}")
@@ -24,63 +36,92 @@ class RollingWindFilter:
         self.reset()
 
     def reset(self) -> None:
-        self._buf = np.zeros((self.window_samples, 3))
-        self._count = 0  # samples seen (saturates at the window)
-        self._head = 0
+        # per block, oldest first: (samples, max horizontal speed, sum x, sum y, sum z)
+        self._blocks: deque[tuple[int, float, float, float, float]] = deque()
+        self._count = 0  # samples in the kept blocks
 
     @property
     def full(self) -> bool:
         return self._count >= self.window_samples
 
     def push(self, wind_enu_m_s: np.ndarray) -> None:
-        """Add samples (n, 3) in time order."""
-        w = np.atleast_2d(wind_enu_m_s)
-        n = len(w)
-        if n >= self.window_samples:
-            self._buf[:] = w[-self.window_samples :]
-            self._head = 0
-        else:
-            end = self._head + n
-            if end <= self.window_samples:
-                self._buf[self._head : end] = w
-            else:
-                k = self.window_samples - self._head
-                self._buf[self._head :] = w[:k]
-                self._buf[: n - k] = w[k:]
-            self._head = end % self.window_samples
-        self._count = min(self._count + n, self.window_samples)
+        """Add one block of samples (n, 3) in time order."""
+        self.push_columns(np.atleast_2d(wind_enu_m_s).T)
+
+    def push_columns(self, wind_enu_m_s: np.ndarray) -> None:
+        """Add one block as columns: (3, n) x/y/z, or (2, n) x/y with no vertical wind (the planar MAST)."""
+        rows, n = wind_enu_m_s.shape
+        if n == 0:
+            return
+        if n > self.window_samples:
+            wind_enu_m_s = wind_enu_m_s[:, n - self.window_samples :]
+            n = self.window_samples
+        top = float(_max(np.hypot(wind_enu_m_s[0], wind_enu_m_s[1])))
+        sums = _sum(wind_enu_m_s, axis=1).tolist()
+        self._blocks.append((n, top, sums[0], sums[1], sums[2] if rows == 3 else 0.0))
+        self._count += n
+        while self._count - self._blocks[0][0] >= self.window_samples:  # the rest still covers it
+            self._count -= self._blocks.popleft()[0]
 
     def value(self) -> np.ndarray:
         """Filtered wind (3,), world frame: max horizontal speed over the window, mean direction."""
-        if self._count == 0:
+        if not self._blocks:
             return np.full(3, math.nan)
-        b = self._buf if self.full else self._buf[: self._count]  # before wrapping, head == count
-        speeds = np.hypot(b[:, 0], b[:, 1])
-        mean = b.mean(axis=0)
-        m = math.hypot(mean[0], mean[1])
-        top = float(speeds.max())
-        if m < 1e-9:
-            return np.array([0.0, 0.0, float(mean[2])])
-        return np.array([top * mean[0] / m, top * mean[1] / m, float(mean[2])])
+        top = sx = sy = sz = 0.0
+        for _n, t, x, y, z in self._blocks:
+            top = t if t > top else top
+            sx += x
+            sy += y
+            sz += z
+        m = math.hypot(sx, sy)
+        mz = sz / self._count
+        if not m > 1e-9 * self._count:  # also NaN
+            if math.isnan(m) or math.isnan(top):
+                return np.full(3, math.nan)
+            return np.array([0.0, 0.0, mz])
+        return np.array([top * sx / m, top * sy / m, mz])
+
+
+_max = np.maximum.reduce  # the ufuncs' own reductions: no Python wrapper (this runs every tick)
+_sum = np.add.reduce
 
 
 class WindHistory:
     """Current filtered wind and ``n - 1`` earlier ones, ``spacing_ticks`` apart."""
 
     def __init__(self, n: int = 5, spacing_ticks: int = 5) -> None:
+        if n < 1 or spacing_ticks < 1:
+            raise ValueError(f"WindHistory needs n >= 1 and spacing_ticks >= 1, got {n}, {spacing_ticks}")
         self.n = n
         self.spacing_ticks = spacing_ticks
-        self._ticks: deque[np.ndarray] = deque(maxlen=(n - 1) * spacing_ticks + 1)
+        self._size = (n - 1) * spacing_ticks + 1
+        self._ring = np.zeros((self._size, 3))
+        self._index: dict[tuple[int, int], np.ndarray] = {}  # (head, stored) -> rows, newest first
+        self.reset()
 
     def reset(self) -> None:
-        self._ticks.clear()
+        self._count = 0  # ticks pushed (not saturating)
+        self._head = 0  # the slot the next push writes
+
+    @property
+    def count(self) -> int:
+        """Ticks pushed since the last reset."""
+        return self._count
 
     def push(self, wind_enu_m_s: np.ndarray) -> None:
-        self._ticks.append(np.asarray(wind_enu_m_s, dtype=float))
+        self._ring[self._head] = wind_enu_m_s
+        self._head = (self._head + 1) % self._size
+        self._count += 1
 
     def values(self) -> np.ndarray:
         """(n, 3): newest first; before enough ticks exist, the oldest available repeats."""
-        if not self._ticks:
+        if self._count == 0:
             return np.full((self.n, 3), math.nan)
-        last = len(self._ticks) - 1
-        return np.stack([self._ticks[max(last - i * self.spacing_ticks, 0)] for i in range(self.n)])
+        stored = min(self._count, self._size)
+        key = (self._head, stored)
+        idx = self._index.get(key)
+        if idx is None:
+            newest = self._head - 1
+            steps = [min(i * self.spacing_ticks, stored - 1) for i in range(self.n)]
+            idx = self._index[key] = np.array([(newest - k) % self._size for k in steps], dtype=np.intp)
+        return self._ring.take(idx, axis=0)

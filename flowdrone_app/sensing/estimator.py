@@ -24,7 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from flowdrone_app.backends.daq import N_CHANNELS, DaqBlock
-from flowdrone_app.core.frames import quat_to_rotmat
+from flowdrone_app.core.frames import quat_to_rotmat_rows
 from flowdrone_app.core.types import VehicleState, WindEstimate
 from flowdrone_app.core.wind_filter import RollingWindFilter, WindHistory
 from flowdrone_app.sensing.mast_model import speed_angle_to_air
@@ -32,6 +32,14 @@ from flowdrone_app.sensing.mast_model import speed_angle_to_air
 
 class SpeedAngleModel(Protocol):
     def predict(self, volts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+class AirModel(SpeedAngleModel, Protocol):
+    """A sensor model with the control loop's fast form (``SensorModel.predict_air_xy``)."""
+
+    def predict_air_xy(
+        self, volts: np.ndarray, out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None]: ...
 
 
 @dataclass(frozen=True)
@@ -50,7 +58,7 @@ class WindEstimator:
     def __init__(
         self,
         source: str,
-        model: SpeedAngleModel | None = None,
+        model: AirModel | None = None,
         physical: SpeedAngleModel | None = None,
         cfg: EstimatorConfig | None = None,
     ) -> None:
@@ -70,11 +78,12 @@ class WindEstimator:
         self._last_seq: int | None = None
         self._last_valid_t: float | None = None
         self._last_v = np.full(N_CHANNELS, np.nan)
-        self._unchanged = np.zeros(N_CHANNELS, dtype=int)
+        self._run = np.zeros(N_CHANNELS, dtype=np.intp)  # identical trailing samples per channel
+        self._air: dict[int, np.ndarray] = {}  # per block size: (3, n) air x, y and a row of ones
         self.physical_samples = 0
 
     # --- checks -------------------------------------------------------------------------------
-    def _check_block(self, block: DaqBlock) -> str:
+    def _sequence_reason(self, block: DaqBlock) -> str:
         if block.overrun:
             return "DAQ overrun: samples were lost"
         if block.n == 0:
@@ -82,95 +91,143 @@ class WindEstimator:
         if self._last_seq is not None and block.seq != self._last_seq + 1:
             missing = block.seq - self._last_seq - 1
             return f"dropped DAQ block(s): {missing} missing before block {block.seq}"
-        v = block.volts
-        bad = ~np.isfinite(v)
+        return ""
+
+    def _volts_reason(self, volts: np.ndarray) -> str:
+        """NaN or saturated channels ("" when none). The sensor path runs it only when the network
+        finds a sample outside its training range, which every NaN or saturated sample is."""
+        bad = ~np.isfinite(volts)
         if bad.any():
             chans = ", ".join(f"v{c + 1}" for c in np.flatnonzero(bad.any(axis=0)))
             return f"non-finite voltage on {chans}"
-        sat = np.abs(v) >= self.cfg.saturation_v
+        sat = np.abs(volts) >= self.cfg.saturation_v
         if sat.any():
             chans = ", ".join(f"v{c + 1}" for c in np.flatnonzero(sat.any(axis=0)))
             return f"saturated channel {chans} (ADC at its rail)"
         return ""
 
-    def _check_frozen(self, volts: np.ndarray) -> str:
-        """A channel whose value has not changed for ``frozen_samples`` samples is frozen."""
-        n = len(volts)
-        ext = np.vstack([self._last_v[None, :], volts])
-        changed = ext[1:] != ext[:-1]  # NaN start counts as a change
-        any_changed = changed.any(axis=0)
-        last_change = n - 1 - np.argmax(changed[::-1], axis=0)
-        self._unchanged = np.where(any_changed, n - 1 - last_change, self._unchanged + n)
-        self._last_v = volts[-1].copy()
-        frozen = self._unchanged + 1 >= self.cfg.frozen_samples  # that many identical samples
+    def _frozen_reason(self, volts: np.ndarray) -> str:
+        """A channel that gave ``frozen_samples`` identical samples in a row is frozen (a dead element
+        or a stuck ADC)."""
+        last = volts[-1]
+        # trailing run of samples equal to the last one, per channel: the index of the first
+        # different sample counted from the end (0 when the whole block equals its last sample)
+        run = (volts[::-1] == last).argmin(axis=0)
+        self._last_v, previous = last, self._last_v
+        if min(run.tolist()) > 0:  # every channel changed within this block: nothing can be frozen
+            self._run = run
+            return ""
+        carried = np.where(last == previous, self._run + len(volts), len(volts))
+        self._run = np.where(run == 0, carried, run)
+        frozen = self._run >= self.cfg.frozen_samples
         if frozen.any():
             chans = ", ".join(f"v{c + 1}" for c in np.flatnonzero(frozen))
             return f"frozen channel {chans} (no change in {self.cfg.frozen_samples} samples)"
         return ""
 
     # --- the estimate ---------------------------------------------------------------------------
+    def _air_buffer(self, n: int) -> np.ndarray:
+        buf = self._air.get(n)
+        if buf is None:
+            if len(self._air) >= 8:
+                self._air.clear()
+            buf = self._air[n] = np.ones((3, n))
+        return buf
+
     def _air_from_volts(self, volts: np.ndarray) -> tuple[np.ndarray, str]:
-        """Relative air (n, 3) in the MAST frame from voltages; rows that cannot be trusted are NaN."""
+        """Relative air (3, n) in the MAST frame from voltages: rows x, y and a row of ones (for the
+        affine map to the world); samples that cannot be trusted (outside the network's range and not
+        recovered by the physical inversion) are NaN; "" as the source when the volts themselves are
+        bad (NaN, saturated: the reason is then ``_volts_reason``)."""
         n = len(volts)
+        air = self._air_buffer(n)
         source = "sensor"
         if self.model is not None:
-            speed, angle, ok = self.model.predict(volts)
+            _, ok = self.model.predict_air_xy(volts, out=air)
+            if ok is None:
+                return air, source
         else:
-            speed, angle, ok = np.full(n, math.nan), np.full(n, math.nan), np.zeros(n, dtype=bool)
-        if not ok.all():
-            speed, angle = np.where(ok, speed, math.nan), np.where(ok, angle, math.nan)
-            if self.physical is not None:
-                rest = ~ok
-                s, a, residual = self.physical.predict(volts[rest])
-                good = residual <= self.cfg.max_physical_residual_v
-                idx = np.flatnonzero(rest)[good]
-                speed[idx], angle[idx] = s[good], a[good]
-                self.physical_samples += int(good.sum())
-                if good.any():
-                    source = "sensor-physical"
-        return speed_angle_to_air(speed, angle), source
+            ok = np.zeros(n, dtype=bool)
+        if self._volts_reason(volts):
+            return air, ""
+        air = air.copy()
+        air[:2, ~ok] = math.nan
+        if self.physical is not None:
+            rest = ~ok
+            s, a, residual = self.physical.predict(volts[rest])
+            good = residual <= self.cfg.max_physical_residual_v
+            idx = np.flatnonzero(rest)[good]
+            air[:2, idx] = speed_angle_to_air(s[good], a[good])[:, :2].T
+            self.physical_samples += int(good.sum())
+            if good.any():
+                source = "sensor-physical"
+        return air, source
 
     def update(self, block: DaqBlock | None, state: VehicleState) -> WindEstimate:
         """The wind estimate for this tick. Never raises on bad data: returns ``valid=False``."""
         if block is None:
             return self.invalid(state, "no DAQ block")
-        reason = self._check_block(block)
+        reason = self._sequence_reason(block)
         if block.n:
             self._last_seq = block.seq
-        if not reason and self.source == "sensor":
-            reason = self._check_frozen(block.volts)
         if reason:
             return self.invalid(state, reason)
-
-        r = quat_to_rotmat(state.quat_enu_flu)
+        volts = block.volts
+        r = quat_to_rotmat_rows(state.quat_enu_flu)
+        vx, vy, vz = state.vel_enu_m_s.tolist()
         if self.source == "truth":
-            if block.truth_wind_enu_m_s is None:
-                return self.invalid(state, "this DAQ has no ground truth (truth needs the simulator)")
-            wind = block.truth_wind_enu_m_s
+            reason = self._volts_reason(volts)
+            if not reason and block.truth_wind_enu_m_s is None:
+                reason = "this DAQ has no ground truth (truth needs the simulator)"
+            if reason:
+                return self.invalid(state, reason)
+            wind = block.truth_wind_enu_m_s.T  # (3, n)
             source = "truth"
         else:
-            air_mast, source = self._air_from_volts(block.volts)
-            keep = np.isfinite(air_mast[:, 0])
-            if not keep.any():
-                return self.invalid(state, "every sample outside the sensor model's range")
-            # the MAST feels the rotation too: air at the sensor = R^T (w - v) - omega x r
+            air, source = self._air_from_volts(volts)
+            if not source:
+                return self.invalid(state, self._volts_reason(volts))
+            reason = self._frozen_reason(volts)
+            if reason:
+                return self.invalid(state, reason)
+            if source != "sensor":  # some samples went to the fallback: drop those it could not solve
+                keep = np.isfinite(air[0])
+                if not keep.any():
+                    return self.invalid(state, "every sample outside the sensor model's range")
+                air = air[:, keep]
+            # world wind = R (air at the sensor + omega x r) + v, as one affine map of (x, y, 1): the
+            # MAST is planar, so only the horizontal rows of R's first two columns act, and no
+            # vertical wind is estimated
             wx, wy, _wz = state.rate_flu_rad_s.tolist()
             h = self.cfg.mast_height_m
-            air_body = air_mast[keep] + np.array([wy * h, -wx * h, 0.0])  # + omega x (0, 0, h)
-            wind = air_body @ r.T + state.vel_enu_m_s
-            wind[:, 2] = 0.0  # planar sensor: no vertical wind estimate
-        self.filter.push(wind)
+            bx, by = wy * h, -wx * h  # omega x (0, 0, h)
+            (r00, r01, _), (r10, r11, _), _ = r
+            affine = np.array([[r00, r01, r00 * bx + r01 * by + vx], [r10, r11, r10 * bx + r11 * by + vy]])
+            wind = affine @ air  # (2, n)
+        self.filter.push_columns(wind)
         filtered = self.filter.value()
+        fx, fy, fz = filtered.tolist()
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):  # e.g. a degenerate output
+            self.filter.reset()
+            return self.invalid(state, "the sensor model gave a non-finite wind; filter restarted")
         self.history.push(filtered)
         self._last_valid_t = float(block.t_s[-1])
-        air_rel = r.T @ (filtered - state.vel_enu_m_s)
+        dx, dy, dz = fx - vx, fy - vy, fz - vz  # air relative to the vehicle, world; to body: R^T
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
+        raw = wind[:, -1].tolist()
         return WindEstimate(
             t_s=state.t_s,
             wind_enu_m_s=filtered,
-            air_rel_flu_m_s=air_rel,
+            air_rel_flu_m_s=np.array(
+                [
+                    r00 * dx + r10 * dy + r20 * dz,
+                    r01 * dx + r11 * dy + r21 * dz,
+                    r02 * dx + r12 * dy + r22 * dz,
+                ]
+            ),
             valid=True,
             source=source,
-            raw_wind_enu_m_s=wind[-1].copy(),
+            raw_wind_enu_m_s=np.array([raw[0], raw[1], raw[2] if len(raw) == 3 else 0.0]),
             history_enu_m_s=self.history.values(),
         )
 

@@ -68,6 +68,9 @@ REQUIRED_CARD_FIELDS: dict[str, type | tuple[type, ...]] = {
 }
 
 
+_max = np.maximum.reduce  # the ufunc's own reduction: no Python wrapper
+
+
 class SensorModelError(ValueError):
     """A model directory, file or card that cannot be used; the message names the file and the problem."""
 
@@ -258,6 +261,18 @@ class SensorModel:
         self._w0 = np.ascontiguousarray(w0, f4)
         self._w1 = np.ascontiguousarray(w1, f4)
         self._w2 = np.ascontiguousarray(w2, f4)
+        # predict_air_xy's output rows: cos, sin (as they are; predict takes -cos, -sin for atan2),
+        # speed, then speed - high + excess and low - speed + excess: a row is in range exactly when
+        # both are <= 0, so one reduction over the block decides the common case
+        w2_air = np.zeros_like(w2)
+        w2_air[:3] = w2[:3]
+        w2_air[:2] *= -1.0
+        w2_air[3] = w2[2]
+        w2_air[3, n_a2] -= self._speed_hi
+        w2_air[4] = -w2[2]
+        w2_air[4, n_a2] += self._speed_lo
+        w2_air[3:, n_a2 + 1] += 1.0
+        self._w2_air = np.ascontiguousarray(w2_air, f4)
         self._rows = (a, b)  # the ReLU blocks of layer 0 and of layer 1
         self._squares = c["architecture"]["features"] == "volts_and_squares"
         self._pi = np.float64(math.pi)
@@ -275,8 +290,23 @@ class SensorModel:
             z = np.empty((self._w2.shape[1], n), f4)  # [angle hidden 2 | unit | excess | tanh(speed hidden)]
             out = np.empty((5, n), f4)
             buf = (
-                x, x[:N_ELEMENTS], x[N_ELEMENTS : 2 * N_ELEMENTS], h0, h0[:a], h0[a:], np.zeros((a, n), f4),
-                z, z[:b], z[b:], np.zeros((b, n), f4), out, out[0], out[1], out[2], out[3], out[4],
+                x,
+                x[:N_ELEMENTS],
+                x[N_ELEMENTS : 2 * N_ELEMENTS],
+                h0,
+                h0[:a],
+                h0[a:],
+                np.zeros((a, n), f4),
+                z,
+                z[:b],
+                z[b:],
+                np.zeros((b, n), f4),
+                out,
+                out[0],
+                out[1],
+                out[2],
+                out[3],
+                out[4],
                 np.full(n, 0.5 * (self._speed_hi - self._speed_lo), f4),
             )
             self._scratch[n] = buf
@@ -313,6 +343,36 @@ class SensorModel:
             np.add(dspd, excess, out=dspd)
             in_range = np.less_equal(dspd, half)  # excess: 0 in range, > 0 out, NaN for NaN inputs
         return speed, angle, in_range
+
+    def predict_air_xy(
+        self, volts: np.ndarray, out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The control loop's form of :meth:`predict`, for finite volts (n, 5) (the estimator checks):
+        the air velocity in the MAST frame, ``speed * (cos, sin)(angle)``, written into rows 0 and 1 of
+        ``out`` (float, (>= 2, n); a new (2, n) float32 array when None) and returned, with
+        ``in_range``: None when every row is in range (the common case, decided with one reduction),
+        else the (n,) mask of :meth:`predict`. The angle network's (cos, sin) outputs are used
+        directly, without the atan2 / cos / sin round trip; the result equals :meth:`predict`'s to
+        float32 precision. Twelve numpy calls: it runs at 1 kHz worth of samples every 40 Hz tick.
+        """
+        buf = self._buffers(len(volts))
+        x, xv, xsq, h0, h0r, h0s, zeros0, z, zr, zs, zeros1, res, cos, sin, spd, _, _, _ = buf
+        xv[...] = volts.T
+        if self._squares:
+            np.multiply(xv, xv, out=xsq)
+        np.matmul(self._w0, x, out=h0)
+        np.maximum(h0r, zeros0, out=h0r)
+        np.matmul(self._w1, h0r, out=zr)
+        np.maximum(zr, zeros1, out=zr)
+        np.tanh(h0s, out=zs)
+        np.matmul(self._w2_air, z, out=res)
+        scale = np.hypot(cos, sin)
+        np.divide(spd, scale, out=scale)  # a (0, 0) direction gives inf: the estimator rejects it
+        air = np.multiply(res[:2], scale, out=None if out is None else out[:2])
+        bounds = res[3:]
+        if _max(bounds, axis=None) <= 0.0:  # NaN (bad volts) fails this too
+            return (air if out is None else out), None
+        return (air if out is None else out), _max(bounds, axis=0) <= 0.0
 
     # -- card views --------------------------------------------------------------------------------
     @property
