@@ -26,7 +26,7 @@ from flowdrone_app.core.controllers import (
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
 from flowdrone_app.core.safety import CommandLimits
 from flowdrone_app.runtime.clock import Clock, VirtualClock, WallClock
-from flowdrone_app.runtime.flight import FlightResult, run_flight
+from flowdrone_app.runtime.flight import FlightResult, LoopFault, TickHook, run_flight
 from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.flight_log import FlightLog
 from flowdrone_app.runtime.sensing import SensingPipeline
@@ -63,6 +63,8 @@ class FlightRequest:
     daq: str | None = None  # None: "sim" with the sim backend
     sensor_model: Path | None = None  # None: the shipped model (policies/sensor/mast_unit1)
     policy: Path | None = None  # None: the shipped policy of the residual controller
+    url: str | None = None  # --backend mavsdk: the autopilot's MAVSDK URL (None: link.url)
+    fault: LoopFault | None = None  # a fault injected on purpose (tests, drills)
 
 
 def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
@@ -140,11 +142,15 @@ def load_sensor_models(model_dir: Path | None) -> tuple[SpeedAngleModel, SpeedAn
 
 
 def daq_spec(req: FlightRequest) -> str:
-    return req.daq or ("sim" if req.backend == "sim" else "none")
+    """The DAQ by default: the synthetic MAST in the simulator; over MAVSDK, the MAST side channel of
+    ``flowdrone sim-vehicle`` (``udp``: nothing arriving there makes the wind invalid, visibly, and the
+    wind-aware controller fall back). On the Pi with the real MAST: ``--daq mcc118``."""
+    return req.daq or ("sim" if req.backend == "sim" else "udp")
 
 
 def build_sensing(
     req: FlightRequest,
+    cfg: FlowdroneConfig,
     models: tuple[SpeedAngleModel, SpeedAngleModel | None] | None,
     vehicle: VehicleBackend,
     clock: Clock,
@@ -153,7 +159,7 @@ def build_sensing(
 ) -> tuple[DaqSource, SensingPipeline] | None:
     if daq_spec(req) == "none":
         return None
-    daq = make_daq(daq_spec(req), vehicle, clock, rng)
+    daq = make_daq(daq_spec(req), vehicle, clock, rng, mast_url=cfg.link.mast_url)
     if models is not None:
         estimator = WindEstimator("sensor", *models)
     else:
@@ -162,8 +168,9 @@ def build_sensing(
     return daq, SensingPipeline(daq, estimator, recorder)
 
 
-async def fly(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
-    """Fly one mission and return its result; the flight log is written as it goes."""
+async def fly(req: FlightRequest, cfg: FlowdroneConfig, on_tick: TickHook | None = None) -> FlightResult:
+    """Fly one mission and return its result; the flight log is written as it goes. ``on_tick`` sees
+    every control tick (the dashboard's and the server's telemetry)."""
     t0 = time.perf_counter()
     mission = build_mission(req.mission, cfg)
     controller = build_controller(req.controller, cfg, req.policy)
@@ -184,6 +191,7 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
             "seed": req.seed,
             "wind_source": req.wind_source,
             "daq": daq_spec(req),
+            "url": (req.url or cfg.link.url) if req.backend == "mavsdk" else None,
             "started_utc": stamp,
             "config": cfg.model_dump(mode="json"),
         },
@@ -191,12 +199,17 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
     result: FlightResult | None = None
     vehicle_rng, daq_rng = rng.spawn(2)
     sensing: SensingPipeline | None = None
+    vehicle: VehicleBackend | None = None
+
+    def aborted(error: str) -> dict[str, object]:
+        return {"aborted": True, "error": error, "vehicle_events": list(getattr(vehicle, "events", []))}
+
     try:
         async with contextlib.AsyncExitStack() as stack:
             vehicle = await stack.enter_async_context(
-                make_vehicle(req.backend, cfg, mission, clock, vehicle_rng)
+                make_vehicle(req.backend, cfg, mission, clock, vehicle_rng, url=req.url)
             )
-            built = build_sensing(req, models, vehicle, clock, daq_rng, log)
+            built = build_sensing(req, cfg, models, vehicle, clock, daq_rng, log)
             if built is not None:
                 daq, sensing = built
                 await stack.enter_async_context(daq)
@@ -210,13 +223,21 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
                 limits=command_limits(cfg),
                 seed=req.seed,
                 sensing=sensing,
+                stall_margin_s=cfg.link.stall_margin_s,
+                fault=req.fault,
+                on_tick=on_tick,
             )
         result.wall_time_s = time.perf_counter() - t0
+    except (KeyboardInterrupt, asyncio.CancelledError):
+        if sensing is not None:
+            sensing.close()
+        log.close(aborted("interrupted (Ctrl-C)"))
+        raise
     except Exception as exc:
         cause = _root_cause(exc)
         if sensing is not None:
             sensing.close()
-        log.close({"aborted": True, "error": f"{type(cause).__name__}: {cause}"})
+        log.close(aborted(f"{type(cause).__name__}: {cause}"))
         raise FlightError(f"flight aborted: {type(cause).__name__}: {cause}", log.csv_path) from exc
     if sensing is not None:
         sensing.close()

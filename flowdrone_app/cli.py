@@ -21,6 +21,7 @@ from flowdrone_app.backends.factory import BACKENDS
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.config.loader import ConfigError, load_config
 from flowdrone_app.models.policy import PolicyError
+from flowdrone_app.runtime.flight import LoopFault
 from flowdrone_app.sensing.calibration import CalibrationError
 from flowdrone_app.sensing.sensor_model import SensorModelError
 
@@ -46,7 +47,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     fly = sub.add_parser("fly", help="fly a mission (the paper's 30 s hover-gust protocol)")
-    fly.add_argument("--backend", choices=BACKENDS, default="sim")
+    fly.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="sim",
+        help="sim: the bundled simulator (lockstep); mavsdk: a PX4 autopilot through MAVSDK (real time)",
+    )
+    fly.add_argument(
+        "--url",
+        default=None,
+        metavar="URL",
+        help="--backend mavsdk: the autopilot (default link.url: udpin://0.0.0.0:14540, PX4 SITL's port; "
+        "serial:///dev/ttyAMA0:921600 for a Pixhawk on the Pi's UART)",
+    )
     fly.add_argument("--controller", choices=CONTROLLERS, default="baseline")
     fly.add_argument("--mission", choices=MISSIONS, default="hover-gust")
     fly.add_argument("--seed", type=int, default=None, help="random seed (default: sim.seed in the config)")
@@ -69,7 +82,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--daq",
         default=None,
         metavar="SPEC",
-        help="sim (default with --backend sim), mcc118[:ADDRESS], replay:FILE.daq.npy, none",
+        help="sim (default with --backend sim), udp[:HOST:PORT] (default with --backend mavsdk: the MAST side "
+        "channel of flowdrone sim-vehicle), mcc118[:ADDRESS] (the HAT on the Pi), replay:FILE.daq.npy, none",
+    )
+    fly.add_argument(
+        "--inject-fault",
+        default=None,
+        metavar="stall@T:S",
+        help="drill: block the control loop for S s at mission time T (the watchdog must stop offboard)",
     )
     fly.add_argument(
         "--policy",
@@ -161,6 +181,15 @@ def _metrics_table(result: dict, console: Console) -> None:
     console.print(f"flight log: {result['log_path']}")
 
 
+def _parse_fault(text: str | None) -> LoopFault | None:
+    if text is None:
+        return None
+    try:
+        return LoopFault.parse(text)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def _cmd_fly(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.gust_direction_deg is not None:
@@ -180,9 +209,23 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         daq=args.daq,
         sensor_model=args.sensor_model,
         policy=args.policy,
+        url=args.url,
+        fault=_parse_fault(args.inject_fault),
     )
-    if args.wind_source == "truth" and args.backend != "sim":
-        raise ConfigError("--wind-source truth needs --backend sim: only the simulator knows the true wind")
+    if args.wind_source == "truth" and args.backend != "sim" and not (args.daq or "udp").startswith("udp"):
+        raise ConfigError(
+            "--wind-source truth needs a simulator: --backend sim, or --backend mavsdk with the MAST side "
+            "channel of flowdrone sim-vehicle (--daq udp)"
+        )
+    if args.url is not None:
+        if args.backend != "mavsdk":
+            raise ConfigError(f"--url {args.url!r}: only --backend mavsdk connects to a URL")
+        from flowdrone_app.backends.mavsdk_vehicle import check_url
+
+        try:
+            check_url(args.url)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     console = Console(stderr=args.json)
     result = fly_sync(req, cfg)
     out = result.as_dict()

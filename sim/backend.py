@@ -36,6 +36,7 @@ class SimVehicle:
         self._sim: QuadrotorSim | None = None
         self._t0_s = 0.0
         self._last_state: VehicleState | None = None
+        self.events: list[dict[str, object]] = []
         # N -> PX4 normalized thrust, through the hover-thrust calibration (linear)
         self._thrust_norm_per_n = cfg.vehicle.thrust_n_to_norm(1.0)
 
@@ -101,3 +102,7 @@ class SimVehicle:
 
     def hover_thrust_n(self) -> float:
         return self.cfg.vehicle.mass_kg * GRAVITY_M_S2
+
+    def emergency_stop(self, reason: str) -> None:
+        """Nothing flies away in a lockstep simulation: the physics stops with the loop."""
+        self.events.append({"t_s": round(self.sim.t_s, 3), "kind": "emergency-stop", "text": reason})

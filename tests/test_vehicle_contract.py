@@ -1,4 +1,5 @@
-"""Contract tests that every vehicle backend must pass (the sim now; MAVSDK joins in issue 5)."""
+"""Contract tests that every vehicle backend must pass, in lockstep (the MAVSDK backend passes the same
+checks in real time against the MAVLink vehicle: tests/test_mavsdk_vehicle.py)."""
 
 import asyncio
 
@@ -11,7 +12,7 @@ from flowdrone_app.core.types import RateThrustCommand
 from flowdrone_app.runtime.clock import VirtualClock
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "mavsdk"])  # mavsdk: test_mavsdk_vehicle.py
 def test_backend_contract(cfg, backend):
     async def scenario():
         clock = VirtualClock()

@@ -15,8 +15,8 @@ if TYPE_CHECKING:
     from flowdrone_app.backends.vehicle import VehicleBackend
     from missions.hover_gust import HoverGustMission
 
-BACKENDS = ("sim",)
-DAQS = ("sim", "mcc118", "replay:FILE", "none")
+BACKENDS = ("sim", "mavsdk")
+DAQS = ("sim", "udp[:HOST:PORT]", "mcc118[:ADDRESS]", "replay:FILE", "none")
 
 
 def make_vehicle(
@@ -25,7 +25,14 @@ def make_vehicle(
     mission: HoverGustMission,
     clock: Clock,
     rng: np.random.Generator,
+    url: str | None = None,
 ) -> VehicleBackend:
+    """``sim``: the pybullet quadrotor in lockstep with ``clock``; ``mavsdk``: a PX4 autopilot at ``url``
+    (default ``link.url``), real, SITL or ``flowdrone sim-vehicle``."""
+    if backend == "mavsdk":
+        from flowdrone_app.backends.mavsdk_vehicle import MavsdkVehicle
+
+        return MavsdkVehicle(cfg, clock, mission.setpoint_enu_m, url=url)
     if backend == "sim":
         from sim.backend import SimVehicle
         from sim.build import mission_gust
@@ -40,8 +47,15 @@ def make_vehicle(
     raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
 
 
-def make_daq(spec: str, vehicle: VehicleBackend, clock: Clock, rng: np.random.Generator) -> DaqSource:
-    """``sim`` (the simulator's synthetic MAST), ``mcc118[:ADDRESS]`` (the HAT), ``replay:FILE``."""
+def make_daq(
+    spec: str,
+    vehicle: VehicleBackend,
+    clock: Clock,
+    rng: np.random.Generator,
+    mast_url: str = "udp://127.0.0.1:14600",
+) -> DaqSource:
+    """``sim`` (the simulator's synthetic MAST), ``udp[:HOST:PORT]`` (the MAST side channel of
+    ``flowdrone sim-vehicle``, default ``mast_url``), ``mcc118[:ADDRESS]`` (the HAT), ``replay:FILE``."""
     from pathlib import Path
 
     from flowdrone_app.backends.daq import ReplayDaq
@@ -53,6 +67,10 @@ def make_daq(spec: str, vehicle: VehicleBackend, clock: Clock, rng: np.random.Ge
         from sim.daq import SimDaq
 
         return SimDaq(vehicle, rng)  # type: ignore[arg-type]
+    if kind == "udp":
+        from flowdrone_app.backends.mast_link import UdpMastDaq
+
+        return UdpMastDaq.from_url(f"udp://{arg}" if arg else mast_url, clock)
     if kind == "mcc118":
         from flowdrone_app.backends.daq_mcc118 import Mcc118Daq
 

@@ -42,3 +42,7 @@ class VehicleBackend(Protocol):
         """Ground-truth wind where the backend knows it (the simulator); None otherwise."""
 
     def hover_thrust_n(self) -> float: ...
+
+    def emergency_stop(self, reason: str) -> None:
+        """Stop commanding and make the vehicle safe (real: Hold, then land). Synchronous and
+        thread-safe: the loop watchdog calls it from its own thread while the event loop is stuck."""

@@ -219,8 +219,32 @@ class MissionConfig(_Strict):
         return self.calm_time_s + self.gust_time_s
 
 
+class LinkConfig(_Strict):
+    """The companion computer's link to the autopilot (``--backend mavsdk``) and its safety margins."""
+
+    url: str = Field(
+        "udpin://0.0.0.0:14540",
+        description="MAVSDK connection URL (PX4 SITL's offboard port; serial:///dev/...)",
+    )
+    mast_url: str = Field(
+        "udp://127.0.0.1:14600",
+        description="where the MAST samples arrive from a simulated vehicle (--daq udp)",
+    )
+    connect_timeout_s: Positive = Field(10.0, description="wait this long for an autopilot's heartbeat")
+    ready_timeout_s: Positive = Field(15.0, description="wait this long for health (position, home, armable)")
+    takeoff_timeout_s: Positive = Field(20.0, description="reach the hover point within this")
+    land_timeout_s: Positive = Field(30.0, description="be on the ground and disarmed within this")
+    hover_tolerance_m: Positive = Field(0.15, description="how close to the hover point offboard may start")
+    stall_margin_s: Positive = Field(
+        0.1, description="a control tick later than its deadline by this stops offboard (Hold) and lands"
+    )
+    link_lost_s: Positive = Field(0.5, description="telemetry older than this: the link is lost")
+    telemetry_rate_hz: Positive = Field(50.0, description="rate asked of the autopilot for state telemetry")
+
+
 class FlowdroneConfig(_Strict):
     vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
     mission: MissionConfig = Field(default_factory=MissionConfig)
+    link: LinkConfig = Field(default_factory=LinkConfig)

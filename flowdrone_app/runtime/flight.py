@@ -17,13 +17,60 @@ from typing import Any, Protocol
 import numpy as np
 
 from flowdrone_app.backends.vehicle import VehicleBackend
-from flowdrone_app.core.controllers import FlightController
+from flowdrone_app.core.controllers import ControlOutput, FlightController
 from flowdrone_app.core.metrics import AxisMetrics, axis_metrics
 from flowdrone_app.core.safety import CommandLimits, limit_command
-from flowdrone_app.core.types import NO_WIND_ESTIMATE, PositionSetpoint
+from flowdrone_app.core.types import (
+    NO_WIND_ESTIMATE,
+    PositionSetpoint,
+    RateThrustCommand,
+    VehicleState,
+    WindEstimate,
+)
 from flowdrone_app.runtime.clock import Clock
 from flowdrone_app.runtime.flight_log import FLUSH_PERIOD_S, FlightLog, make_row
 from flowdrone_app.runtime.sensing import SensingPipeline
+from flowdrone_app.runtime.watchdog import LoopWatchdog
+
+
+class LoopStalled(RuntimeError):
+    """The control loop missed its deadline by more than the margin; the vehicle was told to stop."""
+
+
+@dataclass(frozen=True)
+class LoopFault:
+    """A fault injected on purpose, for tests and drills: at mission time ``at_s`` the control loop
+    blocks its thread for ``for_s`` (a hung computation)."""
+
+    at_s: float
+    for_s: float
+
+    @classmethod
+    def parse(cls, text: str) -> LoopFault:
+        """``stall@T:S``: stall for S seconds at mission time T."""
+        kind, _, rest = text.partition("@")
+        at, _, dur = rest.partition(":")
+        try:
+            fault = cls(float(at), float(dur))
+        except ValueError:
+            fault = None
+        if kind != "stall" or fault is None or fault.at_s < 0 or fault.for_s <= 0:
+            raise ValueError(f"--inject-fault {text!r}: expected stall@T:S (seconds, e.g. stall@10:1.5)")
+        return fault
+
+
+class TickHook(Protocol):
+    def __call__(
+        self,
+        t_s: float,
+        state: VehicleState,
+        setpoint: PositionSetpoint,
+        out: ControlOutput,
+        command: RateThrustCommand,
+        wind: WindEstimate,
+        wind_true: WindEstimate | None,
+        stats: LoopStats,
+    ) -> None: ...
 
 
 class Mission(Protocol):
@@ -70,6 +117,7 @@ class FlightResult:
     log_path: Path
     loop: dict[str, Any]
     sensing: dict[str, Any] | None = None
+    vehicle_events: list[dict[str, Any]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -84,6 +132,7 @@ class FlightResult:
             "log_path": str(self.log_path),
             "loop": self.loop,
             "sensing": self.sensing,
+            "vehicle_events": self.vehicle_events,
         }
 
 
@@ -105,6 +154,9 @@ async def _control_loop(
     overrun_margin_s: float,
     positions: list[np.ndarray],
     stats: LoopStats,
+    watchdog: LoopWatchdog | None,
+    fault: LoopFault | None,
+    on_tick: TickHook | None,
 ) -> float:
     dt_s = 1.0 / rate_hz
     n_ticks = round(mission.duration_s * rate_hz)
@@ -113,12 +165,21 @@ async def _control_loop(
     t0 = clock.now()
     if sensing is not None:
         sensing.start()
+    if watchdog is not None:
+        watchdog.start()
     t_s = 0.0
     for k in range(n_ticks):
         t_s = k * dt_s
         await clock.sleep_until(t0 + t_s)
+        if watchdog is not None:
+            if watchdog.tripped:
+                raise LoopStalled(f"{watchdog.tripped}; offboard stopped (Hold) and landing")
+            watchdog.kick()
         if not clock.virtual and clock.now() - (t0 + t_s) > overrun_margin_s:
             stats.overruns += 1
+        if fault is not None and t_s >= fault.at_s:
+            time.sleep(fault.for_s)  # the injected hang: blocks the event loop, as a real one would
+            fault = None
         c0 = time.perf_counter()
         state = await vehicle.read_state()
         setpoint = mission.setpoint(t_s)
@@ -151,6 +212,12 @@ async def _control_loop(
                 compute_us=compute_us,
             )
         )
+        if on_tick is not None:
+            on_tick(t_s, state, setpoint, out, command, wind, wind_true, stats)
+    if watchdog is not None:
+        watchdog.stop()
+        if watchdog.tripped:
+            raise LoopStalled(f"{watchdog.tripped}; offboard stopped (Hold) and landing")
     await vehicle.finish_mission()
     return t_s + dt_s
 
@@ -184,16 +251,25 @@ async def run_flight(
     seed: int,
     sensing: SensingPipeline | None = None,
     overrun_margin_s: float = 0.005,
+    stall_margin_s: float | None = None,
+    fault: LoopFault | None = None,
+    on_tick: TickHook | None = None,
 ) -> FlightResult:
     """Fly ``mission`` once; the vehicle must already be entered (``async with``).
 
     ``sensing`` (DAQ -> estimator) gives the controllers' wind each tick; without it, the backend's
-    ground truth where it has one (the simulator), else no wind estimate.
+    ground truth where it has one (the simulator), else no wind estimate. With a wall clock and
+    ``stall_margin_s``, a :class:`LoopWatchdog` thread calls the vehicle's ``emergency_stop`` when a tick
+    is later than its deadline by more than the margin (the flight then ends with :class:`LoopStalled`).
+    ``on_tick`` sees every tick's values (the telemetry snapshot for the dashboard and the server).
     """
     positions: list[np.ndarray] = []
     stats = LoopStats()
     done = asyncio.Event()
     wall0 = time.perf_counter()
+    watchdog = None
+    if stall_margin_s is not None and not clock.virtual:
+        watchdog = LoopWatchdog(1.0 / rate_hz, stall_margin_s, vehicle.emergency_stop)
 
     try:
         async with asyncio.TaskGroup() as tg:
@@ -211,10 +287,15 @@ async def run_flight(
                     overrun_margin_s=overrun_margin_s,
                     positions=positions,
                     stats=stats,
+                    watchdog=watchdog,
+                    fault=fault,
+                    on_tick=on_tick,
                 )
             )
             loop_task.add_done_callback(lambda _t: done.set())
     finally:
+        if watchdog is not None:
+            watchdog.stop()
         log.flush()
     sim_time_s = loop_task.result()
     wall_time_s = time.perf_counter() - wall0
@@ -231,4 +312,5 @@ async def run_flight(
         log_path=log.csv_path,
         loop=stats.summary(),
         sensing=sensing.summary() if sensing is not None else None,
+        vehicle_events=list(getattr(vehicle, "events", [])),
     )

@@ -1,0 +1,409 @@
+"""``MavsdkVehicle``: a PX4 autopilot (hardware, SITL, or ``flowdrone sim-vehicle``) through MAVSDK.
+
+The companion computer's side of the paper's setup: connect, wait for the autopilot and its health,
+arm, take off to the mission's hover point, start offboard, stream ``set_attitude_rate`` (body FRD,
+deg/s, thrust 0..1) at the control rate, then stop offboard (Hold), land and disarm.
+
+Frames are converted here, once: telemetry (NED position and velocity, NED/FRD attitude, FRD body
+rates) becomes the app's ENU/FLU :class:`VehicleState`; commands (FLU rad/s, thrust in N) become
+FRD deg/s and PX4's normalized thrust through the hover-thrust calibration
+(``vehicle.hover_thrust_norm``, ``VehicleConfig.thrust_n_to_norm``).
+
+Telemetry arrives on MAVSDK's own thread: its callbacks only store the newest sample with its
+arrival time (one attribute assignment each), so reading the state never waits and the age of the
+link is always known. Setpoints are sent with the plugin's synchronous call, which only queues a
+MAVLink message (no acknowledgement exists for setpoints), so a tick never waits on the executor.
+
+Safety at this edge:
+
+* MAVSDK re-sends the last setpoint every 50 ms by itself, so a dead control loop would keep the
+  vehicle flying a stale command. :meth:`emergency_stop` (thread-safe, synchronous: the loop
+  watchdog calls it from its own thread while the event loop is stalled) stops offboard, which puts
+  PX4 in Hold, and commands Land. ``__aexit__`` with an exception (a failed coroutine, Ctrl-C) does
+  the same.
+* Telemetry older than ``link.link_lost_s`` is a lost link: ``read_state`` raises (the flight
+  aborts; PX4's own offboard-loss failsafe takes over if the app cannot reach it).
+* If the autopilot leaves offboard by itself (its failsafe, a pilot taking over with the RC), the app
+  stops commanding and sends no mode change: whoever took over stays in charge.
+* Every refused command raises :class:`VehicleError` with MAVSDK's result code; nothing is swallowed.
+  Events (mode changes, link gaps, failsafes) are kept in :attr:`events` for the flight log.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import threading
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Self
+
+import numpy as np
+
+from flowdrone_app.backends.vehicle import VehicleError
+from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
+from flowdrone_app.core.frames import quat_ned_frd_to_enu_flu
+from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
+from flowdrone_app.runtime.clock import Clock
+
+log = logging.getLogger(__name__)
+
+URL_SCHEMES = ("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")
+
+
+def check_url(url: str) -> str:
+    """A MAVSDK connection URL, or ValueError naming what is wrong with it."""
+    if not url.startswith(URL_SCHEMES):
+        raise ValueError(
+            f"--url {url!r}: expected one of {', '.join(s + '...' for s in URL_SCHEMES)} "
+            "(e.g. udpin://0.0.0.0:14540 for PX4 SITL, serial:///dev/ttyAMA0:921600 for a Pixhawk)"
+        )
+    if not url.startswith("serial://"):
+        host, _, port = url.split("://", 1)[1].rpartition(":")
+        if not host:
+            raise ValueError(f"--url {url!r}: name the address, e.g. udpin://0.0.0.0:14540")
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"--url {url!r}: port {port!r} is not a UDP/TCP port number")
+    return url
+
+
+@dataclass(frozen=True, slots=True)
+class _Sample:
+    """One telemetry value and when it arrived (``time.monotonic()``)."""
+
+    value: Any
+    t_mono: float
+
+
+class MavsdkVehicle:
+    name = "mavsdk"
+
+    def __init__(
+        self,
+        cfg: FlowdroneConfig,
+        clock: Clock,
+        hover_point_enu_m: np.ndarray,
+        url: str | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.link = cfg.link
+        self.clock = clock
+        self.url = check_url(url or cfg.link.url)
+        self.hover_point_enu_m = np.asarray(hover_point_enu_m, dtype=float)
+        self._thrust_norm_per_n = cfg.vehicle.thrust_n_to_norm(1.0)
+        self._mavsdk: Any = None
+        self._system: Any = None
+        self._plugins: dict[str, Any] = {}
+        self._subscriptions: list[tuple[Any, Callable[[Any], None], Any]] = []
+        self._latest: dict[str, _Sample] = {}
+        self._t0_s = 0.0
+        self._offboard_active = False
+        self._in_air = False
+        self._stopped = threading.Event()  # emergency stop done: send nothing more
+        self._stop_lock = threading.Lock()
+        self.events: list[dict[str, Any]] = []
+        self.send_times_mono: list[float] = []  # every setpoint handed to MAVSDK (for the latency bench)
+        self._last_mode: str | None = None
+
+    # --- connection -----------------------------------------------------------------------------
+    async def __aenter__(self) -> Self:
+        try:
+            from mavsdk.asyncio import Configuration, Mavsdk
+            from mavsdk.component_type import ComponentType
+        except ImportError as exc:  # pragma: no cover - mavsdk is a dependency
+            raise VehicleError(f"the mavsdk package is not installed: {exc}") from exc
+        config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+        self._mavsdk = Mavsdk(config)
+        try:
+            await self._mavsdk.add_any_connection(self.url)
+        except Exception as exc:
+            self._destroy()
+            raise VehicleError(f"cannot open {self.url}: {exc}") from exc
+        system = await self._mavsdk.first_autopilot(timeout_s=self.link.connect_timeout_s)
+        if system is None:
+            self._destroy()
+            raise VehicleError(
+                f"no autopilot heard at {self.url} within {self.link.connect_timeout_s:.0f} s "
+                "(is PX4 / flowdrone sim-vehicle running and sending to this port?)"
+            )
+        self._system = system
+        self._event("connected", f"autopilot at {self.url}")
+        self._start_plugins()
+        return self
+
+    def _start_plugins(self) -> None:
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.offboard import OffboardAsync
+        from mavsdk.plugins.action import Action
+        from mavsdk.plugins.offboard import Offboard
+        from mavsdk.plugins.telemetry import Telemetry
+
+        raw = self._system._system  # the native System the synchronous plugins take
+        telemetry = Telemetry(raw)
+        self._plugins = {
+            "action": ActionAsync(self._system),
+            "offboard": OffboardAsync(self._system),
+            "action_sync": Action(raw),
+            "offboard_sync": Offboard(raw),
+            "telemetry": telemetry,
+        }
+        for name in (
+            "position_velocity_ned",
+            "attitude_quaternion",
+            "attitude_angular_velocity_body",
+            "flight_mode",
+            "armed",
+            "landed_state",
+            "health",
+        ):
+            self._subscribe(telemetry, name)
+
+    def _subscribe(self, telemetry: Any, name: str) -> None:
+        latest = self._latest
+
+        def on_value(value: Any, _user_data: Any = None) -> None:  # MAVSDK's thread
+            latest[name] = _Sample(value, time.monotonic())
+
+        handle = getattr(telemetry, f"subscribe_{name}")(on_value)
+        self._subscriptions.append((telemetry, getattr(telemetry, f"unsubscribe_{name}"), handle))
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        try:
+            if exc is not None and (self._offboard_active or self._in_air):
+                stopped = isinstance(exc, (KeyboardInterrupt, asyncio.CancelledError))
+                what = "interrupted" if stopped else "failed"
+                reason = f"flight {what}: {type(exc).__name__}: {exc}"
+                await asyncio.get_running_loop().run_in_executor(None, self.emergency_stop, reason)
+                await self._wait_landed(raise_on_timeout=False)
+        finally:
+            for _plugin, unsubscribe, handle in self._subscriptions:
+                try:
+                    unsubscribe(handle)
+                except Exception as err:  # shutting down: report, go on
+                    log.warning("unsubscribing telemetry failed: %s", err)
+            self._subscriptions.clear()
+            self._destroy()
+
+    def _destroy(self) -> None:
+        if self._mavsdk is not None:
+            self._mavsdk.destroy()
+            self._mavsdk = None
+
+    # --- telemetry ------------------------------------------------------------------------------
+    def _event(self, kind: str, text: str) -> None:
+        t = self.clock.now() - self._t0_s
+        self.events.append({"t_s": round(t, 3), "kind": kind, "text": text})
+        log.info("%s: %s", kind, text)
+
+    def _value(self, name: str) -> Any:
+        s = self._latest.get(name)
+        return None if s is None else s.value
+
+    def link_age_s(self) -> float:
+        """Seconds since the newest position or attitude telemetry (inf before any)."""
+        ages = [time.monotonic() - s.t_mono for k, s in self._latest.items() if k in _STATE_STREAMS]
+        return min(ages) if len(ages) == len(_STATE_STREAMS) else math.inf
+
+    def flight_mode(self) -> str:
+        mode = self._value("flight_mode")
+        return "UNKNOWN" if mode is None else mode.name
+
+    def _state_now(self) -> VehicleState:
+        pv = self._value("position_velocity_ned")
+        q = self._value("attitude_quaternion")
+        w = self._value("attitude_angular_velocity_body")
+        if pv is None or q is None or w is None:
+            raise VehicleError("no state telemetry yet (position, attitude, angular velocity)")
+        p, v = pv.position, pv.velocity
+        quat = quat_ned_frd_to_enu_flu(np.array([q.w, q.x, q.y, q.z]))
+        return VehicleState(
+            t_s=self.clock.now() - self._t0_s,
+            pos_enu_m=np.array([p.east_m, p.north_m, -p.down_m]),
+            vel_enu_m_s=np.array([v.east_m_s, v.north_m_s, -v.down_m_s]),
+            quat_enu_flu=quat,
+            rate_flu_rad_s=np.array([w.roll_rad_s, -w.pitch_rad_s, -w.yaw_rad_s]),
+        )
+
+    async def read_state(self) -> VehicleState:
+        age = self.link_age_s()
+        if age > self.link.link_lost_s:
+            self._event("link-lost", f"no telemetry for {age:.2f} s (limit {self.link.link_lost_s} s)")
+            raise VehicleError(f"link lost: no telemetry from {self.url} for {age:.2f} s")
+        mode = self.flight_mode()
+        if mode != self._last_mode:
+            self._event("mode", f"flight mode {mode}")
+            self._last_mode = mode
+        if self._offboard_active and mode not in ("OFFBOARD", "UNKNOWN"):
+            self._offboard_active = False  # not ours any more: whoever took over stays in charge
+            self._event("left-offboard", f"the autopilot left offboard for {mode}")
+            raise VehicleError(f"the autopilot left offboard (now {mode}): the app no longer commands it")
+        return self._state_now()
+
+    # --- the mission ----------------------------------------------------------------------------
+    async def _until(
+        self, what: str, ok: Callable[[], bool], timeout_s: float, why: Callable[[], str]
+    ) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not ok():
+            if time.monotonic() > deadline:
+                raise VehicleError(f"{what}: not reached within {timeout_s:.0f} s ({why()})")
+            await asyncio.sleep(0.02)
+
+    async def _action(self, what: str, call: Awaitable[Any]) -> None:
+        from mavsdk.plugins.action import ActionError
+
+        try:
+            await call
+        except ActionError as exc:
+            raise VehicleError(f"{what} refused by the autopilot: {exc.result.name}") from exc
+        self._event("action", what)
+
+    def _health_problems(self) -> str:
+        h = self._value("health")
+        if h is None:
+            return "no health telemetry"
+        missing = [
+            label
+            for label, ok in (
+                ("local position", h.is_local_position_ok),
+                ("home position", h.is_home_position_ok),
+                ("armable", h.is_armable),
+            )
+            if not ok
+        ]
+        return ", ".join(f"not {m}" for m in missing)
+
+    async def start_mission(self) -> None:
+        """Health, arm, take off to the hover point, initial setpoint, offboard."""
+        from mavsdk.plugins.offboard import AttitudeRate, OffboardError
+        from mavsdk.plugins.telemetry import LandedState
+
+        link = self.link
+        await self._until(
+            "autopilot ready",
+            lambda: not self._health_problems(),
+            link.ready_timeout_s,
+            self._health_problems,
+        )
+        loop = asyncio.get_running_loop()
+        for setter in ("set_rate_position_velocity_ned", "set_rate_attitude_quaternion"):
+            try:  # a faster stream is asked for, not required: the default rate still flies
+                call = getattr(self._plugins["telemetry"], setter)
+                await loop.run_in_executor(None, call, link.telemetry_rate_hz)
+            except Exception as exc:  # reported, not fatal
+                self._event("warning", f"{setter}({link.telemetry_rate_hz:.0f} Hz) refused: {exc}")
+        altitude_m = float(self.hover_point_enu_m[2])
+        await self._action(
+            f"set takeoff altitude {altitude_m:.2f} m",
+            self._plugins["action"].set_takeoff_altitude(altitude_m),
+        )
+        await self._action("arm", self._plugins["action"].arm())
+        self._in_air = True  # from here on, leaving means landing
+        await self._action("takeoff", self._plugins["action"].takeoff())
+
+        def at_hover() -> bool:
+            st = self._state_now()
+            landed = self._value("landed_state")
+            return (
+                landed == LandedState.IN_AIR
+                and float(np.linalg.norm(st.pos_enu_m - self.hover_point_enu_m)) < link.hover_tolerance_m
+                and float(np.linalg.norm(st.vel_enu_m_s)) < 0.2
+            )
+
+        def where() -> str:
+            st = self._state_now()
+            return f"at {np.round(st.pos_enu_m, 2).tolist()} m ENU, {self.flight_mode()}"
+
+        await self._until("hover point", at_hover, link.takeoff_timeout_s, where)
+        hover = AttitudeRate(0.0, 0.0, 0.0, self.cfg.vehicle.hover_thrust)
+        try:
+            self._plugins["offboard_sync"].set_attitude_rate(hover)  # a setpoint first, or NO_SETPOINT_SET
+            await self._plugins["offboard"].start()
+        except OffboardError as exc:
+            raise VehicleError(f"offboard start refused by the autopilot: {exc.result.name}") from exc
+        self._offboard_active = True
+        self._t0_s = self.clock.now()
+        self._event("offboard", "offboard started: the controller under test is in charge")
+
+    async def send(self, command: RateThrustCommand) -> None:
+        from mavsdk.plugins.offboard import AttitudeRate, OffboardError
+
+        if self._stopped.is_set() or not self._offboard_active:
+            return  # stopped for safety, or someone else is in charge: send nothing
+        r = command.rate_flu_rad_s.tolist()
+        thrust = min(max(command.thrust_n * self._thrust_norm_per_n, 0.0), 1.0)
+        setpoint = AttitudeRate(math.degrees(r[0]), -math.degrees(r[1]), -math.degrees(r[2]), thrust)
+        try:
+            self._plugins["offboard_sync"].set_attitude_rate(setpoint)
+        except OffboardError as exc:
+            raise VehicleError(f"setpoint refused by MAVSDK: {exc.result.name}") from exc
+        self.send_times_mono.append(time.monotonic())
+
+    async def finish_mission(self) -> None:
+        """Stop offboard (Hold), land, wait for the ground and disarm."""
+        from mavsdk.plugins.offboard import OffboardError
+
+        if self._offboard_active:
+            self._offboard_active = False
+            try:
+                await self._plugins["offboard"].stop()
+            except OffboardError as exc:
+                raise VehicleError(f"offboard stop (Hold) refused: {exc.result.name}") from exc
+            self._event("offboard", "offboard stopped: Hold")
+        await self._action("land", self._plugins["action"].land())
+        await self._wait_landed(raise_on_timeout=True)
+
+    async def _wait_landed(self, raise_on_timeout: bool) -> None:
+        armed = lambda: self._value("armed")  # noqa: E731
+        try:
+            await self._until(
+                "landed and disarmed",
+                lambda: armed() is False,
+                self.link.land_timeout_s,
+                lambda: f"{self.flight_mode()}, armed {armed()}",
+            )
+        except VehicleError:
+            if raise_on_timeout:
+                raise
+            self._event("warning", "not confirmed landed and disarmed before leaving")
+            return
+        self._in_air = False
+        self._event("landed", "on the ground, disarmed")
+
+    def emergency_stop(self, reason: str) -> None:
+        """Stop offboard (PX4 Hold) and land, now; synchronous and thread-safe (the watchdog's thread).
+        Sends nothing more afterwards. Failures are logged with MAVSDK's result, not raised."""
+        with self._stop_lock:
+            if self._stopped.is_set():
+                return
+            self._stopped.set()
+        self._event("emergency-stop", reason)
+        offboard, action = self._plugins.get("offboard_sync"), self._plugins.get("action_sync")
+        if offboard is None or action is None:
+            return
+        if self._offboard_active:
+            self._offboard_active = False
+            try:
+                offboard.stop()
+                self._event("offboard", "offboard stopped: Hold")
+            except Exception as exc:  # the land below still matters
+                self._event("error", f"offboard stop (Hold) failed: {exc}")
+        try:
+            action.land()
+            self._event("action", "land")
+        except Exception as exc:  # nothing else left to try from here
+            self._event("error", f"land failed: {exc}; the autopilot's failsafe is in charge")
+
+    def true_wind(self) -> WindEstimate | None:
+        return None  # a real vehicle does not know the wind; the MAST does
+
+    def hover_thrust_n(self) -> float:
+        return self.cfg.vehicle.mass_kg * GRAVITY_M_S2
+
+
+_STATE_STREAMS = ("position_velocity_ned", "attitude_quaternion", "attitude_angular_velocity_body")
