@@ -6,15 +6,18 @@ import asyncio
 import contextlib
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
+from rich.console import Console
 
 from flowdrone_app.backends.daq import DaqRecorder, DaqSource
 from flowdrone_app.backends.factory import make_daq, make_vehicle
 from flowdrone_app.backends.vehicle import VehicleBackend
+from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
 from flowdrone_app.core.aero import DragModel
 from flowdrone_app.core.controllers import (
@@ -29,12 +32,27 @@ from flowdrone_app.runtime.clock import Clock, VirtualClock, WallClock
 from flowdrone_app.runtime.flight import FlightResult, LoopFault, TickHook, run_flight
 from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.flight_log import FlightLog
+from flowdrone_app.runtime.telemetry import TelemetryHub
 from flowdrone_app.runtime.sensing import SensingPipeline
 from flowdrone_app.sensing.estimator import SpeedAngleModel, WindEstimator
 from missions.hover_gust import HoverGustMission
 
 CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward")
 MISSIONS = ("hover-gust",)
+
+
+@dataclass(frozen=True)
+class TelemetryOptions:
+    """Who watches the flight live: the terminal dashboard, the web server (read-only), or both."""
+
+    dashboard: Console | None = None  # draw the dashboard on this console
+    serve: tuple[str, int] | None = None  # (host, port) of the live telemetry server
+    on_serving: Callable[[str], None] | None = None  # told the server's URL once it listens
+    dashboard_hz: float = 10.0
+
+    @property
+    def any(self) -> bool:
+        return self.dashboard is not None or self.serve is not None
 
 
 class FlightError(RuntimeError):
@@ -168,9 +186,62 @@ def build_sensing(
     return daq, SensingPipeline(daq, estimator, recorder)
 
 
-async def fly(req: FlightRequest, cfg: FlowdroneConfig, on_tick: TickHook | None = None) -> FlightResult:
-    """Fly one mission and return its result; the flight log is written as it goes. ``on_tick`` sees
-    every control tick (the dashboard's and the server's telemetry)."""
+def _telemetry_hook(
+    req: FlightRequest,
+    cfg: FlowdroneConfig,
+    mission: HoverGustMission,
+    clock: Clock,
+    hub: TelemetryHub,
+    vehicle: VehicleBackend,
+    sensing: SensingPipeline | None,
+) -> TickHook:
+    """The control loop's tick -> one snapshot into ``hub``; never raises into the loop."""
+    from flowdrone_app.runtime.flight import axis_label
+    from flowdrone_app.runtime.telemetry import SnapshotBuilder
+
+    builder = SnapshotBuilder(
+        mission=mission.name,
+        controller=req.controller,
+        backend=vehicle.name,
+        duration_s=mission.duration_s,
+        rate_hz=cfg.sim.control_rate_hz,
+        gust_axis_enu=tuple(mission.gust_axis_enu.tolist()),
+        metrics_axis=axis_label(mission.gust_axis_enu),
+        link_lost_after_s=cfg.link.link_lost_s,
+        clock=clock.now if clock.virtual else time.perf_counter,
+    )
+    link_age = getattr(vehicle, "link_age_s", None)
+    errors = [0]
+
+    def on_tick(t_s, state, setpoint, out, command, wind, wind_true, stats) -> None:
+        try:
+            hub.publish(
+                builder.update(
+                    t_s,
+                    mission.phase(t_s),
+                    state,
+                    setpoint,
+                    out,
+                    command,
+                    wind,
+                    wind_true,
+                    sensing.last_volts if sensing is not None else None,
+                    stats,
+                    link_age() if link_age is not None else None,
+                    sensing.stats if sensing is not None else None,
+                )
+            )
+        except Exception:  # telemetry must never stop the flight
+            errors[0] += 1
+
+    return on_tick
+
+
+async def fly(
+    req: FlightRequest, cfg: FlowdroneConfig, telemetry: TelemetryOptions | None = None
+) -> FlightResult:
+    """Fly one mission and return its result; the flight log is written as it goes. ``telemetry``:
+    the live dashboard and web server, fed one snapshot per control tick."""
     t0 = time.perf_counter()
     mission = build_mission(req.mission, cfg)
     controller = build_controller(req.controller, cfg, req.policy)
@@ -204,8 +275,13 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig, on_tick: TickHook | None
     def aborted(error: str) -> dict[str, object]:
         return {"aborted": True, "error": error, "vehicle_events": list(getattr(vehicle, "events", []))}
 
+    telemetry = telemetry or TelemetryOptions()
+    hub = TelemetryHub() if telemetry.any else None
+    dashboard: asyncio.Task[None] | None = None
     try:
         async with contextlib.AsyncExitStack() as stack:
+            if hub is not None and telemetry.serve is not None:  # a port in use fails before any flying
+                await _start_server(stack, hub, telemetry, {"log_path": str(log.csv_path), "seed": req.seed})
             vehicle = await stack.enter_async_context(
                 make_vehicle(req.backend, cfg, mission, clock, vehicle_rng, url=req.url)
             )
@@ -213,6 +289,10 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig, on_tick: TickHook | None
             if built is not None:
                 daq, sensing = built
                 await stack.enter_async_context(daq)
+            on_tick = None
+            if hub is not None:
+                on_tick = _telemetry_hook(req, cfg, mission, clock, hub, vehicle, sensing)
+                dashboard = _start_dashboard(hub, telemetry)
             result = await run_flight(
                 vehicle=vehicle,
                 controller=controller,
@@ -228,16 +308,21 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig, on_tick: TickHook | None
                 on_tick=on_tick,
             )
         result.wall_time_s = time.perf_counter() - t0
+        await _end_telemetry(hub, dashboard)
     except (KeyboardInterrupt, asyncio.CancelledError):
+        await _end_telemetry(hub, dashboard)
         if sensing is not None:
             sensing.close()
         log.close(aborted("interrupted (Ctrl-C)"))
         raise
     except Exception as exc:
+        await _end_telemetry(hub, dashboard)
         cause = _root_cause(exc)
         if sensing is not None:
             sensing.close()
         log.close(aborted(f"{type(cause).__name__}: {cause}"))
+        if isinstance(cause, ConfigError):  # bad usage found on the way (a port in use): exit 2, not 1
+            raise cause from exc
         raise FlightError(f"flight aborted: {type(cause).__name__}: {cause}", log.csv_path) from exc
     if sensing is not None:
         sensing.close()
@@ -245,5 +330,41 @@ async def fly(req: FlightRequest, cfg: FlowdroneConfig, on_tick: TickHook | None
     return result
 
 
-def fly_sync(req: FlightRequest, cfg: FlowdroneConfig) -> FlightResult:
-    return asyncio.run(fly(req, cfg))
+async def _start_server(
+    stack: contextlib.AsyncExitStack, hub: TelemetryHub, telemetry: TelemetryOptions, info: dict[str, object]
+) -> None:
+    from flowdrone_app.ui.server import serve
+
+    assert telemetry.serve is not None
+    host, port = telemetry.serve
+    try:
+        server = await stack.enter_async_context(serve(hub, host, port, flight_info=info))
+    except OSError as exc:
+        raise ConfigError(f"--serve {host}:{port}: cannot listen there: {exc.strerror or exc}") from None
+    if telemetry.on_serving is not None:
+        telemetry.on_serving(server.url)
+
+
+def _start_dashboard(hub: TelemetryHub, telemetry: TelemetryOptions) -> asyncio.Task[None] | None:
+    if telemetry.dashboard is None:
+        return None
+    from flowdrone_app.ui.dashboard import run_dashboard
+
+    return asyncio.create_task(run_dashboard(hub, telemetry.dashboard, refresh_hz=telemetry.dashboard_hz))
+
+
+async def _end_telemetry(hub: TelemetryHub | None, dashboard: asyncio.Task[None] | None) -> None:
+    """The flight is over: the dashboard draws its last frame and stops, stream clients are told."""
+    if hub is not None:
+        hub.close()
+    if dashboard is not None and not dashboard.done():
+        try:
+            await asyncio.wait_for(dashboard, 2.0)
+        except (TimeoutError, asyncio.CancelledError):
+            dashboard.cancel()
+
+
+def fly_sync(
+    req: FlightRequest, cfg: FlowdroneConfig, telemetry: TelemetryOptions | None = None
+) -> FlightResult:
+    return asyncio.run(fly(req, cfg, telemetry))

@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from flowdrone_app import __version__
-from flowdrone_app.app import CONTROLLERS, MISSIONS, FlightError, FlightRequest, fly_sync
+from flowdrone_app.app import CONTROLLERS, MISSIONS, FlightError, FlightRequest, TelemetryOptions, fly_sync
 from flowdrone_app.backends.factory import BACKENDS
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.config.loader import ConfigError, load_config
@@ -24,6 +24,7 @@ from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.flight import LoopFault
 from flowdrone_app.sensing.calibration import CalibrationError
 from flowdrone_app.sensing.sensor_model import SensorModelError
+from flowdrone_app.ui.dashboard import should_show
 
 # The paper's Table I (hardware, mean over 10 flights), for reference next to each result.
 PAPER_TABLE_I = {
@@ -73,6 +74,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fly.add_argument("--realtime", action="store_true", help="fly the simulator in wall-clock time")
     fly.add_argument(
+        "--no-dashboard",
+        action="store_true",
+        help="no live terminal dashboard (off anyway when not a terminal)",
+    )
+    fly.add_argument(
+        "--serve",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="HOST:PORT",
+        help="serve live telemetry (read-only): a page, /api/status and a WebSocket at /api/stream "
+        "(default 127.0.0.1:8080)",
+    )
+    fly.add_argument(
         "--wind-source",
         choices=("sensor", "truth"),
         default="sensor",
@@ -82,8 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--daq",
         default=None,
         metavar="SPEC",
-        help="sim (default with --backend sim), udp[:HOST:PORT] (default with --backend mavsdk: the MAST side "
-        "channel of flowdrone sim-vehicle), mcc118[:ADDRESS] (the HAT on the Pi), replay:FILE.daq.npy, none",
+        help="sim (default with --backend sim), udp[:HOST:PORT] (default with --backend mavsdk: the MAST "
+        "side channel of flowdrone sim-vehicle), mcc118[:ADDRESS] (the HAT on the Pi), replay:FILE.daq.npy, none",
     )
     fly.add_argument(
         "--inject-fault",
@@ -181,6 +196,17 @@ def _metrics_table(result: dict, console: Console) -> None:
     console.print(f"flight log: {result['log_path']}")
 
 
+def _serve_address(text: str | None) -> tuple[str, int] | None:
+    if text is None:
+        return None
+    from flowdrone_app.ui.server import parse_host_port
+
+    try:
+        return parse_host_port(text or None)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def _parse_fault(text: str | None) -> LoopFault | None:
     if text is None:
         return None
@@ -227,7 +253,12 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     console = Console(stderr=args.json)
-    result = fly_sync(req, cfg)
+    telemetry = TelemetryOptions(
+        dashboard=console if should_show(console, args.no_dashboard) else None,
+        serve=_serve_address(args.serve),
+        on_serving=lambda url: console.print(f"live telemetry: {url} (read-only)"),
+    )
+    result = fly_sync(req, cfg, telemetry)
     out = result.as_dict()
     out["wind_source"] = req.wind_source
     if args.plot is not None:

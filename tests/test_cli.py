@@ -128,3 +128,30 @@ def test_console_script_runs(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["controller"] == "baseline"
+
+
+def test_fly_serves_live_telemetry_and_refuses_a_bad_address(tmp_path, capsys):
+    import socket
+
+    from flowdrone_app.cli import main
+
+    base = ["fly", "--log-dir", str(tmp_path), "--no-dashboard", "--daq", "none"]
+    assert main([*base, "--serve", "nowhere:http"]) == 2
+    assert "--serve" in capsys.readouterr().err
+    with socket.socket() as busy:  # a port in use fails before anything flies, exit 2, naming it
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        assert main([*base, "--serve", f"127.0.0.1:{port}"]) == 2
+    assert f"127.0.0.1:{port}" in capsys.readouterr().err
+
+
+def test_mavsdk_options_are_checked_before_flying(tmp_path, capsys):
+    from flowdrone_app.cli import main
+
+    assert main(["fly", "--log-dir", str(tmp_path), "--url", "udpin://0.0.0.0:14540"]) == 2
+    assert "only --backend mavsdk" in capsys.readouterr().err
+    assert main(["fly", "--backend", "mavsdk", "--log-dir", str(tmp_path), "--url", "udp://:14540"]) == 2
+    assert "expected one of" in capsys.readouterr().err
+    assert main(["fly", "--log-dir", str(tmp_path), "--inject-fault", "stall"]) == 2
+    assert "stall@T:S" in capsys.readouterr().err

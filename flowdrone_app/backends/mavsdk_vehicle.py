@@ -36,7 +36,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self
@@ -51,6 +51,8 @@ from flowdrone_app.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
 
+OFFBOARD_PRESTREAM_S = 0.5  # hover setpoints streamed before offboard is asked for
+HOVER_SETTLE_S = 1.0  # at the hover point and still for this long before offboard starts
 URL_SCHEMES = ("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")
 
 
@@ -115,6 +117,7 @@ class MavsdkVehicle:
             from mavsdk.component_type import ComponentType
         except ImportError as exc:  # pragma: no cover - mavsdk is a dependency
             raise VehicleError(f"the mavsdk package is not installed: {exc}") from exc
+        _route_mavsdk_log()
         config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(config)
         try:
@@ -135,21 +138,15 @@ class MavsdkVehicle:
         return self
 
     def _start_plugins(self) -> None:
-        from mavsdk.asyncio.plugins.action import ActionAsync
-        from mavsdk.asyncio.plugins.offboard import OffboardAsync
         from mavsdk.plugins.action import Action
         from mavsdk.plugins.offboard import Offboard
         from mavsdk.plugins.telemetry import Telemetry
 
-        raw = self._system._system  # the native System the synchronous plugins take
+        # one instance of each plugin (MAVSDK's asyncio wrappers would make their own, and offboard's
+        # "setpoint set" is per instance); blocking calls go to the executor through _blocking()
+        raw = self._system._system  # the native System the plugins take
         telemetry = Telemetry(raw)
-        self._plugins = {
-            "action": ActionAsync(self._system),
-            "offboard": OffboardAsync(self._system),
-            "action_sync": Action(raw),
-            "offboard_sync": Offboard(raw),
-            "telemetry": telemetry,
-        }
+        self._plugins = {"action": Action(raw), "offboard": Offboard(raw), "telemetry": telemetry}
         for name in (
             "position_velocity_ned",
             "attitude_quaternion",
@@ -160,6 +157,10 @@ class MavsdkVehicle:
             "health",
         ):
             self._subscribe(telemetry, name)
+
+    async def _blocking(self, call: Callable[..., Any], *args: Any) -> Any:
+        """A MAVSDK call that waits for the autopilot's answer, off the event loop."""
+        return await asyncio.get_running_loop().run_in_executor(None, call, *args)
 
     def _subscribe(self, telemetry: Any, name: str) -> None:
         latest = self._latest
@@ -254,11 +255,11 @@ class MavsdkVehicle:
                 raise VehicleError(f"{what}: not reached within {timeout_s:.0f} s ({why()})")
             await asyncio.sleep(0.02)
 
-    async def _action(self, what: str, call: Awaitable[Any]) -> None:
+    async def _action(self, what: str, name: str, *args: Any) -> None:
         from mavsdk.plugins.action import ActionError
 
         try:
-            await call
+            await self._blocking(getattr(self._plugins["action"], name), *args)
         except ActionError as exc:
             raise VehicleError(f"{what} refused by the autopilot: {exc.result.name}") from exc
         self._event("action", what)
@@ -290,30 +291,32 @@ class MavsdkVehicle:
             link.ready_timeout_s,
             self._health_problems,
         )
-        loop = asyncio.get_running_loop()
         for setter in ("set_rate_position_velocity_ned", "set_rate_attitude_quaternion"):
             try:  # a faster stream is asked for, not required: the default rate still flies
-                call = getattr(self._plugins["telemetry"], setter)
-                await loop.run_in_executor(None, call, link.telemetry_rate_hz)
+                await self._blocking(getattr(self._plugins["telemetry"], setter), link.telemetry_rate_hz)
             except Exception as exc:  # reported, not fatal
                 self._event("warning", f"{setter}({link.telemetry_rate_hz:.0f} Hz) refused: {exc}")
         altitude_m = float(self.hover_point_enu_m[2])
-        await self._action(
-            f"set takeoff altitude {altitude_m:.2f} m",
-            self._plugins["action"].set_takeoff_altitude(altitude_m),
-        )
-        await self._action("arm", self._plugins["action"].arm())
+        await self._action(f"set takeoff altitude {altitude_m:.2f} m", "set_takeoff_altitude", altitude_m)
+        await self._action("arm", "arm")
         self._in_air = True  # from here on, leaving means landing
-        await self._action("takeoff", self._plugins["action"].takeoff())
+        await self._action("takeoff", "takeoff")
 
-        def at_hover() -> bool:
+        settled_since: list[float] = []
+
+        def at_hover() -> bool:  # near the hover point and still, for HOVER_SETTLE_S
             st = self._state_now()
-            landed = self._value("landed_state")
-            return (
-                landed == LandedState.IN_AIR
+            here = (
+                self._value("landed_state") == LandedState.IN_AIR
                 and float(np.linalg.norm(st.pos_enu_m - self.hover_point_enu_m)) < link.hover_tolerance_m
-                and float(np.linalg.norm(st.vel_enu_m_s)) < 0.2
+                and float(np.linalg.norm(st.vel_enu_m_s)) < 0.1
             )
+            if not here:
+                settled_since.clear()
+                return False
+            if not settled_since:
+                settled_since.append(time.monotonic())
+            return time.monotonic() - settled_since[0] >= HOVER_SETTLE_S
 
         def where() -> str:
             st = self._state_now()
@@ -322,8 +325,11 @@ class MavsdkVehicle:
         await self._until("hover point", at_hover, link.takeoff_timeout_s, where)
         hover = AttitudeRate(0.0, 0.0, 0.0, self.cfg.vehicle.hover_thrust)
         try:
-            self._plugins["offboard_sync"].set_attitude_rate(hover)  # a setpoint first, or NO_SETPOINT_SET
-            await self._plugins["offboard"].start()
+            # a setpoint first (else NO_SETPOINT_SET), and a stream of it (MAVSDK repeats it at 20 Hz)
+            # before asking: PX4 accepts offboard only while setpoints arrive above 2 Hz
+            self._plugins["offboard"].set_attitude_rate(hover)
+            await asyncio.sleep(OFFBOARD_PRESTREAM_S)
+            await self._blocking(self._plugins["offboard"].start)
         except OffboardError as exc:
             raise VehicleError(f"offboard start refused by the autopilot: {exc.result.name}") from exc
         self._offboard_active = True
@@ -339,7 +345,7 @@ class MavsdkVehicle:
         thrust = min(max(command.thrust_n * self._thrust_norm_per_n, 0.0), 1.0)
         setpoint = AttitudeRate(math.degrees(r[0]), -math.degrees(r[1]), -math.degrees(r[2]), thrust)
         try:
-            self._plugins["offboard_sync"].set_attitude_rate(setpoint)
+            self._plugins["offboard"].set_attitude_rate(setpoint)
         except OffboardError as exc:
             raise VehicleError(f"setpoint refused by MAVSDK: {exc.result.name}") from exc
         self.send_times_mono.append(time.monotonic())
@@ -351,11 +357,11 @@ class MavsdkVehicle:
         if self._offboard_active:
             self._offboard_active = False
             try:
-                await self._plugins["offboard"].stop()
+                await self._blocking(self._plugins["offboard"].stop)
             except OffboardError as exc:
                 raise VehicleError(f"offboard stop (Hold) refused: {exc.result.name}") from exc
             self._event("offboard", "offboard stopped: Hold")
-        await self._action("land", self._plugins["action"].land())
+        await self._action("land", "land")
         await self._wait_landed(raise_on_timeout=True)
 
     async def _wait_landed(self, raise_on_timeout: bool) -> None:
@@ -383,7 +389,7 @@ class MavsdkVehicle:
                 return
             self._stopped.set()
         self._event("emergency-stop", reason)
-        offboard, action = self._plugins.get("offboard_sync"), self._plugins.get("action_sync")
+        offboard, action = self._plugins.get("offboard"), self._plugins.get("action")
         if offboard is None or action is None:
             return
         if self._offboard_active:
@@ -404,6 +410,29 @@ class MavsdkVehicle:
 
     def hover_thrust_n(self) -> float:
         return self.cfg.vehicle.mass_kg * GRAVITY_M_S2
+
+
+_mavsdk_log = logging.getLogger("flowdrone.mavsdk")
+_log_routed = False
+
+
+def _route_mavsdk_log() -> None:
+    """MAVSDK's own log (it prints to stdout by default) into Python logging, once per process."""
+    global _log_routed
+    if _log_routed:
+        return
+    from mavsdk.logging import LogLevel, log_subscribe
+
+    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO}
+
+    def on_log(level: Any, message: str, file: str | None, line: int) -> bool:  # MAVSDK's threads
+        _mavsdk_log.log(
+            levels.get(level, logging.WARNING if level == LogLevel.WARN else logging.ERROR), message
+        )
+        return True  # handled: no default printing
+
+    log_subscribe(on_log)
+    _log_routed = True
 
 
 _STATE_STREAMS = ("position_velocity_ned", "attitude_quaternion", "attitude_angular_velocity_body")

@@ -234,7 +234,7 @@ class LinkConfig(_Strict):
     ready_timeout_s: Positive = Field(15.0, description="wait this long for health (position, home, armable)")
     takeoff_timeout_s: Positive = Field(20.0, description="reach the hover point within this")
     land_timeout_s: Positive = Field(30.0, description="be on the ground and disarmed within this")
-    hover_tolerance_m: Positive = Field(0.15, description="how close to the hover point offboard may start")
+    hover_tolerance_m: Positive = Field(0.10, description="how close to the hover point offboard may start")
     stall_margin_s: Positive = Field(
         0.1, description="a control tick later than its deadline by this stops offboard (Hold) and lands"
     )

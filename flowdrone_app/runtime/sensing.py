@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 
 from flowdrone_app.backends.daq import DaqRecorder, DaqSource
 from flowdrone_app.core.types import VehicleState, WindEstimate
@@ -34,6 +35,7 @@ class SensingPipeline:
         self.estimator = estimator
         self.recorder = recorder
         self.stats = SensingStats()
+        self.last_volts: np.ndarray | None = None  # the newest sample's five voltages (telemetry)
 
     def start(self) -> None:
         self.daq.start()
@@ -48,6 +50,8 @@ class SensingPipeline:
         else:
             self.stats.blocks += 1
             self.stats.samples += block.n
+            if block.n:
+                self.last_volts = block.volts[-1]
             if self.recorder is not None:
                 self.recorder.append(block)
             try:

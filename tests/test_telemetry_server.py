@@ -1,0 +1,549 @@
+"""Live telemetry: the snapshot builder, the hub, and the read-only web server (in-process with
+pytest-aiohttp, on loopback with a real server, and the page in a real headless Chromium)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import shutil
+import signal
+import tempfile
+import time
+from pathlib import Path
+
+import aiohttp
+import numpy as np
+import pytest
+from aiohttp import WSMsgType
+
+from flowdrone_app.core.controllers import ControlOutput
+from flowdrone_app.core.metrics import axis_metrics
+from flowdrone_app.core.px4_control import Px4Output
+from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
+from flowdrone_app.runtime.telemetry import (
+    SCHEMA_VERSION,
+    SNAPSHOT_FIELDS,
+    SnapshotBuilder,
+    TelemetryHub,
+    TelemetrySnapshot,
+    horizontal_speed_dir,
+)
+from flowdrone_app.ui.demo import SyntheticFlight, publish_synthetic
+from flowdrone_app.ui.server import SOCKETS_KEY, make_app, parse_host_port, serve
+
+FLIGHT_INFO = {"mission": "hover-gust", "controller": "wind-aware", "backend": "synthetic", "seed": 7}
+
+
+def snapshots(n: int, **kw) -> list[TelemetrySnapshot]:
+    f = SyntheticFlight(**kw)
+    return [f.snapshot(k) for k in range(n)]
+
+
+@contextlib.asynccontextmanager
+async def publishing(hub: TelemetryHub, rate_hz: float = 40.0):
+    """A publisher task at ``rate_hz`` (the control loop's stand-in) for the body of the block."""
+    task = asyncio.create_task(
+        publish_synthetic(hub, SyntheticFlight(rate_hz=rate_hz), loop_forever=True, close=False)
+    )
+    try:
+        yield task
+    finally:
+        assert not task.done(), f"the publisher died: {task.exception() if task.done() else ''}"
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+# --- parse_host_port ------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [
+        (None, ("127.0.0.1", 8080)),
+        ("", ("127.0.0.1", 8080)),
+        ("9000", ("127.0.0.1", 9000)),
+        ("0", ("127.0.0.1", 0)),
+        (":9001", ("127.0.0.1", 9001)),
+        ("0.0.0.0:8081", ("0.0.0.0", 8081)),
+        ("localhost:80", ("localhost", 80)),
+        ("[::1]:8082", ("::1", 8082)),
+    ],
+)
+def test_parse_host_port(value, expected):
+    assert parse_host_port(value) == expected
+
+
+@pytest.mark.parametrize("bad", ["localhost", "host:port", "1.2.3.4:", "70000", "h:-1", "::1:80", "a:b:c"])
+def test_parse_host_port_names_the_bad_value(bad):
+    with pytest.raises(ValueError, match="--serve") as err:
+        parse_host_port(bad)
+    assert bad in str(err.value) or bad.split(":")[-1] in str(err.value)
+
+
+# --- the snapshot and its builder -----------------------------------------------------------------
+def test_snapshot_is_plain_and_strict_json():
+    s = snapshots(30)[-1]
+    d = s.as_dict()
+    assert tuple(d) == SNAPSHOT_FIELDS and d["schema_version"] == SCHEMA_VERSION
+    text = json.dumps(d, allow_nan=False)  # no NaN, no numpy
+    assert json.loads(text) == json.loads(s.to_json())
+    assert all(not isinstance(v, np.generic | np.ndarray) for v in d.values())
+    assert "hist_pos_err_m" not in s.as_dict(history=False)
+    nan_snap = snapshots(1, with_daq=False)[0]  # the first tick: no rate yet, no DAQ
+    assert math.isnan(nan_snap.loop_rate_hz) and nan_snap.as_dict()["loop_rate_hz"] is None
+    assert nan_snap.as_dict()["hotwire_v"] is None
+
+
+def test_builder_keeps_the_papers_metrics_incrementally():
+    f = SyntheticFlight(duration_s=20.0)
+    positions = []
+    s = None
+    for k in range(f.n_ticks):
+        s = f.snapshot(k)
+        positions.append(s.pos_enu_m)
+    ref = axis_metrics(np.array(positions), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    assert s.metrics_ticks == f.n_ticks
+    assert s.metrics_max_error_m == pytest.approx(ref.max_error_m, rel=1e-12)
+    assert s.metrics_mse_m2 == pytest.approx(ref.mse_m2, rel=1e-9)
+    assert s.metrics_range_m == pytest.approx(ref.range_m, rel=1e-12)
+    assert s.pos_err_axis_m == pytest.approx(positions[-1][0])
+    assert len(s.hist_pos_err_m) == 40 and s.hist_pos_err_m[-1] == s.pos_err_m
+
+
+def test_builder_fields_from_real_types():
+    b = SnapshotBuilder(
+        mission="m",
+        controller="wind-aware",
+        backend="sim",
+        duration_s=30.0,
+        rate_hz=40.0,
+        jitter_every_n=1,
+        clock=iter([0.0, 0.025, 0.051, 0.075]).__next__,
+    )
+    state = VehicleState(
+        1.0, np.array([1.0, 2.0, 3.0]), np.array([0.5, 0, 0]), np.array([1.0, 0, 0, 0]), np.zeros(3)
+    )
+    sp = PositionSetpoint(np.array([1.0, 2.0, 1.0]))
+    cmd = RateThrustCommand(np.array([0.1, 0.2, 0.3]), 12.0)
+    px4 = Px4Output(np.zeros(3), 12.0, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]))
+    out = ControlOutput(cmd, px4, np.zeros(3), 0.0, "baseline", "policy error: boom")
+    wind = WindEstimate(
+        1.0, np.array([0.0, 3.0, 0.0]), np.zeros(3), True, "sensor", "", np.array([-3.0, 0.0, 0.0])
+    )
+    truth = WindEstimate(1.0, np.array([0.0, 2.9, 0.0]), np.zeros(3), True, "truth")
+
+    class Loop:
+        def __init__(self) -> None:
+            self.overruns = 2
+            self.compute_us = [800.0, 950.0]
+
+    class Daq:
+        samples, invalid_ticks, daq_errors = 0, 0, 0
+
+    daq = Daq()
+    for k in range(4):
+        daq.samples += 25
+        s = b.update(
+            1.0 + k * 0.025, "gust", state, sp, out, cmd, wind, truth, np.ones((25, 5)) * k, Loop(), 0.5, daq
+        )
+    assert s.seq == 3 and s.phase == "gust" and s.remaining_s == pytest.approx(28.925)
+    assert s.pos_err_enu_m == (0.0, 0.0, 2.0) and s.pos_err_m == 2.0
+    assert s.controller_in_charge == "baseline" and s.fallback_reason == "policy error: boom"
+    assert s.wind_speed_m_s == pytest.approx(3.0) and s.wind_dir_deg == pytest.approx(90.0)  # toward North
+    assert s.wind_raw_dir_deg == pytest.approx(180.0) and s.wind_true_speed_m_s == pytest.approx(2.9)
+    assert s.hotwire_v == (3.0,) * 5  # the block's last row
+    assert s.loop_overruns == 2 and s.loop_compute_us == 950.0
+    assert s.loop_rate_hz == pytest.approx(3 / 0.075)
+    assert s.loop_jitter_p99_ms == pytest.approx(1.0, abs=1e-6)  # the 26 ms interval
+    assert s.link_state == "stale" and s.link_age_s == 0.5
+    assert s.daq_samples_per_s == pytest.approx(1000.0) and s.daq_state == "ok"
+    assert s.cmd_rate_flu_rad_s == (0.1, 0.2, 0.3) and s.cmd_thrust_n == 12.0
+
+
+@pytest.mark.parametrize(
+    ("age", "state"),
+    [(None, "n/a"), (math.nan, "n/a"), (0.01, "ok"), (0.5, "stale"), (3.0, "lost"), (math.inf, "lost")],
+)
+def test_link_state(age, state):
+    b = SnapshotBuilder(mission="m", controller="c", backend="b", duration_s=1.0, rate_hz=40.0)
+    assert b._link(age)[1] == state
+
+
+def test_horizontal_speed_dir():
+    assert horizontal_speed_dir((1.0, 1.0, 9.0)) == (pytest.approx(math.sqrt(2)), pytest.approx(45.0))
+    assert horizontal_speed_dir((0.0, -2.0, 0.0))[1] == pytest.approx(270.0)
+    assert math.isnan(horizontal_speed_dir((0.01, 0.0, 0.0))[1])  # calm: no direction
+    assert all(math.isnan(v) for v in horizontal_speed_dir((math.nan, 0.0, 0.0)))
+
+
+def test_builder_cost_per_tick_is_small():
+    """update() + publish() well under 1 % of the 25 ms tick (the lead measures the whole budget)."""
+    f = SyntheticFlight(duration_s=10.0)
+    hub = TelemetryHub()
+    sub = hub.subscribe()
+    cost = []
+    for k in range(f.n_ticks):
+        t_s = k / f.rate_hz
+        state = f._state(t_s)
+        est, truth, volts = f._wind(t_s, state)
+        out = f._output(est)
+        t0 = time.perf_counter()
+        hub.publish(
+            f.builder.update(
+                t_s, "gust", state, f.setpoint, out, out.command, est, truth, volts, f.loop, 0.0, f.daq
+            )
+        )
+        cost.append(time.perf_counter() - t0)
+        sub._buf.clear()
+    assert np.percentile(cost, 50) < 250e-6, f"p50 {np.percentile(cost, 50) * 1e6:.0f} us"
+
+
+# --- the hub ----------------------------------------------------------------------------------------
+@pytest.mark.asyncio
+async def test_hub_drops_the_oldest_for_a_slow_subscriber():
+    hub = TelemetryHub(queue_size=4)
+    snaps = snapshots(10)
+    async with hub.subscribe() as slow, hub.subscribe(maxsize=1, conflate=True) as latest:
+        for s in snaps:
+            hub.publish(s)  # nobody reads: publish never blocks
+        assert hub.latest is snaps[-1] and hub.published == 10
+        assert slow.dropped == 6 and [(await slow.get()).seq for _ in range(4)] == [6, 7, 8, 9]
+        assert latest.dropped == 0 and latest.skipped == 9 and (await latest.get()).seq == 9
+        assert hub.dropped == 6
+    assert hub.subscriber_count == 0 and hub.dropped == 6
+
+
+@pytest.mark.asyncio
+async def test_hub_subscriber_removed_on_cancel_and_close():
+    hub = TelemetryHub()
+    got: list[int] = []
+
+    async def consumer():
+        async with hub.subscribe() as sub:
+            async for s in sub:
+                got.append(s.seq)
+
+    task = asyncio.create_task(consumer())
+    await asyncio.sleep(0)
+    assert hub.subscriber_count == 1
+    snaps = snapshots(3)
+    hub.publish(snaps[0])
+    await asyncio.sleep(0)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert got == [0] and hub.subscriber_count == 0
+    hub.publish(snaps[1])  # fine with nobody listening
+
+    task = asyncio.create_task(consumer())
+    await asyncio.sleep(0)
+    hub.publish(snaps[2])
+    hub.close()  # the flight is over: the buffered one, then the end
+    await asyncio.wait_for(task, 1.0)
+    assert got == [0, 2] and hub.subscriber_count == 0
+
+
+def test_publish_never_raises():
+    hub = TelemetryHub()
+    sub = hub.subscribe()
+    sub._buf = None  # a broken subscriber
+    hub.publish(snapshots(1)[0])
+    assert hub.publish_errors == 1 and hub.latest is not None
+
+
+# --- the server, in-process ---------------------------------------------------------------------------
+@pytest.mark.asyncio
+async def test_status_503_before_the_first_snapshot(aiohttp_client):
+    client = await aiohttp_client(make_app(TelemetryHub(), FLIGHT_INFO))
+    resp = await client.get("/api/status")
+    assert resp.status == 503
+    body = await resp.json()
+    assert body["error"] == "no telemetry yet" and "not published" in body["reason"]
+    assert body["schema_version"] == SCHEMA_VERSION and body["flight"] == FLIGHT_INFO
+
+
+@pytest.mark.asyncio
+async def test_status_schema(aiohttp_client):
+    hub = TelemetryHub()
+    for s in snapshots(80):
+        hub.publish(s)
+    client = await aiohttp_client(make_app(hub, {**FLIGHT_INFO, "log": Path("/tmp/x.csv")}))
+    resp = await client.get("/api/status")
+    assert resp.status == 200 and resp.content_type == "application/json"
+    body = json.loads(await resp.text())  # strict JSON
+    assert body["schema_version"] == SCHEMA_VERSION
+    assert body["flight"] == {**FLIGHT_INFO, "log": "/tmp/x.csv"}
+    assert body["hub"]["published"] == 80 and body["snapshot_age_s"] >= 0.0
+    snap = body["snapshot"]
+    assert tuple(snap) == SNAPSHOT_FIELDS
+    assert snap["seq"] == 79 and snap["schema_version"] == SCHEMA_VERSION
+    for key in (
+        "mission",
+        "phase",
+        "controller_requested",
+        "controller_in_charge",
+        "fallback_reason",
+        "backend",
+    ):
+        assert isinstance(snap[key], str), key
+    for key in ("t_s", "remaining_s", "pos_err_m", "wind_speed_m_s", "loop_rate_hz", "metrics_mse_m2"):
+        assert isinstance(snap[key], float), key
+    for key in (
+        "pos_enu_m",
+        "setpoint_enu_m",
+        "pos_err_enu_m",
+        "vel_enu_m_s",
+        "wind_enu_m_s",
+        "wind_true_enu_m_s",
+    ):
+        assert isinstance(snap[key], list) and len(snap[key]) == 3, key
+    assert isinstance(snap["wind_valid"], bool) and isinstance(snap["loop_overruns"], int)
+    assert len(snap["hotwire_v"]) == 5 and len(snap["hist_wind_speed_m_s"]) == 40
+
+
+@pytest.mark.asyncio
+async def test_page_is_self_contained(aiohttp_client):
+    client = await aiohttp_client(make_app(TelemetryHub(), FLIGHT_INFO))
+    resp = await client.get("/")
+    assert resp.status == 200 and resp.content_type == "text/html"
+    html = await resp.text()
+    assert "/api/stream" in html and "<canvas" in html and 'id="msg-count"' in html
+    assert "http://" not in html and "https://" not in html and "<script src" not in html  # no CDN
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("method", ["POST", "PUT", "DELETE", "PATCH"])
+async def test_only_get(aiohttp_client, method):
+    hub = TelemetryHub()
+    client = await aiohttp_client(make_app(hub, FLIGHT_INFO))
+    for path in ("/", "/api/status", "/api/stream"):
+        resp = await client.request(method, path, data=b"{}")
+        assert resp.status == 405, (method, path)
+    assert hub.published == 0
+
+
+async def _count_messages(ws, seconds: float) -> list[dict]:
+    got = []
+    loop = asyncio.get_running_loop()
+    end = loop.time() + seconds
+    while (left := end - loop.time()) > 0:
+        try:
+            msg = await ws.receive(timeout=left)
+        except TimeoutError:
+            break
+        if msg.type in (WSMsgType.CLOSE, WSMsgType.CLOSING, WSMsgType.CLOSED):
+            break
+        assert msg.type == WSMsgType.TEXT, msg
+        got.append(json.loads(msg.data))
+    return got
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(("rate_hz", "lo", "hi"), [(None, 30, 45), (25.0, 20, 27)])
+async def test_stream_rate(aiohttp_client, rate_hz, lo, hi):
+    hub = TelemetryHub()
+    client = await aiohttp_client(make_app(hub, FLIGHT_INFO, stream_rate_hz=rate_hz))
+    async with publishing(hub, 40.0):
+        ws = await client.ws_connect("/api/stream")
+        await ws.receive(timeout=2.0)  # the first one, then count over one second
+        got = await _count_messages(ws, 1.0)
+        await ws.close()
+    assert lo <= len(got) <= hi, f"{len(got)} messages in 1 s"
+    seqs = [m["seq"] for m in got]
+    assert seqs == sorted(seqs)
+    assert set(got[0]) == set(SNAPSHOT_FIELDS) - {k for k in SNAPSHOT_FIELDS if k.startswith("hist_")}
+
+
+def test_stream_rate_below_20_hz_is_refused():
+    with pytest.raises(ValueError, match="20"):
+        make_app(TelemetryHub(), stream_rate_hz=10.0)
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("how", ["close", "abort"])
+async def test_client_leaving_mid_stream_harms_nothing(aiohttp_client, how):
+    hub = TelemetryHub()
+    app = make_app(hub, FLIGHT_INFO)
+    client = await aiohttp_client(app)
+    async with publishing(hub, 40.0) as publisher:
+        if how == "close":
+            ws = await client.ws_connect("/api/stream")
+            await _count_messages(ws, 0.2)
+            await ws.close()
+        else:  # the browser tab is killed: the TCP connection just goes, no close frame
+            session = aiohttp.ClientSession()
+            ws = await session.ws_connect(client.make_url("/api/stream"))
+            await _count_messages(ws, 0.2)
+            ws._response.connection.transport.abort()
+            await session.close()
+        for _ in range(100):
+            if hub.subscriber_count == 0:
+                break
+            await asyncio.sleep(0.02)
+        assert hub.subscriber_count == 0
+        before = hub.published
+        await asyncio.sleep(0.2)
+        assert hub.published > before and not publisher.done() and hub.publish_errors == 0
+        ws2 = await client.ws_connect("/api/stream")  # and the next client is served
+        assert len(await _count_messages(ws2, 0.3)) >= 5
+        await ws2.close()
+        for _ in range(50):
+            if not app[SOCKETS_KEY]:
+                break
+            await asyncio.sleep(0.02)
+        assert not app[SOCKETS_KEY]
+
+
+@pytest.mark.asyncio
+async def test_stream_ends_when_the_flight_ends(aiohttp_client):
+    hub = TelemetryHub()
+    client = await aiohttp_client(make_app(hub, FLIGHT_INFO))
+    ws = await client.ws_connect("/api/stream")
+    for s in snapshots(5):
+        hub.publish(s)
+    hub.close()
+    got = await _count_messages(ws, 1.0)
+    assert [m["seq"] for m in got] == [0, 1, 2, 3, 4] and ws.closed and ws.close_code == 1001
+
+
+@pytest.mark.asyncio
+async def test_serve_on_a_free_port():
+    hub = TelemetryHub()
+    hub.publish(snapshots(1)[0])
+    async with aiohttp.ClientSession() as session:
+        async with serve(hub, "127.0.0.1", 0, FLIGHT_INFO) as server:
+            assert server.port > 0 and server.url == f"http://127.0.0.1:{server.port}/"
+            async with session.get(server.url + "api/status") as resp:
+                assert resp.status == 200 and (await resp.json())["snapshot"]["seq"] == 0
+            ws = await session.ws_connect(server.url + "api/stream")
+            assert json.loads((await ws.receive(timeout=2.0)).data)["seq"] == 0  # the latest, at once
+        # the server stopped with the client still connected: it said goodbye and let go
+        msg = await ws.receive(timeout=2.0)
+        assert msg.type == WSMsgType.CLOSE and msg.data == 1001 and msg.extra == "server shutdown"
+        await ws.close()
+        assert hub.subscriber_count == 0
+        with pytest.raises(aiohttp.ClientConnectionError):
+            await session.get(server.url + "api/status")
+
+
+@pytest.mark.asyncio
+async def test_serve_port_in_use_fails_at_once():
+    hub = TelemetryHub()
+    async with serve(hub, "127.0.0.1", 0) as first:
+        with pytest.raises(OSError):
+            async with serve(hub, "127.0.0.1", first.port):
+                pass
+
+
+# --- the page in a real browser -----------------------------------------------------------------------
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+class DevTools:
+    """Just enough of the Chrome DevTools protocol: evaluate an expression in the page."""
+
+    def __init__(self, ws: aiohttp.ClientWebSocketResponse) -> None:
+        self.ws = ws
+        self.next_id = 0
+
+    async def evaluate(self, expression: str):
+        self.next_id += 1
+        await self.ws.send_json(
+            {
+                "id": self.next_id,
+                "method": "Runtime.evaluate",
+                "params": {"expression": expression, "returnByValue": True},
+            }
+        )
+        while True:
+            msg = json.loads((await self.ws.receive(timeout=10.0)).data)
+            if msg.get("id") == self.next_id:
+                return msg["result"]["result"].get("value")
+
+
+async def _wait_for(path: Path, timeout_s: float) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists() and path.read_text().strip():
+            return path.read_text()
+        await asyncio.sleep(0.1)
+    raise TimeoutError(f"{path} did not appear in {timeout_s} s")
+
+
+READ_PAGE = """JSON.stringify({
+  count: Number(document.getElementById("msg-count").textContent),
+  draws: Number(document.getElementById("draw-count").textContent),
+  t: Number(document.getElementById("last-t").textContent),
+  conn: document.getElementById("conn").textContent,
+  phase: document.getElementById("phase").textContent,
+  inCharge: document.getElementById("in-charge").textContent,
+  wind: document.getElementById("wind-speed").textContent,
+  plot: document.getElementById("plot-wind").toDataURL().length + ":" +
+        document.getElementById("plot-wind").toDataURL().slice(-64),
+})"""
+
+
+@pytest.mark.asyncio
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="chromium is not installed (Debian: apt-get install -y chromium)"
+)
+async def test_page_plots_update_in_headless_chromium():
+    hub = TelemetryHub()
+    with tempfile.TemporaryDirectory(prefix="flowdrone-chromium-") as profile:
+        async with serve(hub, "127.0.0.1", 0, FLIGHT_INFO) as server, publishing(hub, 40.0):
+            proc = await asyncio.create_subprocess_exec(
+                CHROMIUM,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-quic",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--disable-dev-shm-usage",
+                f"--user-data-dir={profile}",
+                "--remote-debugging-address=127.0.0.1",
+                "--remote-debugging-port=0",
+                "--window-size=1200,900",
+                server.url,
+                stdout=asyncio.subprocess.DEVNULL,
+                stderr=asyncio.subprocess.DEVNULL,
+                start_new_session=True,  # its own process group: its helpers go with it
+            )
+            try:
+                port = int((await _wait_for(Path(profile) / "DevToolsActivePort", 20.0)).split()[0])
+                async with aiohttp.ClientSession() as session:
+                    async with session.get(f"http://127.0.0.1:{port}/json/list") as resp:
+                        targets = await resp.json(content_type=None)
+                    page = next(
+                        t for t in targets if t.get("type") == "page" and t["url"].startswith(server.url)
+                    )
+                    async with session.ws_connect(page["webSocketDebuggerUrl"], max_msg_size=0) as cdp_ws:
+                        cdp = DevTools(cdp_ws)
+                        first = None
+                        deadline = time.monotonic() + 15.0
+                        while time.monotonic() < deadline:
+                            value = await cdp.evaluate(READ_PAGE)  # None until the page has loaded
+                            first = json.loads(value) if value else None
+                            if first and first["count"] >= 5 and first["draws"] >= 1:
+                                break
+                            await asyncio.sleep(0.2)
+                        await asyncio.sleep(1.0)
+                        second = json.loads(await cdp.evaluate(READ_PAGE))
+            finally:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGTERM)
+                try:
+                    await asyncio.wait_for(proc.wait(), 5.0)
+                except TimeoutError:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    await proc.wait()
+    assert first is not None and first["count"] >= 5, first
+    assert first["conn"] == "live" and first["phase"] in ("CALM", "GUST") and first["inCharge"]
+    assert first["wind"].endswith("m/s") or first["wind"] == "—"
+    assert second["count"] >= first["count"] + 20, (first, second)  # >= 20 messages/s reached the page
+    assert second["t"] > first["t"] and second["draws"] > first["draws"]
+    assert second["plot"] != first["plot"]  # the canvas itself changed
