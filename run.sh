@@ -23,6 +23,13 @@ case "${1:-}" in
     ;;
   test)
     shift
+    # the dashboard test runs under tmux and the live page in headless Chromium (Debian packages)
+    if ! { command -v tmux && command -v chromium; } >/dev/null 2>&1 && command -v apt-get >/dev/null \
+        && [ "$(id -u)" = 0 ]; then
+      echo "run.sh: installing tmux and chromium for the UI tests..." >&2
+      { apt-get install -y -qq tmux chromium || { apt-get update -qq && apt-get install -y -qq tmux chromium; }; } \
+        >/dev/null 2>&1 || echo "run.sh: could not install tmux/chromium: those tests will be skipped" >&2
+    fi
     exec "$VENV/bin/python" -m pytest "$@"
     ;;
   "")

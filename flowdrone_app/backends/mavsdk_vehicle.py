@@ -332,6 +332,10 @@ class MavsdkVehicle:
             await self._blocking(self._plugins["offboard"].start)
         except OffboardError as exc:
             raise VehicleError(f"offboard start refused by the autopilot: {exc.result.name}") from exc
+        # the mode in telemetry follows the acknowledgement by a heartbeat or so
+        in_offboard = lambda: self.flight_mode() == "OFFBOARD"  # noqa: E731
+        await self._until("offboard mode", in_offboard, 2.0, lambda: f"mode {self.flight_mode()}")
+        self._last_mode = "OFFBOARD"
         self._offboard_active = True
         self._t0_s = self.clock.now()
         self._event("offboard", "offboard started: the controller under test is in charge")

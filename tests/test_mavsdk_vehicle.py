@@ -1,0 +1,238 @@
+"""End to end through the real MAVSDK library against the MAVLink vehicle (``flowdrone sim-vehicle``),
+on loopback UDP, each vehicle in a process of its own as PX4 SITL would be.
+
+Short missions in the default suite (a few seconds of calm and gust); the full 30 s protocol is
+marked slow (CI runs it too).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flowdrone_app.app import FlightError, FlightRequest, fly, fly_sync
+from flowdrone_app.config import load_config
+from flowdrone_app.runtime.flight import LoopFault
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = ["mission.calm_time_s=1.5", "mission.gust_time_s=3.5"]
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class VehicleProcess:
+    """``python -m sim.mavlink_vehicle`` in a subprocess; its output lines are collected."""
+
+    def __init__(self, seed: int, overrides: list[str], extra: list[str] | None = None) -> None:
+        self.port, self.mast_port = _free_udp_port(), _free_udp_port()
+        cmd = [
+            sys.executable,
+            "-m",
+            "sim.mavlink_vehicle",
+            "--url",
+            f"udpout://127.0.0.1:{self.port}",
+            "--mast-url",
+            f"udp://127.0.0.1:{self.mast_port}",
+            "--seed",
+            str(seed),
+            *[a for o in overrides for a in ("--set", o)],
+            *(extra or []),
+        ]
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
+        )
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self.wait_for("ready", 30.0)
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    def wait_for(self, text: str, timeout_s: float) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in self.lines:
+                if text in line:
+                    return line
+            if self.proc.poll() is not None:
+                raise AssertionError(f"vehicle exited ({self.proc.returncode}):\n" + "\n".join(self.lines))
+            time.sleep(0.05)
+        raise AssertionError(f"vehicle never said {text!r}:\n" + "\n".join(self.lines))
+
+    def after(self, first: str, then: str) -> bool:
+        """``then`` appears in a line after the first line that holds ``first``."""
+        idx = next((i for i, line in enumerate(self.lines) if first in line), None)
+        return idx is not None and any(then in line for line in self.lines[idx + 1 :])
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        self._reader.join(5)
+
+    @property
+    def app_url(self) -> str:
+        return f"udpin://127.0.0.1:{self.port}"
+
+    @property
+    def daq(self) -> str:
+        return f"udp:127.0.0.1:{self.mast_port}"
+
+
+@contextlib.contextmanager
+def vehicle_process(seed: int = 0, overrides: list[str] | None = None, extra: list[str] | None = None):
+    v = VehicleProcess(seed, overrides if overrides is not None else SHORT, extra)
+    try:
+        yield v
+    finally:
+        v.stop()
+
+
+def _request(v: VehicleProcess, tmp_path: Path, **kw) -> FlightRequest:
+    kw.setdefault("daq", v.daq)
+    return FlightRequest(backend="mavsdk", url=v.app_url, log_dir=tmp_path, **kw)
+
+
+def test_short_gust_flight_through_mavsdk_matches_the_sim_backend(tmp_path):
+    """Arm, take off, offboard, the gust, land: the same seed flown on the sim backend gives the same
+    metrics to within the start-state difference (takeoff vs placed in hover) and the wall clock."""
+    cfg = load_config([], SHORT)
+    with vehicle_process(seed=3) as v:
+        res = fly_sync(_request(v, tmp_path, controller="baseline", seed=3), cfg)
+        v.wait_for("Disarmed", 20.0)
+        assert v.after("OFFBOARD", "AUTO_LOITER") and v.after("AUTO_LOITER", "AUTO_LAND")
+    sim = fly_sync(FlightRequest(controller="baseline", seed=3, log_dir=tmp_path), cfg)
+    assert res.loop["ticks"] == sim.loop["ticks"] == 200
+    kinds = [e["kind"] for e in res.vehicle_events]
+    assert kinds.index("offboard") < kinds.index("landed") and "emergency-stop" not in kinds
+    # the 5 m/s gust pushes both the same way by the same amount
+    assert res.metrics.max_error_m > 0.3
+    assert res.metrics.max_error_m == pytest.approx(sim.metrics.max_error_m, rel=0.15)
+    assert res.metrics.range_m == pytest.approx(sim.metrics.range_m, rel=0.2)
+    # the MAST side channel carried the sensor, every tick valid once the link was synchronized
+    assert res.sensing is not None and res.sensing["samples"] > 4500
+    assert res.sensing["invalid_ticks"] <= 2
+    assert res.loop["overruns"] <= 2
+
+
+def test_offboard_is_refused_without_a_setpoint_stream_and_the_app_reports_it(tmp_path):
+    with vehicle_process(extra=["--ignore-setpoints"]) as v:
+        with pytest.raises(FlightError, match="offboard start refused by the autopilot: COMMAND_DENIED"):
+            fly_sync(_request(v, tmp_path, daq="none"), load_config([], SHORT))
+        v.wait_for("Disarmed", 20.0)  # and the app landed it from its takeoff hover
+        assert not any("-> OFFBOARD" in line for line in v.lines)
+
+
+def test_a_stalled_control_loop_stops_offboard_and_lands(tmp_path):
+    with vehicle_process() as v:
+        req = _request(v, tmp_path, daq="none", fault=LoopFault(at_s=1.0, for_s=1.0))
+        with pytest.raises(FlightError, match="control loop stalled") as err:
+            fly_sync(req, load_config([], SHORT))
+        v.wait_for("Disarmed", 20.0)
+        assert v.after("AUTO_LOITER -> OFFBOARD", "OFFBOARD -> AUTO_LOITER")  # Hold at once ...
+        assert v.after("OFFBOARD -> AUTO_LOITER", "AUTO_LAND")  # ... then land
+    side = json.loads(err.value.log_path.with_suffix(".json").read_text())
+    events = [e["kind"] for e in side["result"]["vehicle_events"]]
+    assert "emergency-stop" in events
+
+
+def test_the_vehicle_holds_when_the_app_dies_mid_flight(tmp_path):
+    long = ["mission.calm_time_s=20", "mission.gust_time_s=0"]
+    with vehicle_process(overrides=long, extra=["--of-loss-timeout-s", "0.5"]) as v:
+        app = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "flowdrone_app.cli",
+                "fly",
+                "--backend",
+                "mavsdk",
+                "--url",
+                v.app_url,
+                "--daq",
+                "none",
+                "--no-dashboard",
+                "--log-dir",
+                str(tmp_path),
+                *[a for o in long for a in ("--set", o)],
+            ],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            v.wait_for("-> OFFBOARD", 60.0)
+            time.sleep(1.0)
+            app.send_signal(signal.SIGKILL)  # no goodbye: the setpoints just stop
+            app.wait(10)
+            t_kill = time.monotonic()
+            line = v.wait_for("OFFBOARD -> AUTO_LOITER", 5.0)
+            assert time.monotonic() - t_kill < 3.0
+            assert "loss" in line.lower() or any("offboard loss" in x.lower() for x in v.lines)
+        finally:
+            if app.poll() is None:
+                app.kill()
+
+
+def test_two_app_instances_fly_side_by_side_on_their_own_ports(tmp_path):
+    cfg = load_config([], SHORT)
+
+    async def both(a: VehicleProcess, b: VehicleProcess):
+        return await asyncio.gather(
+            fly(_request(a, tmp_path / "a", daq="none", seed=1), cfg),
+            fly(_request(b, tmp_path / "b", daq="none", seed=2), cfg),
+        )
+
+    with vehicle_process(seed=1) as a, vehicle_process(seed=2) as b:
+        ra, rb = asyncio.run(both(a, b))
+    assert ra.loop["ticks"] == rb.loop["ticks"] == 200
+    assert ra.log_path.parent != rb.log_path.parent
+    assert ra.metrics.max_error_m > 0.3 and rb.metrics.max_error_m > 0.3
+    assert ra.metrics.max_error_m != rb.metrics.max_error_m  # two seeds, two gusts
+
+
+@pytest.mark.slow
+def test_full_hover_gust_protocol_with_the_wind_aware_controller_over_mavsdk(tmp_path):
+    """``flowdrone fly --backend mavsdk --controller wind-aware --mission hover-gust``: the 30 s protocol
+    in real time, MAST over the side channel, the same table and log as the sim backend."""
+    cfg = load_config()
+    with vehicle_process(seed=0, overrides=[]) as v:
+        res = fly_sync(_request(v, tmp_path, controller="wind-aware", seed=0), cfg)
+    sim = fly_sync(FlightRequest(controller="wind-aware", seed=0, log_dir=tmp_path), cfg)
+    assert res.loop["ticks"] == 1200 and res.sim_time_s == pytest.approx(30.0)
+    assert res.loop["fallback_ticks"] <= 5  # the MAST estimate valid from the first ticks on
+    assert res.metrics.max_error_m == pytest.approx(sim.metrics.max_error_m, rel=0.25, abs=0.05)
+    assert res.metrics.max_error_m < 0.45  # wind-aware: well under the baseline's ~0.75 m
+    log = np.genfromtxt(res.log_path, delimiter=",", names=True)
+    assert np.isfinite(log["wind_est_enu_x_m_s"]).all()
+
+
+def test_mavsdk_reports_no_autopilot_by_name(tmp_path):
+    cfg = load_config([], ["link.connect_timeout_s=1"])
+    port = _free_udp_port()
+    req = FlightRequest(backend="mavsdk", url=f"udpin://127.0.0.1:{port}", daq="none", log_dir=tmp_path)
+    t0 = time.monotonic()
+    with pytest.raises(FlightError, match=f"no autopilot heard at udpin://127.0.0.1:{port} within 1 s"):
+        fly_sync(req, cfg)
+    assert time.monotonic() - t0 < 5.0
