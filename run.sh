@@ -12,7 +12,7 @@ stamp="$VENV/.installed-$(sha256sum pyproject.toml | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   echo "run.sh: setting up $VENV (first run or pyproject.toml changed)..." >&2
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
-  "$VENV/bin/pip" install --quiet --disable-pip-version-check -e '.[dev]'
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check -e '.[dev,ray]'
   rm -f "$VENV"/.installed-*
   touch "$stamp"
 fi

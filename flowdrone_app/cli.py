@@ -159,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     from flowdrone_app.sensing.cli_sensor import add_sensor_parser
 
     add_sensor_parser(sub)
+
+    from flowdrone_app.campaign.cli import add_campaign_parsers
+
+    add_campaign_parsers(sub)
     return parser
 
 

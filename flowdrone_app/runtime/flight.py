@@ -91,10 +91,15 @@ class LoopStats:
     fallback_ticks: int = 0
     limited_ticks: int = 0
     compute_us: list[float] = field(default_factory=list)
+    late_us: list[float] = field(default_factory=list)  # wake-up after each tick's deadline (wall clock)
 
     def summary(self) -> dict[str, Any]:
         c = np.array(self.compute_us) if self.compute_us else np.zeros(1)
+        late = np.array(self.late_us) if self.late_us else np.zeros(1)
         return {
+            "late_us_p50": float(np.percentile(late, 50)),
+            "late_us_p99": float(np.percentile(late, 99)),
+            "late_us_max": float(late.max()),
             "ticks": self.ticks,
             "overruns": self.overruns,
             "fallback_ticks": self.fallback_ticks,
@@ -175,8 +180,10 @@ async def _control_loop(
             if watchdog.tripped:
                 raise LoopStalled(f"{watchdog.tripped}; offboard stopped (Hold) and landing")
             watchdog.kick()
-        if not clock.virtual and clock.now() - (t0 + t_s) > overrun_margin_s:
-            stats.overruns += 1
+        if not clock.virtual:
+            late_s = clock.now() - (t0 + t_s)
+            stats.late_us.append(late_s * 1e6)
+            stats.overruns += late_s > overrun_margin_s
         if fault is not None and t_s >= fault.at_s:
             time.sleep(fault.for_s)  # the injected hang: blocks the event loop, as a real one would
             fault = None
