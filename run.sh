@@ -12,7 +12,7 @@ stamp="$VENV/.installed-$(sha256sum pyproject.toml | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   echo "run.sh: setting up $VENV (first run or pyproject.toml changed)..." >&2
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
-  "$VENV/bin/pip" install --quiet --disable-pip-version-check -e '.[dev,ray]'
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check -e '.[dev]'
   rm -f "$VENV"/.installed-*
   touch "$stamp"
 fi
@@ -30,6 +30,10 @@ case "${1:-}" in
       { apt-get install -y -qq tmux chromium || { apt-get update -qq && apt-get install -y -qq tmux chromium; }; } \
         >/dev/null 2>&1 || echo "run.sh: could not install tmux/chromium: those tests will be skipped" >&2
     fi
+    # the Ray executor is an optional extra (pip install flowdrone[ray]); the tests run it on a local instance
+    "$VENV/bin/python" -c "import ray" >/dev/null 2>&1 \
+      || "$VENV/bin/pip" install --quiet --disable-pip-version-check -e '.[dev,ray]' \
+      || echo "run.sh: could not install ray: the Ray executor test will be skipped" >&2
     exec "$VENV/bin/python" -m pytest "$@"
     ;;
   "")
