@@ -163,6 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
     from flowdrone_app.campaign.cli import add_campaign_parsers
 
     add_campaign_parsers(sub)
+
+    from sim.mavlink_vehicle import add_sim_vehicle_parser
+
+    add_sim_vehicle_parser(sub)
     return parser
 
 

@@ -1,0 +1,613 @@
+"""``MavlinkSimVehicle``: the bundled simulator in real time, behind a PX4-like MAVLink interface.
+
+The real MAVSDK library (the app's ``MavsdkVehicle``) and any ground station (QGroundControl,
+pymavlink) fly it as they would fly PX4 SITL: HEARTBEAT (autopilot PX4, quadrotor, PX4 custom modes),
+COMMAND_LONG / COMMAND_INT with COMMAND_ACK, offboard setpoints, parameters and telemetry in NED/FRD.
+MAVLink 2 with pymavlink's ``common`` dialect.
+
+Parts, each in its own module:
+
+* physics: ``sim.quadrotor.QuadrotorSim`` built by ``sim.build.build_quadrotor`` (the same pybullet
+  vehicle, PX4 rate loop and mixer as the lockstep backend), stepped at 240 Hz and caught up with the
+  wall clock (``time.monotonic()`` since boot) every few milliseconds: step ``k`` is due at boot +
+  ``k * dt``, so it never drifts. The simulator's own ground plane would kick a body resting at z = 0
+  out (its collision box reaches below the centre), so the body is taken out of pybullet's collisions
+  and sits on a kinematic ground at the start height instead: held still while landed, let go when
+  the commanded thrust exceeds its weight, caught again when it comes down;
+* :mod:`sim.mavlink_commander`: arming, modes (Hold, Takeoff, Land fly the PX4 position controller
+  port, ``flowdrone_app.app.build_px4``; Offboard flies the setpoints), the offboard rules and failsafe;
+* :mod:`sim.mavlink_protocol`: the MAVLink conversation (commands and ACKs, setpoints, parameters);
+* :mod:`sim.mavlink_telemetry`: the streams; :mod:`sim.mavlink_params`: the parameters;
+* :mod:`sim.mavlink_link`: the UDP links; :mod:`sim.mavlink_mast`: the MAST side channel
+  (:mod:`flowdrone_app.backends.mast_link`), 1 kHz voltages sent every 5 ms;
+* :mod:`sim.mavlink_wind`: the wind, keyed to the first OFFBOARD entry.
+
+Randomness is derived exactly as ``flowdrone fly`` does for the lockstep backend
+(``flowdrone_app.app.fly`` and ``flowdrone_app.backends.factory.make_vehicle``), see :func:`seeded_rngs`,
+so a seed gives the same gust and the same MAST as ``fly --backend sim --seed N``.
+
+Wind time 0 is the moment the vehicle first enters OFFBOARD: the wind-tunnel operator's fans are keyed
+to the controller taking over (the paper, Sec. V-A), and the app's mission time 0 is its offboard
+start. There is no wind before.
+
+Every setpoint that arrives is stamped (``time.monotonic()``, in ``setpoint_arrivals``) and counted
+(``setpoint_count``), for latency and gap benchmarks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import contextlib
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, Self
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+from flowdrone_app.backends.daq import DaqError
+from flowdrone_app.backends.mast_link import DEFAULT_URL as DEFAULT_MAST_URL
+from flowdrone_app.backends.mast_link import SEND_PERIOD_S, MastLinkError, parse_mast_url
+from flowdrone_app.config.loader import ConfigError, load_config
+from flowdrone_app.config.models import FlowdroneConfig
+from flowdrone_app.core.frames import quat_from_euler, quat_to_euler
+from flowdrone_app.core.types import VehicleState
+from sim.mavlink_commander import SEVERITY_WARNING, Commander, Event, LandedState
+from sim.mavlink_link import DEFAULT_URL, Fanout, LinkUrl, MavlinkLink, parse_link_url
+from sim.mavlink_params import OBL_ACT_HOLD, OBL_ACT_LAND, ParamError, ParamTable
+from sim.mavlink_protocol import AUTOPILOT_COMPONENT, Px4Protocol
+from sim.mavlink_px4 import FlightMode
+from sim.mavlink_telemetry import PX4_SITL_ORIGIN, Snapshot, Telemetry
+from sim.mavlink_wind import KeyedWind
+
+if TYPE_CHECKING:  # pybullet is imported when a vehicle is built, not with this module (the CLI)
+    from sim.mavlink_mast import MastStreamer
+    from sim.quadrotor import QuadrotorSim
+
+_M = mavlink2
+HARD_LANDING_M_S = 2.0  # a touchdown faster than this is reported
+
+
+def seeded_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """(gust, start, daq) generators, derived exactly as ``flowdrone fly`` derives them for the sim."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    vehicle_rng, daq_rng = rng.spawn(2)
+    gust_rng, start_rng = vehicle_rng.spawn(2)
+    return gust_rng, start_rng, daq_rng
+
+
+_OPTION_OF_PARAM = {
+    "COM_OF_LOSS_T": "--of-loss-timeout-s",
+    "MIS_TAKEOFF_ALT": "--takeoff-alt-m",
+    "COM_DISARM_LAND": "--disarm-land-s",
+    "COM_DISARM_PRFLT": "disarm_preflight_s",
+}
+
+
+@dataclass(frozen=True)
+class SimVehicleOptions:
+    """How the vehicle runs; PX4 parameter names where PX4 has one (defaults are PX4's)."""
+
+    urls: tuple[str, ...] = (DEFAULT_URL,)
+    mast_url: str | None = DEFAULT_MAST_URL  # None: no MAST side channel
+    mast_truth: bool = True  # send the true wind and relative air with the voltages
+    seed: int = 0
+    of_loss_action: str = "hold"  # COM_OBL_RC_ACT: "hold" (5) or "land" (4)
+    of_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
+    takeoff_alt_m: float | None = None  # MIS_TAKEOFF_ALT; None: the mission's hover height (1 m)
+    disarm_land_s: float = 2.0  # COM_DISARM_LAND
+    disarm_preflight_s: float = 10.0  # COM_DISARM_PRFLT
+    ready_after_s: float = 1.0  # preflight checks pass this long after boot (the estimator converging)
+    ignore_setpoints: bool = False  # fault injection: drop every incoming setpoint, as a broken link would
+    sysid: int = 1
+    origin: tuple[float, float, float] = PX4_SITL_ORIGIN  # lat deg, lon deg, alt m AMSL of ENU (0, 0, 0)
+    start_enu_m: tuple[float, float, float] | None = None  # None: under the mission's setpoint, on z = 0
+
+    def validated(self) -> SimVehicleOptions:
+        """Check every option; :class:`ConfigError` names the bad one."""
+        if not self.urls:
+            raise ConfigError("the vehicle needs at least one --url")
+        for url in self.urls:
+            parse_link_url(url)
+        if self.mast_url is not None:
+            try:
+                parse_mast_url(self.mast_url)
+            except MastLinkError as exc:
+                raise ConfigError(f"--mast-url: {exc}") from None
+        if self.of_loss_action not in ("hold", "land"):
+            raise ConfigError(f"--of-loss-action {self.of_loss_action!r}: expected hold or land")
+        if self.seed < 0:
+            raise ConfigError(f"--seed {self.seed}: must be >= 0")
+        if not 1 <= self.sysid <= 254:
+            raise ConfigError(f"--sysid {self.sysid}: must be 1..254")
+        if not (math.isfinite(self.ready_after_s) and self.ready_after_s >= 0):
+            raise ConfigError(f"--ready-after-s {self.ready_after_s}: must be >= 0")
+        try:
+            self.param_table()
+        except ParamError as exc:
+            raise ConfigError(f"{_OPTION_OF_PARAM.get(exc.name, 'vehicle parameter')}: {exc}") from None
+        return self
+
+    def param_table(self, mission_hover_alt_m: float = 1.0) -> ParamTable:
+        return ParamTable(
+            {
+                "COM_OF_LOSS_T": self.of_loss_timeout_s,
+                "COM_OBL_RC_ACT": OBL_ACT_LAND if self.of_loss_action == "land" else OBL_ACT_HOLD,
+                "MIS_TAKEOFF_ALT": mission_hover_alt_m if self.takeoff_alt_m is None else self.takeoff_alt_m,
+                "COM_DISARM_LAND": self.disarm_land_s,
+                "COM_DISARM_PRFLT": self.disarm_preflight_s,
+                "MAV_SYS_ID": self.sysid,
+            }
+        )
+
+
+class MavlinkSimVehicle:
+    """The real-time simulated PX4 vehicle. ``async with`` starts it (links, physics, telemetry)."""
+
+    name = "sim-mavlink"
+
+    def __init__(
+        self,
+        cfg: FlowdroneConfig,
+        options: SimVehicleOptions | None = None,
+        on_event: Callable[[str], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.options = (options or SimVehicleOptions()).validated()
+        self.on_event = on_event
+        o = self.options
+        sp = cfg.mission.setpoint_enu_m
+        start = o.start_enu_m if o.start_enu_m is not None else (sp[0], sp[1], 0.0)
+        self.start_enu_m = np.array(start, dtype=float)
+        self.params = o.param_table(mission_hover_alt_m=float(sp[2] - self.start_enu_m[2]))
+        self.link_urls: list[LinkUrl] = [parse_link_url(u) for u in o.urls]
+        gust_rng, _start_rng, self._daq_rng = seeded_rngs(o.seed)
+        from sim.build import mission_gust
+
+        self.wind = KeyedWind(mission_gust(cfg.mission, gust_rng))
+        self.boot_monotonic_s = 0.0
+        self.links: list[MavlinkLink] = []
+        self.mast: MastStreamer | None = None
+        self._sim: QuadrotorSim | None = None
+        self._commander: Commander | None = None
+        self._telemetry: Telemetry | None = None
+        self._protocol: Px4Protocol | None = None
+        self._task: asyncio.Task[None] | None = None
+        self._k = 0
+        self._state: VehicleState | None = None
+        self._on_ground = True
+        self._ground_xy = (float(self.start_enu_m[0]), float(self.start_enu_m[1]))
+        self._ground_quat = np.array([1.0, 0.0, 0.0, 0.0])  # level, heading kept from the touchdown
+        self._command_thrust = 0.0
+        self._next_mast_s = 0.0
+        self._announced: tuple[bool, FlightMode] | None = None
+        self._home_announced: tuple[float, ...] | None = None
+        self._text_id = 0
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    async def __aenter__(self) -> Self:
+        try:
+            await self._open()
+        except BaseException:
+            self._close()
+            raise
+        return self
+
+    async def _open(self) -> None:
+        from flowdrone_app.app import build_px4
+        from sim.build import build_quadrotor
+        from sim.mavlink_mast import MastStreamer
+
+        o = self.options
+        self._sim = sim = build_quadrotor(self.cfg, self.wind)
+        _disable_ground_collisions(sim)
+        self._commander = Commander(
+            self.params,
+            build_px4(self.cfg),
+            thrust_norm_per_n=self.cfg.vehicle.thrust_n_to_norm(1.0),
+            home_enu_m=self.start_enu_m,
+            ready_after_s=o.ready_after_s,
+            nav_rate_hz=self.cfg.sim.control_rate_hz,
+        )
+        self.links = [MavlinkLink(url, self._on_message) for url in self.link_urls]
+        mav = mavlink2.MAVLink(Fanout(self.links), srcSystem=o.sysid, srcComponent=AUTOPILOT_COMPONENT)
+        self._telemetry = Telemetry(mav, o.origin)
+        self._protocol = Px4Protocol(self, mav)
+        if o.mast_url is not None:
+            host, port = parse_mast_url(o.mast_url)
+            self.mast = MastStreamer(
+                host, port, self._daq_rng, self.wind, self._current_state, truth=o.mast_truth
+            )
+        # boot: time 0, on the ground (before a link can deliver the first message)
+        self.boot_monotonic_s = time.monotonic()
+        self._k = 0
+        self._on_ground = True
+        self._state = self._ground_state(0.0)
+        for link in self.links:
+            await link.open()
+        if self.mast is not None:
+            await self.mast.open()
+        self._task = asyncio.create_task(self._run(), name="sim-vehicle")
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        self._close()
+
+    def _close(self) -> None:
+        for link in self.links:
+            link.close()
+        if self.mast is not None:
+            self.mast.close()
+        if self._sim is not None:
+            self._sim.close()  # the only thing to make safe: pybullet's client
+            self._sim = None
+
+    async def wait(self) -> None:
+        """Until the vehicle's loop ends (it only ends by failing: this raises its error)."""
+        if self._task is None:
+            raise RuntimeError("MavlinkSimVehicle used outside 'async with'")
+        await asyncio.shield(self._task)
+
+    # --- what tests and benchmarks look at ----------------------------------------------------
+    @property
+    def commander(self) -> Commander:
+        if self._commander is None:
+            raise RuntimeError("MavlinkSimVehicle used outside 'async with'")
+        return self._commander
+
+    @property
+    def state(self) -> VehicleState:
+        """The true state now (ENU/FLU; ``t_s`` is seconds since boot)."""
+        return self._current_state()
+
+    @property
+    def mode(self) -> FlightMode:
+        return self.commander.mode
+
+    @property
+    def armed(self) -> bool:
+        return self.commander.armed
+
+    @property
+    def landed_state(self) -> LandedState:
+        return self.commander.landed_state()
+
+    @property
+    def telemetry(self) -> Telemetry:
+        if self._telemetry is None:
+            raise RuntimeError("MavlinkSimVehicle used outside 'async with'")
+        return self._telemetry
+
+    @property
+    def protocol(self) -> Px4Protocol:
+        """The MAVLink conversation: its ``stats`` and the setpoint records."""
+        if self._protocol is None:
+            raise RuntimeError("MavlinkSimVehicle used outside 'async with'")
+        return self._protocol
+
+    @property
+    def setpoint_arrivals(self) -> collections.deque[float]:
+        """``time.monotonic()`` at the arrival of each setpoint received (the last million)."""
+        return self.protocol.setpoint_arrivals
+
+    @property
+    def setpoint_count(self) -> int:
+        """Setpoints received and flown (not those dropped by ``ignore_setpoints``)."""
+        return self._protocol.setpoint_count if self._protocol is not None else 0
+
+    @property
+    def setpoints_dropped(self) -> int:
+        return self._protocol.setpoints_dropped if self._protocol is not None else 0
+
+    @property
+    def local_ports(self) -> list[int]:
+        """The UDP port each link sends from (udpout) or listens on (udpin)."""
+        return [link.local_port for link in self.links]
+
+    def now_s(self) -> float:
+        """Seconds since boot (wall clock)."""
+        return time.monotonic() - self.boot_monotonic_s
+
+    def true_wind_enu_m_s(self) -> np.ndarray:
+        return self.wind.velocity_enu_m_s(self._current_state().t_s)
+
+    def _current_state(self) -> VehicleState:
+        if self._state is None:
+            raise RuntimeError("MavlinkSimVehicle used outside 'async with'")
+        return self._state
+
+    # --- the real-time loop -------------------------------------------------------------------
+    async def _run(self) -> None:
+        assert self._sim is not None and self._telemetry is not None
+        dt = self._sim.dt_s
+        telemetry = self._telemetry
+        if self.mast is not None:  # the first sample at boot, t = 0: on the 1 kHz grid
+            await self.mast.send()
+            self._next_mast_s = SEND_PERIOD_S
+        while True:
+            now = self.now_s()
+            self._advance(now)
+            self._after_change()
+            if self.mast is not None and now >= self._next_mast_s:
+                await self.mast.send()
+                self._next_mast_s += SEND_PERIOD_S
+                if self._next_mast_s <= now:  # late (a stall): the next packet catches up, no burst
+                    self._next_mast_s = now + SEND_PERIOD_S
+            telemetry.emit_due(now, self.snapshot)
+            wake = min((self._k + 1) * dt, self._next_mast_s if self.mast is not None else math.inf)
+            wake = min(wake, telemetry.next_due_s())
+            await asyncio.sleep(max(0.0, wake - self.now_s()))
+
+    def _advance(self, now_s: float) -> None:
+        """Step the physics up to the wall clock: step ``k`` covers [k dt, (k + 1) dt)."""
+        assert self._sim is not None
+        dt = self._sim.dt_s
+        k_due = math.floor(now_s / dt + 1e-9)
+        while self._k < k_due:
+            self._physics_step(self._k * dt, dt)
+            self._k += 1
+
+    def _physics_step(self, t_s: float, dt_s: float) -> None:
+        sim, commander = self._sim, self._commander
+        assert sim is not None and commander is not None and self._state is not None
+        cmd = commander.update(t_s, self._state, self._on_ground)
+        self._command_thrust = cmd.thrust_norm
+        if self._on_ground:
+            if not (commander.armed and cmd.thrust_norm > sim.hover_thrust_norm):
+                self._state = self._ground_state(t_s + dt_s)
+                return
+            # lift-off: the rotors spun up against the ground; the thrust now exceeds the weight
+            st = self._state
+            sim.reset(pos_enu_m=st.pos_enu_m, quat_enu_flu=st.quat_enu_flu, t_s=t_s, rotors_at_hover=True)
+            self._on_ground = False
+        sim.set_command(cmd)
+        sim.step(1)
+        st = sim.state()
+        ground_z = float(self.start_enu_m[2])
+        if st.pos_enu_m[2] <= ground_z and st.vel_enu_m_s[2] <= 0.0:
+            vz = float(st.vel_enu_m_s[2])
+            if vz < -HARD_LANDING_M_S:
+                commander.events.append(Event(t_s, SEVERITY_WARNING, f"Hard landing at {-vz:.1f} m/s"))
+            self._on_ground = True
+            self._ground_xy = (float(st.pos_enu_m[0]), float(st.pos_enu_m[1]))
+            self._ground_quat = quat_from_euler(0.0, 0.0, quat_to_euler(st.quat_enu_flu)[2])
+            st = self._ground_state(st.t_s)
+        self._state = st
+
+    def _ground_state(self, t_s: float) -> VehicleState:
+        """At rest on the ground where it came down (level, its heading kept)."""
+        x, y = self._ground_xy
+        return VehicleState(
+            t_s=t_s,
+            pos_enu_m=np.array([x, y, float(self.start_enu_m[2])]),
+            vel_enu_m_s=np.zeros(3),
+            quat_enu_flu=self._ground_quat,
+            rate_flu_rad_s=np.zeros(3),
+        )
+
+    def snapshot(self) -> Snapshot:
+        """What the telemetry reports now."""
+        c = self.commander
+        return Snapshot(
+            t_s=self._current_state().t_s,
+            state=self._current_state(),
+            armed=c.armed,
+            mode=c.mode,
+            landed_state=c.landed_state(),
+            ready=c.ready(self.now_s()),
+            home_enu_m=c.home_enu_m,
+            thrust_norm=self._command_thrust,
+        )
+
+    def _after_change(self) -> None:
+        """Say what happened: STATUSTEXTs and lines for the events, a heartbeat at once on a change."""
+        c, telemetry = self.commander, self._telemetry
+        assert telemetry is not None
+        for event in c.events:
+            self._text_id = self._text_id % 65535 + 1
+            telemetry.statustext(event.severity, event.text, self._text_id)
+            if self.on_event is not None:
+                self.on_event(f"[{event.t_s:8.3f} s] {event.text}")
+        c.events.clear()
+        status = (c.armed, c.mode)
+        if status != self._announced:
+            self._announced = status
+            snap = self.snapshot()
+            telemetry.heartbeat(snap)
+            telemetry.send(_M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, snap)
+        # a home position as soon as there is one, and whenever it moves (arming sets it)
+        home = tuple(c.home_enu_m.tolist()) if c.ready(self.now_s()) else None
+        if home is not None and home != self._home_announced:
+            self._home_announced = home
+            telemetry.send(_M.MAVLINK_MSG_ID_HOME_POSITION, self.snapshot())
+
+    def _on_message(self, msg: Any, arrival_s: float) -> None:
+        self.protocol.on_message(msg, arrival_s)
+        self._after_change()
+
+
+def _disable_ground_collisions(sim: QuadrotorSim) -> None:
+    """Take the body out of pybullet's collisions: its ground plane would kick a vehicle resting at
+    z = 0 upward (its box reaches 6 cm below the centre). The vehicle keeps its own kinematic ground.
+
+    QuadrotorSim has no public handle for this, so its client and body ids are read here.
+    """
+    from sim.quadrotor import p as pybullet
+
+    pybullet.setCollisionFilterGroupMask(sim._body, -1, 0, 0, physicsClientId=sim._client)
+
+
+# --- command line ---------------------------------------------------------------------------------
+def add_sim_vehicle_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``sim-vehicle`` on the ``flowdrone`` command line; ``func`` runs it."""
+    p = subparsers.add_parser(
+        "sim-vehicle",
+        help="run the simulator in real time behind a PX4-like MAVLink interface (for MAVSDK / QGC)",
+        description=(
+            "The bundled simulator in real time, speaking MAVLink like PX4 SITL: fly it with "
+            "'flowdrone fly --backend mavsdk', MAVSDK or QGroundControl. The MAST's voltages go to "
+            "--mast-url (see docs/MAST_LINK.md). Wind time 0 is the first OFFBOARD entry. Ctrl-C stops it."
+        ),
+    )
+    p.add_argument(
+        "--url",
+        action="append",
+        default=None,
+        metavar="URL",
+        help=f"MAVLink link, udpout://HOST:PORT or udpin://HOST:PORT; repeatable (default {DEFAULT_URL}, "
+        "which MAVSDK's udpin://0.0.0.0:14540 hears)",
+    )
+    p.add_argument(
+        "--mast-url",
+        default=DEFAULT_MAST_URL,
+        metavar="URL",
+        help=f"where the MAST samples go, or 'none' (default {DEFAULT_MAST_URL})",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="random seed: gust and MAST (default: sim.seed in the config)"
+    )
+    p.add_argument(
+        "--config", action="append", default=[], metavar="FILE", help="TOML file or profile; repeatable"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override one config field",
+    )
+    p.add_argument(
+        "--of-loss-action",
+        choices=("hold", "land"),
+        default="hold",
+        help="offboard loss failsafe (COM_OBL_RC_ACT)",
+    )
+    p.add_argument(
+        "--of-loss-timeout-s",
+        type=float,
+        default=1.0,
+        help="offboard loss timeout, s (COM_OF_LOSS_T, default 1.0)",
+    )
+    p.add_argument(
+        "--takeoff-alt-m",
+        type=float,
+        default=None,
+        help="takeoff altitude above home (MIS_TAKEOFF_ALT; default: the mission's 1 m)",
+    )
+    p.add_argument(
+        "--disarm-land-s", type=float, default=2.0, help="auto-disarm after landing, s (COM_DISARM_LAND)"
+    )
+    p.add_argument("--ready-after-s", type=float, default=1.0, help="arming allowed this long after boot, s")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    p.add_argument("--duration-s", type=float, default=None, help="exit after this long (tests)")
+    p.add_argument(
+        "--ignore-setpoints",
+        action="store_true",
+        help="fault injection: drop every incoming setpoint (a broken link)",
+    )
+    p.add_argument("--no-mast-truth", action="store_true", help="send the voltages only, not the true wind")
+    p.set_defaults(func=run_sim_vehicle)
+    return p
+
+
+def options_from_args(args: argparse.Namespace, cfg: FlowdroneConfig) -> SimVehicleOptions:
+    mast_url = None if args.mast_url.strip().lower() == "none" else args.mast_url
+    seed = cfg.sim.seed if args.seed is None else args.seed
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        raise ConfigError(f"--duration-s {args.duration_s}: must be positive")
+    return SimVehicleOptions(
+        urls=tuple(args.url or (DEFAULT_URL,)),
+        mast_url=mast_url,
+        mast_truth=not args.no_mast_truth,
+        seed=seed,
+        of_loss_action=args.of_loss_action,
+        of_loss_timeout_s=args.of_loss_timeout_s,
+        takeoff_alt_m=args.takeoff_alt_m,
+        disarm_land_s=args.disarm_land_s,
+        ready_after_s=args.ready_after_s,
+        ignore_setpoints=args.ignore_setpoints,
+        sysid=args.sysid,
+    ).validated()
+
+
+def run_sim_vehicle(args: argparse.Namespace) -> int:
+    """``flowdrone sim-vehicle``: run until Ctrl-C / SIGTERM (or ``--duration-s``); 0 on a clean stop."""
+    cfg = load_config(args.config, args.overrides)
+    options = options_from_args(args, cfg)
+    asyncio.run(serve(cfg, options, duration_s=args.duration_s))
+    return 0
+
+
+def _say(line: str) -> None:
+    print(f"sim-vehicle: {line}", flush=True)
+
+
+async def serve(
+    cfg: FlowdroneConfig,
+    options: SimVehicleOptions,
+    duration_s: float | None = None,
+    say: Callable[[str], None] = _say,
+) -> None:
+    """Run one vehicle until SIGINT / SIGTERM or ``duration_s``; says when it is ready and what happens."""
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):  # not the main thread
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        async with MavlinkSimVehicle(cfg, options, on_event=say) as vehicle:
+            links = ", ".join(
+                f"{url} (from UDP port {port})" if url.mode == "udpout" else f"{url}"
+                for url, port in zip(vehicle.link_urls, vehicle.local_ports, strict=True)
+            )
+            mast = f"{options.mast_url} (1 kHz, every 5 ms)" if options.mast_url else "off"
+            p = vehicle.params
+            say(
+                f"ready: MAVLink {links}, sysid {options.sysid}; MAST {mast}; "
+                f"seed {options.seed}; takeoff {p['MIS_TAKEOFF_ALT']:g} m; offboard loss "
+                f"{p['COM_OF_LOSS_T']:g} s -> {options.of_loss_action}"
+                + ("; IGNORING SETPOINTS (fault injection)" if options.ignore_setpoints else "")
+            )
+            waiters = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(vehicle.wait())]
+            timeout = duration_s if duration_s is not None else None
+            done, pending = await asyncio.wait(waiters, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            for task in pending:
+                task.cancel()
+            for task in done:
+                task.result()  # the vehicle's loop failing raises here
+            say(f"stopped after {vehicle.now_s():.1f} s ({vehicle.setpoint_count} setpoints received)")
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.remove_signal_handler(sig)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m sim.mavlink_vehicle [options]``: the same as ``flowdrone sim-vehicle [options]``."""
+    parser = argparse.ArgumentParser(prog="python -m sim.mavlink_vehicle")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_sim_vehicle_parser(sub)
+    args = parser.parse_args(["sim-vehicle", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return int(args.func(args))
+    except (ConfigError, DaqError) as exc:
+        print(f"sim-vehicle: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
