@@ -48,7 +48,7 @@ class TelemetryOptions:
     dashboard: Console | None = None  # draw the dashboard on this console
     serve: tuple[str, int] | None = None  # (host, port) of the live telemetry server
     on_serving: Callable[[str], None] | None = None  # told the server's URL once it listens
-    dashboard_hz: float = 10.0
+    dashboard_hz: float = 5.0  # an operator reads a few updates a second; each frame costs ~4 ms here
 
     @property
     def any(self) -> bool:

@@ -79,6 +79,9 @@ class Px4Protocol:
         self.ignore_setpoints = vehicle.options.ignore_setpoints
         self.stats = ProtocolStats()
         self.setpoint_arrivals: collections.deque[float] = collections.deque(maxlen=1_000_000)
+        # the thrust field of each, as sent (float32): it tells the app's own setpoints from MAVSDK's
+        # 20 Hz repeats of the last one, for the call-to-arrival benchmark
+        self.setpoint_thrusts: collections.deque[float] = collections.deque(maxlen=1_000_000)
         self.setpoint_count = 0
         self.setpoints_dropped = 0
 
@@ -122,6 +125,7 @@ class Px4Protocol:
             self.stats.invalid_setpoints += 1
             return
         self.setpoint_arrivals.append(arrival_s)
+        self.setpoint_thrusts.append(float(getattr(msg, "thrust", math.nan)))
         self.setpoint_count += 1
         self.vehicle.commander.on_setpoint(arrival_s - self.vehicle.boot_monotonic_s, sp)
 

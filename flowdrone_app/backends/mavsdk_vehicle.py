@@ -107,7 +107,8 @@ class MavsdkVehicle:
         self._stopped = threading.Event()  # emergency stop done: send nothing more
         self._stop_lock = threading.Lock()
         self.events: list[dict[str, Any]] = []
-        self.send_times_mono: list[float] = []  # every setpoint handed to MAVSDK (for the latency bench)
+        # every setpoint handed to MAVSDK: (time.monotonic(), normalized thrust), for the latency bench
+        self.sent: list[tuple[float, float]] = []
         self._last_mode: str | None = None
 
     # --- connection -----------------------------------------------------------------------------
@@ -348,11 +349,12 @@ class MavsdkVehicle:
         r = command.rate_flu_rad_s.tolist()
         thrust = min(max(command.thrust_n * self._thrust_norm_per_n, 0.0), 1.0)
         setpoint = AttitudeRate(math.degrees(r[0]), -math.degrees(r[1]), -math.degrees(r[2]), thrust)
+        t_call = time.monotonic()
         try:
             self._plugins["offboard"].set_attitude_rate(setpoint)
         except OffboardError as exc:
             raise VehicleError(f"setpoint refused by MAVSDK: {exc.result.name}") from exc
-        self.send_times_mono.append(time.monotonic())
+        self.sent.append((t_call, thrust))
 
     async def finish_mission(self) -> None:
         """Stop offboard (Hold), land, wait for the ground and disarm."""

@@ -39,11 +39,20 @@ class VirtualClock:
 
 
 class WallClock:
-    """Monotonic wall-clock time from construction (or ``restart()``)."""
+    """Monotonic wall-clock time from construction (or ``restart()``).
+
+    ``sleep_until`` sleeps in the event loop until ``spin_s`` before the deadline, then yields to the
+    loop in a tight loop until it: the loop's timer wakes up to a millisecond late (epoll's resolution,
+    plus the scheduler), so the last stretch is spun to keep the control tick's jitter well under a
+    millisecond. Other tasks still run while it spins; the cost is about ``spin_s`` of CPU per tick.
+    """
 
     virtual = False
 
-    def __init__(self) -> None:
+    def __init__(self, spin_s: float = 0.0015) -> None:
+        if spin_s < 0:
+            raise ValueError(f"spin_s must be >= 0, got {spin_s}")
+        self.spin_s = spin_s
         self._t0 = time.monotonic()
 
     def restart(self) -> None:
@@ -54,7 +63,8 @@ class WallClock:
 
     async def sleep_until(self, t_s: float) -> None:
         delay = t_s - self.now()
-        if delay > 0:
-            await asyncio.sleep(delay)
-        else:
+        if delay > self.spin_s:
+            await asyncio.sleep(delay - self.spin_s)
+        await asyncio.sleep(0)
+        while self.now() < t_s:
             await asyncio.sleep(0)
