@@ -124,7 +124,7 @@ def bench(rate_hz: float, duration_s: float) -> dict:
     parent.send("done")
     arrivals, thrusts = parent.recv()
     proc.join(10)
-    mission_sent = vehicle.sent[1:]  # [0] is the hover setpoint set before offboard
+    mission_sent = vehicle.sent  # one per tick (the hover setpoint before offboard is not in it)
     lat = _match(mission_sent, arrivals, thrusts)
     got = np.isfinite(lat)
     t_arr = np.array([t + d for (t, _), d in zip(mission_sent, lat, strict=True) if np.isfinite(d)])

@@ -476,3 +476,14 @@ def test_ray_executor_against_a_local_instance(
         assert ray.is_initialized()  # a Ray instance the campaign did not start is left running
     finally:
         ray.shutdown()
+
+
+def test_the_campaign_command_writes_the_table_figures_and_html(
+    short_file: Path, reference: tuple[Path, str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, _ = reference  # finished: the command flies nothing, then writes the report
+    assert cmd_campaign(_parse(["campaign", str(short_file), "--out", str(out), "--json"])) == 0
+    res = json.loads(capsys.readouterr().out)
+    for name in ("table.md", "table.csv", "report.html", "mean_gust_axis.png", "wind_estimate.png"):
+        assert Path(res["report"][name]).is_file(), name
+    assert res["flown"] == 0 and len(res["table"]) == 2

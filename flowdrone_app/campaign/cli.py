@@ -68,7 +68,7 @@ def _rich_tables(stats: list[Any]) -> list[Table]:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from flowdrone_app.campaign.report import compute, stats_row
+    from flowdrone_app.campaign.report import build_report, stats_row
     from flowdrone_app.campaign.runner import run_campaign
     from flowdrone_app.config.loader import ConfigError
 
@@ -93,11 +93,15 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         "failed_flights": [{"id": f.spec.id, "error": f.error} for f in run.failed],
     }
     stats = None
+    report = None
     if run.done:
-        try:
-            stats = compute(args.out).stats
+        try:  # the table, the figures and the HTML page, as `flowdrone report DIR` rebuilds them
+            report = build_report(args.out)
+            stats = report.stats
         except ConfigError as exc:  # e.g. every finished log unreadable: say so, keep the exit status
             console.print(f"[yellow]no table: {exc}[/yellow]")
+    if report is not None:
+        out["report"] = {name: str(path) for name, path in report.files.items()}
     if args.json:
         out["table"] = [stats_row(s) for s in stats or []]
         print(json.dumps(out))
@@ -108,9 +112,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             f"{run.campaign.spec.name}: {out['done']}/{out['total']} flights done "
             f"({run.already_done} already, "
             f"{run.flown} flown now with {run.workers} {run.executor} worker(s) in {run.wall_time_s:.1f} s), "
-            f"{out['failed']} failed, {out['pending']} pending\ncampaign folder: {args.out}; "
-            f"figures and HTML: flowdrone report {args.out}"
+            f"{out['failed']} failed, {out['pending']} pending\ncampaign folder: {args.out}"
         )
+        if report is not None:
+            console.print(f"table, figures and report: {report.files['report.html']}")
     if run.interrupted:
         Console(stderr=True).print(
             "flowdrone: interrupted; finished flights are kept: rerun the same command to resume"

@@ -9,6 +9,7 @@ A failing task cancels the others; the log is flushed on the way out either way.
 from __future__ import annotations
 
 import asyncio
+import gc
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -230,8 +231,8 @@ async def _control_loop(
 
 
 async def _log_writer(log: FlightLog, sensing: SensingPipeline | None, done: asyncio.Event) -> None:
-    def flush() -> None:
-        log.flush()
+    async def flush() -> None:
+        await log.flush_async()  # the disk work in a thread: the control loop never waits for it
         if sensing is not None:
             sensing.flush()
 
@@ -241,9 +242,11 @@ async def _log_writer(log: FlightLog, sensing: SensingPipeline | None, done: asy
                 await asyncio.wait_for(done.wait(), FLUSH_PERIOD_S)
             except TimeoutError:
                 pass
-            flush()
+            await flush()
     finally:
-        flush()
+        log.flush()
+        if sensing is not None:
+            sensing.flush()
 
 
 async def run_flight(
@@ -277,6 +280,12 @@ async def run_flight(
     watchdog = None
     if stall_margin_s is not None and not clock.virtual:
         watchdog = LoopWatchdog(1.0 / rate_hz, stall_margin_s, vehicle.emergency_stop)
+    if not clock.virtual:
+        # Everything alive now (libraries, models, the vehicle link) goes to the collector's permanent
+        # generation: a full collection in flight then walks only what the flight itself allocates,
+        # instead of stalling a tick for tens of milliseconds (measured: 24 ms).
+        gc.collect()
+        gc.freeze()
 
     try:
         async with asyncio.TaskGroup() as tg:
@@ -303,6 +312,8 @@ async def run_flight(
     finally:
         if watchdog is not None:
             watchdog.stop()
+        if not clock.virtual:
+            gc.unfreeze()
         log.flush()
     sim_time_s = loop_task.result()
     wall_time_s = time.perf_counter() - wall0

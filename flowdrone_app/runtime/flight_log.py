@@ -10,12 +10,14 @@ Rows are buffered by the control loop and written by the logger coroutine every
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import os
 import platform
+import threading
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +88,7 @@ class FlightLog:
     _file: Any = None
     _pending: list[Sequence[float]] | None = None
     rows_written: int = 0
+    _lock: threading.Lock = field(default_factory=threading.Lock)
 
     @classmethod
     def create(cls, log_dir: Path, stem: str, meta: dict[str, Any]) -> FlightLog:
@@ -116,14 +119,31 @@ class FlightLog:
         self._pending.append(row)
 
     def flush(self) -> None:
+        """Write the pending rows and fsync, here and now."""
+        self._write(self._take())
+
+    async def flush_async(self) -> None:
+        """The same, with the formatting, the write and the fsync (tens of ms on some disks) in a worker
+        thread, so that the control loop in the event loop never waits for the disk."""
+        rows = self._take()
+        if rows:
+            await asyncio.to_thread(self._write, rows)
+
+    def _take(self) -> list[Sequence[float]]:
         if self._file is None or not self._pending:
+            return []
+        rows, self._pending = self._pending, []
+        return rows
+
+    def _write(self, rows: list[Sequence[float]]) -> None:
+        if not rows:
             return
-        line = ",".join(["%.7g"] * len(COLUMN_NAMES)) + "\n"
-        self._file.write("".join(line % tuple(row) for row in self._pending))
-        self.rows_written += len(self._pending)
-        self._pending.clear()
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        with self._lock:  # rows reach the file in the order they were taken
+            line = ",".join(["%.7g"] * len(COLUMN_NAMES)) + "\n"
+            self._file.write("".join(line % tuple(row) for row in rows))
+            self.rows_written += len(rows)
+            self._file.flush()
+            os.fsync(self._file.fileno())
 
     def close(self, result: dict[str, Any] | None = None) -> None:
         if self._file is None:
