@@ -230,9 +230,14 @@ async def _control_loop(
     return t_s + dt_s
 
 
-async def _log_writer(log: FlightLog, sensing: SensingPipeline | None, done: asyncio.Event) -> None:
+async def _log_writer(
+    log: FlightLog, sensing: SensingPipeline | None, done: asyncio.Event, in_thread: bool
+) -> None:
     async def flush() -> None:
-        await log.flush_async()  # the disk work in a thread: the control loop never waits for it
+        if in_thread:  # real time: the disk work in a thread, the control loop never waits for it
+            await log.flush_async()
+        else:  # virtual time: nobody waits, and a thread's GIL hand-offs cost ~10 % of a simulated flight
+            log.flush()
         if sensing is not None:
             sensing.flush()
 
@@ -289,7 +294,7 @@ async def run_flight(
 
     try:
         async with asyncio.TaskGroup() as tg:
-            tg.create_task(_log_writer(log, sensing, done))
+            tg.create_task(_log_writer(log, sensing, done, in_thread=not clock.virtual))
             loop_task = tg.create_task(
                 _control_loop(
                     vehicle=vehicle,
