@@ -236,3 +236,69 @@ def test_mavsdk_reports_no_autopilot_by_name(tmp_path):
     with pytest.raises(FlightError, match=f"no autopilot heard at udpin://127.0.0.1:{port} within 1 s"):
         fly_sync(req, cfg)
     assert time.monotonic() - t0 < 5.0
+
+
+def test_a_lost_link_is_detected_from_telemetry_age_and_ends_the_flight(tmp_path):
+    long = ["mission.calm_time_s=20", "mission.gust_time_s=0"]
+    cfg = load_config([], long)
+
+    async def fly_and_cut(v: VehicleProcess):
+        async def cut():
+            while not any("-> OFFBOARD" in line for line in v.lines):
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.5)
+            v.proc.send_signal(signal.SIGKILL)  # the vehicle (or the radio) is gone
+
+        cutter = asyncio.create_task(cut())
+        try:
+            await fly(_request(v, tmp_path, daq="none"), cfg)
+        finally:
+            cutter.cancel()
+
+    with vehicle_process(overrides=long) as v:
+        t0 = time.monotonic()
+        with pytest.raises(FlightError, match="link lost: no telemetry") as err:
+            asyncio.run(fly_and_cut(v))
+        assert time.monotonic() - t0 < 40.0
+    side = json.loads(err.value.log_path.with_suffix(".json").read_text())
+    kinds = [e["kind"] for e in side["result"]["vehicle_events"]]
+    assert "link-lost" in kinds and "emergency-stop" in kinds  # logged, and Hold + land tried
+
+
+def test_ctrl_c_stops_offboard_and_lands(tmp_path):
+    long = ["mission.calm_time_s=20", "mission.gust_time_s=0"]
+    with vehicle_process(overrides=long) as v:
+        app = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "flowdrone_app.cli",
+                "fly",
+                "--backend",
+                "mavsdk",
+                "--url",
+                v.app_url,
+                "--daq",
+                "none",
+                "--no-dashboard",
+                "--log-dir",
+                str(tmp_path),
+                *[a for o in long for a in ("--set", o)],
+            ],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        try:
+            v.wait_for("-> OFFBOARD", 60.0)
+            time.sleep(1.0)
+            app.send_signal(signal.SIGINT)
+            out, _ = app.communicate(timeout=40)
+            assert app.returncode == 130, out
+            assert "interrupted" in out
+            v.wait_for("Disarmed", 20.0)
+            assert v.after("OFFBOARD -> AUTO_LOITER", "AUTO_LAND")
+        finally:
+            if app.poll() is None:
+                app.kill()

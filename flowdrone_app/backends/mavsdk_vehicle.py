@@ -372,6 +372,9 @@ class MavsdkVehicle:
 
     async def _wait_landed(self, raise_on_timeout: bool) -> None:
         armed = lambda: self._value("armed")  # noqa: E731
+        if not raise_on_timeout and self.link_age_s() > self.link.link_lost_s:
+            self._event("warning", "landing not confirmed: the link is lost (PX4's failsafe is in charge)")
+            return
         try:
             await self._until(
                 "landed and disarmed",
