@@ -240,3 +240,33 @@ def test_dashboard_on_a_real_terminal_tmux(tmp_path):
         assert not errors.strip(), errors
     finally:
         subprocess.run([tmux, "-L", sock, "kill-server"], capture_output=True)
+
+
+def test_flowdrone_fly_shows_the_dashboard_on_a_terminal_tmux(tmp_path):
+    """The real thing: `flowdrone fly --realtime` in a terminal draws the dashboard from the live loop."""
+    tmux = shutil.which("tmux")
+    if tmux is None:
+        pytest.skip("tmux is not installed (apt-get install -y tmux)")
+    sock = f"flowdrone-fly-{os.getpid()}"
+    cmd = (
+        f"cd {REPO} && COLUMNS=120 LINES=60 {sys.executable} -m flowdrone_app.cli fly --realtime"
+        " --controller wind-aware --set mission.calm_time_s=1.5 --set mission.gust_time_s=6"
+        f" --log-dir {tmp_path}; sleep 30"
+    )
+    subprocess.run([tmux, "-L", sock, "new-session", "-d", "-x", "120", "-y", "60", cmd], check=True)
+    try:
+        screen = ""
+        deadline = time.monotonic() + 25.0
+        while time.monotonic() < deadline:
+            screen = subprocess.run(
+                [tmux, "-L", sock, "capture-pane", "-p"], capture_output=True, text=True, check=True
+            ).stdout
+            if "GUST" in screen and "toward E" in screen and "v5" in screen:
+                break
+            time.sleep(0.3)
+        assert "GUST" in screen, screen
+        assert "controller in charge: wind-aware" in screen, screen
+        assert "toward E" in screen and "MAST hot-wires" in screen and "v5" in screen, screen
+        assert "DAQ" in screen and "ok" in screen, screen
+    finally:
+        subprocess.run([tmux, "-L", sock, "kill-server"], check=False, capture_output=True)
