@@ -58,7 +58,14 @@ class RollingWindFilter:
             n = self.window_samples
         top = float(_max(np.hypot(wind_enu_m_s[0], wind_enu_m_s[1])))
         sums = _sum(wind_enu_m_s, axis=1).tolist()
-        self._blocks.append((n, top, sums[0], sums[1], sums[2] if rows == 3 else 0.0))
+        self.push_stats(n, top, sums[0], sums[1], sums[2] if rows == 3 else 0.0)
+
+    def push_stats(self, n: int, top_m_s: float, sum_x: float, sum_y: float, sum_z: float = 0.0) -> None:
+        """Add one block by its statistics: ``n`` samples (at most the window), their maximum
+        horizontal speed and the sums of their x, y, z (what :meth:`push_columns` computes)."""
+        if n <= 0:
+            return
+        self._blocks.append((n, top_m_s, sum_x, sum_y, sum_z))
         self._count += n
         while self._count - self._blocks[0][0] >= self.window_samples:  # the rest still covers it
             self._count -= self._blocks.popleft()[0]

@@ -77,8 +77,8 @@ class WindEstimator:
         self.history = WindHistory(self.cfg.history_n, self.cfg.history_spacing_ticks)
         self._last_seq: int | None = None
         self._last_valid_t: float | None = None
-        self._last_v = np.full(N_CHANNELS, np.nan)
-        self._run = np.zeros(N_CHANNELS, dtype=np.intp)  # identical trailing samples per channel
+        self._last_v = [math.nan] * N_CHANNELS  # the last sample of the last block, per channel
+        self._run = [0] * N_CHANNELS  # identical trailing samples per channel
         self._air: dict[int, np.ndarray] = {}  # per block size: (3, n) air x, y and a row of ones
         self.physical_samples = 0
 
@@ -108,21 +108,27 @@ class WindEstimator:
 
     def _frozen_reason(self, volts: np.ndarray) -> str:
         """A channel that gave ``frozen_samples`` identical samples in a row is frozen (a dead element
-        or a stuck ADC)."""
-        last = volts[-1]
-        # trailing run of samples equal to the last one, per channel: the index of the first
-        # different sample counted from the end (0 when the whole block equals its last sample)
-        run = (volts[::-1] == last).argmin(axis=0)
-        self._last_v, previous = last, self._last_v
-        if min(run.tolist()) > 0:  # every channel changed within this block: nothing can be frozen
-            self._run = run
-            return ""
-        carried = np.where(last == previous, self._run + len(volts), len(volts))
-        self._run = np.where(run == 0, carried, run)
-        frozen = self._run >= self.cfg.frozen_samples
-        if frozen.any():
-            chans = ", ".join(f"v{c + 1}" for c in np.flatnonzero(frozen))
-            return f"frozen channel {chans} (no change in {self.cfg.frozen_samples} samples)"
+        or a stuck ADC). Plain Python over the block's rows: a channel's trailing run of equal samples
+        is found in a step or two, far cheaper than any whole-block array operation."""
+        rows = volts.tolist()
+        n = len(rows)
+        last = rows[-1]
+        previous, self._last_v = self._last_v, last
+        runs = self._run
+        frozen = []
+        for c in range(N_CHANNELS):
+            v = last[c]
+            k = n - 2
+            while k >= 0 and rows[k][c] == v:
+                k -= 1
+            if k >= 0:
+                runs[c] = n - 1 - k
+            else:  # the whole block equals its last sample: the run goes on from the block before
+                runs[c] = runs[c] + n if previous[c] == v else n
+            if runs[c] >= self.cfg.frozen_samples:
+                frozen.append(f"v{c + 1}")
+        if frozen:
+            return f"frozen channel {', '.join(frozen)} (no change in {self.cfg.frozen_samples} samples)"
         return ""
 
     # --- the estimate ---------------------------------------------------------------------------
@@ -162,6 +168,20 @@ class WindEstimator:
             if good.any():
                 source = "sensor-physical"
         return air, source
+
+    def _push(self, wind: np.ndarray) -> None:
+        """One block of world-frame wind, (2, n) x/y or (3, n), into the rolling maximum: its maximum
+        horizontal speed and its sums, in plain Python over its rows (C-level map/max/sum)."""
+        rows = wind.tolist()
+        n = len(rows[0])
+        if n > self.filter.window_samples:  # only the newest window's worth can matter
+            rows = [r[n - self.filter.window_samples :] for r in rows]
+            n = self.filter.window_samples
+        wx, wy = rows[0], rows[1]
+        top = max(map(math.hypot, wx, wy))
+        z = rows[2] if len(rows) == 3 else None
+        self.filter.push_stats(n, top, sum(wx), sum(wy), sum(z) if z is not None else 0.0)
+        self._raw = (wx[-1], wy[-1], z[-1] if z is not None else 0.0)
 
     def update(self, block: DaqBlock | None, state: VehicleState) -> WindEstimate:
         """The wind estimate for this tick. Never raises on bad data: returns ``valid=False``."""
@@ -204,7 +224,7 @@ class WindEstimator:
             (r00, r01, _), (r10, r11, _), _ = r
             affine = np.array([[r00, r01, r00 * bx + r01 * by + vx], [r10, r11, r10 * bx + r11 * by + vy]])
             wind = affine @ air  # (2, n)
-        self.filter.push_columns(wind)
+        self._push(wind)
         filtered = self.filter.value()
         fx, fy, fz = filtered.tolist()
         if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):  # e.g. a degenerate output
@@ -214,7 +234,7 @@ class WindEstimator:
         self._last_valid_t = float(block.t_s[-1])
         dx, dy, dz = fx - vx, fy - vy, fz - vz  # air relative to the vehicle, world; to body: R^T
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
-        raw = wind[:, -1].tolist()
+        raw = self._raw
         return WindEstimate(
             t_s=state.t_s,
             wind_enu_m_s=filtered,
@@ -227,7 +247,7 @@ class WindEstimator:
             ),
             valid=True,
             source=source,
-            raw_wind_enu_m_s=np.array([raw[0], raw[1], raw[2] if len(raw) == 3 else 0.0]),
+            raw_wind_enu_m_s=np.array(raw),
             history_enu_m_s=self.history.values(),
         )
 
