@@ -207,7 +207,7 @@ class MavlinkSimVehicle:
 
         o = self.options
         self._sim = sim = build_quadrotor(self.cfg, self.wind)
-        _disable_ground_collisions(sim)
+        sim.disable_collisions()  # its ground plane would kick a vehicle resting at z = 0 upward
         self._commander = Commander(
             self.params,
             build_px4(self.cfg),
@@ -437,17 +437,6 @@ class MavlinkSimVehicle:
     def _on_message(self, msg: Any, arrival_s: float) -> None:
         self.protocol.on_message(msg, arrival_s)
         self._after_change()
-
-
-def _disable_ground_collisions(sim: QuadrotorSim) -> None:
-    """Take the body out of pybullet's collisions: its ground plane would kick a vehicle resting at
-    z = 0 upward (its box reaches 6 cm below the centre). The vehicle keeps its own kinematic ground.
-
-    QuadrotorSim has no public handle for this, so its client and body ids are read here.
-    """
-    from sim.quadrotor import p as pybullet
-
-    pybullet.setCollisionFilterGroupMask(sim._body, -1, 0, 0, physicsClientId=sim._client)
 
 
 # --- command line ---------------------------------------------------------------------------------

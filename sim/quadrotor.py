@@ -108,6 +108,11 @@ class QuadrotorSim:
         self.reset()
 
     # --- lifecycle ---------------------------------------------------------------------------
+    def disable_collisions(self) -> None:
+        """Take the body out of pybullet's collision detection (a vehicle with a kinematic ground of its
+        own, such as ``sim.mavlink_vehicle``'s, must not be kicked up by pybullet's plane)."""
+        p.setCollisionFilterGroupMask(self._body, -1, 0, 0, physicsClientId=self._client)
+
     def close(self) -> None:
         if not self._closed:
             p.disconnect(physicsClientId=self._client)

@@ -705,7 +705,10 @@ def test_mavsdk_flies_the_vehicle(cfg):
                     )
                     return AttitudeRate(*(math.degrees(r) for r in rates), thrust)
 
-                await offboard.set_attitude_rate(setpoint())
+                # PX4 takes offboard only from a setpoint stream (> 2 Hz): stream first, as the app does
+                for _ in range(8):
+                    await offboard.set_attitude_rate(setpoint())
+                    await asyncio.sleep(0.025)
                 await offboard.start()
                 assert v.mode is FlightMode.OFFBOARD
                 count0, alts = v.setpoint_count, []
