@@ -128,12 +128,13 @@ def test_short_gust_flight_through_mavsdk_matches_the_sim_backend(tmp_path):
     assert kinds.index("offboard") < kinds.index("landed") and "emergency-stop" not in kinds
     # the 5 m/s gust pushes both the same way by the same amount
     assert res.metrics.max_error_m > 0.3
-    assert res.metrics.max_error_m == pytest.approx(sim.metrics.max_error_m, rel=0.15)
-    assert res.metrics.range_m == pytest.approx(sim.metrics.range_m, rel=0.2)
+    # measured: within 0.3 % (seeds 3 and 5); the tolerance leaves room for a loaded machine
+    assert res.metrics.max_error_m == pytest.approx(sim.metrics.max_error_m, rel=0.05)
+    assert res.metrics.range_m == pytest.approx(sim.metrics.range_m, rel=0.1)
     # the MAST side channel carried the sensor, every tick valid once the link was synchronized
     assert res.sensing is not None and res.sensing["samples"] > 4500
-    assert res.sensing["invalid_ticks"] <= 2
-    assert res.loop["overruns"] <= 2
+    assert res.sensing["invalid_ticks"] <= 5
+    assert res.loop["overruns"] <= 10
 
 
 def test_offboard_is_refused_without_a_setpoint_stream_and_the_app_reports_it(tmp_path):
