@@ -37,9 +37,11 @@ def main() -> None:
                 walls.append(res.wall_time_s)
                 p99s.append(res.loop["compute_us_p99"])
             w = np.array(walls)
-            print(f"{label}: in-process mission wall time over {len(w)} flights: median {np.median(w):.3f} s "
-                  f"(min {w.min():.3f}, max {w.max():.3f}) -> {30.0 / np.median(w):.0f}x real time; "
-                  f"per-tick loop cost p99 (median over flights) {np.median(p99s):.0f} us")
+            print(
+                f"{label}: in-process mission wall time over {len(w)} flights: median {np.median(w):.3f} s "
+                f"(min {w.min():.3f}, max {w.max():.3f}) -> {30.0 / np.median(w):.0f}x real time; "
+                f"per-tick loop cost p99 (median over flights) {np.median(p99s):.0f} us"
+            )
         t0 = time.perf_counter()
         out = subprocess.run(
             [sys.executable, "-m", "flowdrone_app.cli", "fly", "--json", "--log-dir", tmp],

@@ -19,7 +19,7 @@ from flowdrone_app import __version__
 from flowdrone_app.app import CONTROLLERS, MISSIONS, FlightError, FlightRequest, TelemetryOptions, fly_sync
 from flowdrone_app.backends.factory import BACKENDS
 from flowdrone_app.backends.daq import DaqError
-from flowdrone_app.config.loader import ConfigError, load_config
+from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_config
 from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.flight import LoopFault
 from flowdrone_app.sensing.calibration import CalibrationError
@@ -98,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="SPEC",
         help="sim (default with --backend sim), udp[:HOST:PORT] (default with --backend mavsdk: the MAST "
-        "side channel of flowdrone sim-vehicle), mcc118[:ADDRESS] (the HAT on the Pi), replay:FILE.daq.npy, none",
+        "side channel of flowdrone sim-vehicle), mcc118[:ADDRESS] (the HAT on the Pi), "
+        "replay:FILE.daq.npy, none",
     )
     fly.add_argument(
         "--inject-fault",
@@ -120,21 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="sensor model directory (default: the shipped policies/sensor/mast_unit1)",
     )
-    fly.add_argument(
-        "--config",
-        action="append",
-        default=[],
-        metavar="FILE",
-        help="TOML file (or profile name: px4-defaults) over the defaults; repeatable",
-    )
-    fly.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        dest="overrides",
-        help="override one field, e.g. vehicle.mass_kg=1.9; repeatable",
-    )
+    add_config_arguments(fly)
     fly.set_defaults(func=_cmd_fly)
 
     train = sub.add_parser("train", help="train a residual policy in the simulator (PPO by default)")
@@ -189,7 +176,8 @@ def _metrics_table(result: dict, console: Console) -> None:
     console.print(table)
     loop = result["loop"]
     console.print(
-        f"[dim]{loop['ticks']} ticks, {result['sim_time_s']:.1f} s flown in {result['wall_time_s']:.2f} s wall "
+        f"[dim]{loop['ticks']} ticks, {result['sim_time_s']:.1f} s flown in "
+        f"{result['wall_time_s']:.2f} s wall "
         f"({result['sim_time_s'] / max(result['wall_time_s'], 1e-9):.0f}x real time); "
         f"tick compute p99 {loop['compute_us_p99']:.0f} us; overruns {loop['overruns']}[/dim]"
     )
@@ -197,7 +185,8 @@ def _metrics_table(result: dict, console: Console) -> None:
     if sensing:
         reasons = ", ".join(f"{k} x{v}" for k, v in sensing["invalid_reasons"].items()) or "none"
         console.print(
-            f"[dim]wind: {result.get('wind_source', 'sensor')} via the MAST pipeline, {sensing['samples']} samples "
+            f"[dim]wind: {result.get('wind_source', 'sensor')} via the MAST pipeline, "
+            f"{sensing['samples']} samples "
             f"at 1 kHz; invalid ticks {sensing['invalid_ticks']} ({reasons}); "
             f"physical-inversion samples {sensing['physical_fallback_samples']}[/dim]"
         )
@@ -299,9 +288,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError(str(exc)) from None
     ev = card.get("final_eval", {})
     Console().print(
-        f"trained {args.controller} ({card['recipe']['name']}, seed {args.seed}): {card['env_steps']:,} steps in "
-        f"{card['train_wall_s']:.0f} s; evaluation mean distance {ev.get('eval_mean_dist_m', float('nan')):.3f} m, "
-        f"max in the gust {ev.get('eval_gust_max_m', float('nan')):.3f} m\npolicy: {args.out}/policy.npz, card: {args.out}/card.json, "
+        f"trained {args.controller} ({card['recipe']['name']}, seed {args.seed}): "
+        f"{card['env_steps']:,} steps in {card['train_wall_s']:.0f} s; evaluation mean distance "
+        f"{ev.get('eval_mean_dist_m', float('nan')):.3f} m, "
+        f"max in the gust {ev.get('eval_gust_max_m', float('nan')):.3f} m\n"
+        f"policy: {args.out}/policy.npz, card: {args.out}/card.json, "
         f"curve: {args.out}/learning_curve.png"
     )
     return 0

@@ -2,9 +2,9 @@
 
 Each ``read_new()`` catches the simulator up to the clock and produces the samples in (last, now]:
 the vehicle's velocity and body rates are interpolated between the states at the two ends (they are
-smooth over 25 ms), the attitude is the end state's, the wind is evaluated at each sample instant from the simulator's wind
-profile, and the synthetic MAST (``sim.mast``) turns the air velocity relative to the sensor into
-voltages. The sensor stands ``mast_height_m`` above the centre of mass, so body rotation adds
+smooth over 25 ms), the attitude is the end state's, the wind is evaluated at each sample instant from
+the simulator's wind profile, and the synthetic MAST (``sim.mast``) turns the air velocity relative to
+the sensor into voltages. The sensor stands ``mast_height_m`` above the centre of mass, so body rotation adds
 ``-omega x r`` to the air it feels. The block also carries the true per-sample wind and relative air,
 for ``--wind-source truth`` and for judging the estimate.
 """

@@ -55,7 +55,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.backends.mast_link import DEFAULT_URL as DEFAULT_MAST_URL
 from flowdrone_app.backends.mast_link import SEND_PERIOD_S, MastLinkError, parse_mast_url
-from flowdrone_app.config.loader import ConfigError, load_config
+from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_config
 from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.core.frames import quat_from_euler, quat_to_euler
 from flowdrone_app.core.types import VehicleState
@@ -468,17 +468,7 @@ def add_sim_vehicle_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--seed", type=int, default=None, help="random seed: gust and MAST (default: sim.seed in the config)"
     )
-    p.add_argument(
-        "--config", action="append", default=[], metavar="FILE", help="TOML file or profile; repeatable"
-    )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        dest="overrides",
-        help="override one config field",
-    )
+    add_config_arguments(p)
     p.add_argument(
         "--of-loss-action",
         choices=("hold", "land"),

@@ -57,8 +57,10 @@ def test_arrays_are_read_only():
         d.volts[0, 0] = 1.0
 
 
-@pytest.mark.parametrize(("angle", "wrapped"), [(-10.0, 350.0), (360.0, 0.0), (725.0, 5.0), (359.5, 359.5),
-                                                 (-720.0, 0.0), (-1e-20, 0.0)])
+@pytest.mark.parametrize(
+    ("angle", "wrapped"),
+    [(-10.0, 350.0), (360.0, 0.0), (725.0, 5.0), (359.5, 359.5), (-720.0, 0.0), (-1e-20, 0.0)],
+)
 def test_angles_wrap_to_0_360(tmp_path, angle, wrapped):
     p = _write(tmp_path, f"{HEADER}\n2.0,{angle!r},1.9,2.0,2.1,1.8,1.85\n")
     a = read_calibration_csv(p).angle_deg[0]

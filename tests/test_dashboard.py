@@ -4,6 +4,7 @@ text, and once on a real terminal (tmux) running the synthetic flight."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
 import math
 import os
@@ -211,62 +212,60 @@ async def test_run_dashboard_cancels_cleanly():
     hub.publish(SyntheticFlight().snapshot(0))  # the flight goes on
 
 
-def test_dashboard_on_a_real_terminal_tmux(tmp_path):
+@contextlib.contextmanager
+def tmux_screen(cmd: str, name: str, lines: int):
+    """Run ``cmd`` in a detached tmux session of 120 x ``lines``; yields ``screen(until, timeout_s)``,
+    which captures the pane until every string of ``until`` is on it (or the time is up)."""
     tmux = shutil.which("tmux")
     if tmux is None:
         pytest.skip("tmux is not installed (apt-get install -y tmux)")
-    sock = f"flowdrone-test-{os.getpid()}"
+    sock = f"flowdrone-{name}-{os.getpid()}"
+    subprocess.run([tmux, "-L", sock, "new-session", "-d", "-x", "120", "-y", str(lines), cmd], check=True)
+
+    def screen(until: tuple[str, ...], timeout_s: float) -> str:
+        text = ""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            text = subprocess.run(
+                [tmux, "-L", sock, "capture-pane", "-p"], capture_output=True, text=True, check=True
+            ).stdout
+            if all(u in text for u in until):
+                break
+            time.sleep(0.3)
+        return text
+
+    try:
+        yield screen
+    finally:
+        subprocess.run([tmux, "-L", sock, "kill-server"], check=False, capture_output=True)
+
+
+def test_dashboard_on_a_real_terminal_tmux(tmp_path):
     log = tmp_path / "demo.err"
     cmd = (
         f"cd {REPO} && {sys.executable} -m flowdrone_app.ui.demo --duration-s 20 --calm-time-s 1.5"
         f" 2>{log}; sleep 30"
     )
-    subprocess.run([tmux, "-L", sock, "new-session", "-d", "-x", "120", "-y", "40", cmd], check=True)
-    try:
-        screen = ""
-        deadline = time.monotonic() + 15.0
-        while time.monotonic() < deadline:
-            screen = subprocess.run(
-                [tmux, "-L", sock, "capture-pane", "-p"], capture_output=True, text=True, check=True
-            ).stdout
-            if "GUST" in screen and "toward E" in screen:
-                break
-            time.sleep(0.3)
+    with tmux_screen(cmd, "demo", 40) as screen_of:
+        screen = screen_of(("GUST", "toward E"), 15.0)
         errors = log.read_text() if log.exists() else ""
         assert "GUST" in screen, f"screen:\n{screen}\nstderr:\n{errors}"
         assert "controller in charge: wind-aware" in screen
         assert "Wind (world, horizontal)" in screen and "toward E" in screen and "m/s" in screen
         assert "40.0 Hz" in screen or "39." in screen or "40.1 Hz" in screen  # the measured loop rate
         assert not errors.strip(), errors
-    finally:
-        subprocess.run([tmux, "-L", sock, "kill-server"], capture_output=True)
 
 
 def test_flowdrone_fly_shows_the_dashboard_on_a_terminal_tmux(tmp_path):
     """The real thing: `flowdrone fly --realtime` in a terminal draws the dashboard from the live loop."""
-    tmux = shutil.which("tmux")
-    if tmux is None:
-        pytest.skip("tmux is not installed (apt-get install -y tmux)")
-    sock = f"flowdrone-fly-{os.getpid()}"
     cmd = (
         f"cd {REPO} && COLUMNS=120 LINES=60 {sys.executable} -m flowdrone_app.cli fly --realtime"
         " --controller wind-aware --set mission.calm_time_s=1.5 --set mission.gust_time_s=6"
         f" --log-dir {tmp_path}; sleep 30"
     )
-    subprocess.run([tmux, "-L", sock, "new-session", "-d", "-x", "120", "-y", "60", cmd], check=True)
-    try:
-        screen = ""
-        deadline = time.monotonic() + 25.0
-        while time.monotonic() < deadline:
-            screen = subprocess.run(
-                [tmux, "-L", sock, "capture-pane", "-p"], capture_output=True, text=True, check=True
-            ).stdout
-            if "GUST" in screen and "toward E" in screen and "v5" in screen:
-                break
-            time.sleep(0.3)
+    with tmux_screen(cmd, "fly", 60) as screen_of:
+        screen = screen_of(("GUST", "toward E", "v5"), 25.0)
         assert "GUST" in screen, screen
         assert "controller in charge: wind-aware" in screen, screen
         assert "toward E" in screen and "MAST hot-wires" in screen and "v5" in screen, screen
         assert "DAQ" in screen and "ok" in screen, screen
-    finally:
-        subprocess.run([tmux, "-L", sock, "kill-server"], check=False, capture_output=True)

@@ -27,6 +27,7 @@ from flowdrone_app.runtime.flight import LoopFault
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["mission.calm_time_s=1.5", "mission.gust_time_s=3.5"]
+LONG = ["mission.calm_time_s=20", "mission.gust_time_s=0"]  # long enough to be interrupted
 
 
 def _free_udp_port() -> int:
@@ -109,6 +110,27 @@ def vehicle_process(seed: int = 0, overrides: list[str] | None = None, extra: li
         v.stop()
 
 
+def _app_command(v: VehicleProcess, log_dir: Path, overrides: list[str]) -> list[str]:
+    """``flowdrone fly --backend mavsdk`` against ``v``, as a user types it (no MAST, no dashboard)."""
+    sets = [a for o in overrides for a in ("--set", o)]
+    return [
+        sys.executable,
+        "-m",
+        "flowdrone_app.cli",
+        "fly",
+        "--backend",
+        "mavsdk",
+        "--url",
+        v.app_url,
+        "--daq",
+        "none",
+        "--no-dashboard",
+        "--log-dir",
+        str(log_dir),
+        *sets,
+    ]
+
+
 def _request(v: VehicleProcess, tmp_path: Path, **kw) -> FlightRequest:
     kw.setdefault("daq", v.daq)
     return FlightRequest(backend="mavsdk", url=v.app_url, log_dir=tmp_path, **kw)
@@ -159,25 +181,9 @@ def test_a_stalled_control_loop_stops_offboard_and_lands(tmp_path):
 
 
 def test_the_vehicle_holds_when_the_app_dies_mid_flight(tmp_path):
-    long = ["mission.calm_time_s=20", "mission.gust_time_s=0"]
-    with vehicle_process(overrides=long, extra=["--of-loss-timeout-s", "0.5"]) as v:
+    with vehicle_process(overrides=LONG, extra=["--of-loss-timeout-s", "0.5"]) as v:
         app = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "flowdrone_app.cli",
-                "fly",
-                "--backend",
-                "mavsdk",
-                "--url",
-                v.app_url,
-                "--daq",
-                "none",
-                "--no-dashboard",
-                "--log-dir",
-                str(tmp_path),
-                *[a for o in long for a in ("--set", o)],
-            ],
+            _app_command(v, tmp_path, LONG),
             cwd=ROOT,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -240,8 +246,7 @@ def test_mavsdk_reports_no_autopilot_by_name(tmp_path):
 
 
 def test_a_lost_link_is_detected_from_telemetry_age_and_ends_the_flight(tmp_path):
-    long = ["mission.calm_time_s=20", "mission.gust_time_s=0"]
-    cfg = load_config([], long)
+    cfg = load_config([], LONG)
 
     async def fly_and_cut(v: VehicleProcess):
         async def cut():
@@ -256,7 +261,7 @@ def test_a_lost_link_is_detected_from_telemetry_age_and_ends_the_flight(tmp_path
         finally:
             cutter.cancel()
 
-    with vehicle_process(overrides=long) as v:
+    with vehicle_process(overrides=LONG) as v:
         t0 = time.monotonic()
         with pytest.raises(FlightError, match="link lost: no telemetry") as err:
             asyncio.run(fly_and_cut(v))
@@ -267,25 +272,9 @@ def test_a_lost_link_is_detected_from_telemetry_age_and_ends_the_flight(tmp_path
 
 
 def test_ctrl_c_stops_offboard_and_lands(tmp_path):
-    long = ["mission.calm_time_s=20", "mission.gust_time_s=0"]
-    with vehicle_process(overrides=long) as v:
+    with vehicle_process(overrides=LONG) as v:
         app = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "flowdrone_app.cli",
-                "fly",
-                "--backend",
-                "mavsdk",
-                "--url",
-                v.app_url,
-                "--daq",
-                "none",
-                "--no-dashboard",
-                "--log-dir",
-                str(tmp_path),
-                *[a for o in long for a in ("--set", o)],
-            ],
+            _app_command(v, tmp_path, LONG),
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,

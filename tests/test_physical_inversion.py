@@ -36,8 +36,9 @@ def test_fit_recovers_the_unit_on_noiseless_data(serial):
 
 
 def test_fit_recovers_the_unit_approximately_from_a_noisy_tunnel(unit1):
-    grid = TunnelGrid(speeds_m_s=tuple(np.linspace(1.3, 5.0, 8)), angles_deg=tuple(range(0, 360, 5)),
-                      samples_per_point=10)
+    grid = TunnelGrid(
+        speeds_m_s=tuple(np.linspace(1.3, 5.0, 8)), angles_deg=tuple(range(0, 360, 5)), samples_per_point=10
+    )
     fit = fit_mast_params(grid_sweep(np.random.default_rng(0), grid=grid))
     az_err = np.degrees(np.angle(np.exp(1j * (fit.azimuth_rad - unit1.azimuth_rad))))
     assert np.all(np.abs(az_err) < 0.3)

@@ -64,7 +64,8 @@ def _deep_merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]
 
 
 def parse_override(text: str) -> dict[str, Any]:
-    """``"vehicle.mass_kg=1.9"`` -> ``{"vehicle": {"mass_kg": 1.9}}``; values are TOML (bare words are strings)."""
+    """``"vehicle.mass_kg=1.9"`` -> ``{"vehicle": {"mass_kg": 1.9}}``; values are TOML (bare words are
+    strings)."""
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected section.key=value")
     dotted, raw = text.split("=", 1)
@@ -129,3 +130,23 @@ def load_config(
         return FlowdroneConfig.model_validate(merged)
     except ValidationError as exc:
         raise ConfigError(_format_errors(exc, sources)) from None
+
+
+def add_config_arguments(parser: Any) -> None:
+    """``--config FILE`` and ``--set KEY=VALUE`` (repeatable) on an argparse parser: what
+    :func:`load_config` takes as ``args.config`` and ``args.overrides``."""
+    parser.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="TOML file (or profile name: px4-defaults) over the defaults; repeatable",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override one field, e.g. vehicle.mass_kg=1.9; repeatable",
+    )

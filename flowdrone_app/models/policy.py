@@ -104,7 +104,8 @@ class ResidualPolicy:
             raise PolicyError(f"{npz_path}: missing array {exc}") from None
         if not weights or weights[0][0].shape[1] != layout.size or weights[-1][0].shape[0] != 4:
             raise PolicyError(
-                f"{npz_path}: network shape does not fit layout {layout.name!r} ({layout.size} inputs, 4 outputs)"
+                f"{npz_path}: network shape does not fit layout {layout.name!r} "
+                f"({layout.size} inputs, 4 outputs)"
             )
         if mean.shape != (layout.size,) or std.shape != (layout.size,) or (std <= 0).any():
             raise PolicyError(f"{npz_path}: observation normalization does not fit the layout")

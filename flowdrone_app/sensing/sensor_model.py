@@ -325,24 +325,32 @@ class SensorModel:
         v = np.asarray(volts, dtype=np.float64)
         if v.ndim != 2 or v.shape[1] != N_ELEMENTS:
             raise ValueError(f"SensorModel.predict: volts must have shape (n, {N_ELEMENTS}), got {v.shape}")
-        buf = self._buffers(len(v))
-        x, xv, xsq, h0, h0r, h0s, zeros0, z, zr, zs, zeros1, out, mcos, msin, spd, dspd, excess, half = buf
         with np.errstate(invalid="ignore", over="ignore"):
-            xv[...] = v.T
-            if self._squares:
-                np.multiply(xv, xv, out=xsq)
-            np.matmul(self._w0, x, out=h0)
-            np.maximum(h0r, zeros0, out=h0r)
-            np.matmul(self._w1, h0r, out=zr)
-            np.maximum(zr, zeros1, out=zr)
-            np.tanh(h0s, out=zs)
-            np.matmul(self._w2, z, out=out)
+            buf = self._forward(v, self._w2)
+            _, mcos, msin, spd, dspd, excess, half = buf
             angle = np.add(np.arctan2(msin, mcos), self._pi, dtype=np.float64)
             speed = spd.astype(np.float64)
             np.abs(dspd, out=dspd)
             np.add(dspd, excess, out=dspd)
             in_range = np.less_equal(dspd, half)  # excess: 0 in range, > 0 out, NaN for NaN inputs
         return speed, angle, in_range
+
+    def _forward(self, volts: np.ndarray, w2: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Both networks on volts (n, 5) into the scratch buffers, with the output layer ``w2``
+        (:meth:`predict`'s or :meth:`predict_air_xy`'s rows); the output and its row views."""
+        x, xv, xsq, h0, h0r, h0s, zeros0, z, zr, zs, zeros1, out, r0, r1, r2, r3, r4, half = self._buffers(
+            len(volts)
+        )
+        xv[...] = volts.T
+        if self._squares:
+            np.multiply(xv, xv, out=xsq)
+        np.matmul(self._w0, x, out=h0)
+        np.maximum(h0r, zeros0, out=h0r)
+        np.matmul(self._w1, h0r, out=zr)
+        np.maximum(zr, zeros1, out=zr)
+        np.tanh(h0s, out=zs)
+        np.matmul(w2, z, out=out)
+        return out, r0, r1, r2, r3, r4, half
 
     def predict_air_xy(
         self, volts: np.ndarray, out: np.ndarray | None = None
@@ -355,17 +363,7 @@ class SensorModel:
         directly, without the atan2 / cos / sin round trip; the result equals :meth:`predict`'s to
         float32 precision. Twelve numpy calls: it runs at 1 kHz worth of samples every 40 Hz tick.
         """
-        buf = self._buffers(len(volts))
-        x, xv, xsq, h0, h0r, h0s, zeros0, z, zr, zs, zeros1, res, cos, sin, spd, _, _, _ = buf
-        xv[...] = volts.T
-        if self._squares:
-            np.multiply(xv, xv, out=xsq)
-        np.matmul(self._w0, x, out=h0)
-        np.maximum(h0r, zeros0, out=h0r)
-        np.matmul(self._w1, h0r, out=zr)
-        np.maximum(zr, zeros1, out=zr)
-        np.tanh(h0s, out=zs)
-        np.matmul(self._w2_air, z, out=res)
+        res, cos, sin, spd, _, _, _ = self._forward(volts, self._w2_air)
         scale = np.hypot(cos, sin)
         np.divide(spd, scale, out=scale)  # a (0, 0) direction gives inf: the estimator rejects it
         air = np.multiply(res[:2], scale, out=None if out is None else out[:2])

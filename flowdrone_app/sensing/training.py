@@ -71,8 +71,10 @@ def features_of(volts: np.ndarray, features: str) -> np.ndarray:
 def _networks(n_in: int, recipe: TrainingRecipe) -> tuple[torch.nn.Sequential, torch.nn.Sequential]:
     h1, h2 = recipe.angle_hidden
     angle_net = torch.nn.Sequential(
-        torch.nn.Linear(n_in, h1), torch.nn.ReLU(),
-        torch.nn.Linear(h1, h2), torch.nn.ReLU(),
+        torch.nn.Linear(n_in, h1),
+        torch.nn.ReLU(),
+        torch.nn.Linear(h1, h2),
+        torch.nn.ReLU(),
         torch.nn.Linear(h2, 2),
     )
     speed_net = torch.nn.Sequential(
@@ -119,9 +121,15 @@ def _fit(
     gen = torch.Generator().manual_seed(seed)
     losses: list[float] = []
     bar = Progress(
-        TextColumn("training sensor model"), BarColumn(), TextColumn("epoch {task.completed}/{task.total}"),
-        TextColumn("loss {task.fields[loss]:.2e}"), TimeElapsedColumn(), TimeRemainingColumn(),
-        console=console or Console(stderr=True), disable=not progress, transient=False,
+        TextColumn("training sensor model"),
+        BarColumn(),
+        TextColumn("epoch {task.completed}/{task.total}"),
+        TextColumn("loss {task.fields[loss]:.2e}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console or Console(stderr=True),
+        disable=not progress,
+        transient=False,
     )
     with bar:
         task = bar.add_task("train", total=recipe.epochs, loss=float("nan"))
@@ -200,33 +208,49 @@ def train_sensor_model(
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "architecture": {
             "features": recipe.features,
-            "angle_net": {"layers": [n_in, *recipe.angle_hidden, 2], "activation": "relu",
-                          "output": "cos, sin of the angle"},
-            "speed_net": {"layers": [n_in, recipe.speed_hidden, 1], "activation": "tanh",
-                          "output": "standardized speed"},
+            "angle_net": {
+                "layers": [n_in, *recipe.angle_hidden, 2],
+                "activation": "relu",
+                "output": "cos, sin of the angle",
+            },
+            "speed_net": {
+                "layers": [n_in, recipe.speed_hidden, 1],
+                "activation": "tanh",
+                "output": "standardized speed",
+            },
             "angle_convention": "flow moves TOWARD angle, MAST frame (body FLU), from +x counter-clockwise",
         },
         "input_normalization": {"mean": mean.tolist(), "std": std.tolist()},
         "output_normalization": {"speed_mean_m_s": speed_mean, "speed_std_m_s": speed_std},
         "training_input_range_v": {
-            "min": lo.tolist(), "max": hi.tolist(),
+            "min": lo.tolist(),
+            "max": hi.tolist(),
             "margin_v": (recipe.input_margin_fraction * (hi - lo)).tolist(),
         },
         "training_speed_range_m_s": {
-            "min": float(train.speed_m_s.min()), "max": float(train.speed_m_s.max()),
+            "min": float(train.speed_m_s.min()),
+            "max": float(train.speed_m_s.max()),
             "margin_m_s": recipe.speed_margin_fraction * float(np.ptp(train.speed_m_s)),
         },
         "training_data": {
-            "sha256": sha256_data(data), "rows": len(data), "source": data.source,
-            "train_rows": len(train), "test_rows": len(test),
+            "sha256": sha256_data(data),
+            "rows": len(data),
+            "source": data.source,
+            "train_rows": len(train),
+            "test_rows": len(test),
             "speed_range_m_s": [float(data.speed_m_s.min()), float(data.speed_m_s.max())],
         },
         "training": {
-            "seed": seed, "test_fraction": test_fraction, **asdict(recipe),
+            "seed": seed,
+            "test_fraction": test_fraction,
+            **asdict(recipe),
             "optimizer": "Adam, linear warm-up then cosine decay of the lr",
-            "loss": "MSE(cos, sin) + MSE(standardized speed)", "final_loss": losses[-1],
-            "train_wall_time_s": round(train_s, 2), "wall_time_s": round(wall_s, 2),
-            "torch_version": torch.__version__, "numpy_version": np.__version__,
+            "loss": "MSE(cos, sin) + MSE(standardized speed)",
+            "final_loss": losses[-1],
+            "train_wall_time_s": round(train_s, 2),
+            "wall_time_s": round(wall_s, 2),
+            "torch_version": torch.__version__,
+            "numpy_version": np.__version__,
         },
         "physical_params": physical.to_dict(),
         "physical_params_note": "fitted on the training split by fit_mast_params; pitch_h not identified",
@@ -235,6 +259,12 @@ def train_sensor_model(
     model = SensorModel(weights, {**card, "test_metrics": {}})
     report = {"split": "random rows of the training data, held out", **evaluate(model, test)}
     model.card["test_metrics"] = report
-    report = {**report, "wall_time_s": round(wall_s, 2), "train_wall_time_s": round(train_s, 2),
-              "final_loss": losses[-1], "epochs": recipe.epochs, "n_train": len(train)}
+    report = {
+        **report,
+        "wall_time_s": round(wall_s, 2),
+        "train_wall_time_s": round(train_s, 2),
+        "final_loss": losses[-1],
+        "epochs": recipe.epochs,
+        "n_train": len(train),
+    }
     return model, report

@@ -133,7 +133,10 @@ def train(
             def show(t: PpoTrainer | SacTrainer, stats: dict[str, float]) -> None:
                 info = f"return {stats['mean_return']:.1f}"
                 if "eval_mean_dist_m" in stats:
-                    info += f" | eval mean {stats['eval_mean_dist_m']:.3f} m, gust max {stats['eval_gust_max_m']:.3f} m"
+                    info += (
+                        f" | eval mean {stats['eval_mean_dist_m']:.3f} m, "
+                        f"gust max {stats['eval_gust_max_m']:.3f} m"
+                    )
                 bar.update(task, completed=t.state.env_steps, info=info)
 
             state = trainer.train(checkpoint=ckpt, evaluate=evaluate, progress=show)
