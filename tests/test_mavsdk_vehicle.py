@@ -292,3 +292,38 @@ def test_ctrl_c_stops_offboard_and_lands(tmp_path):
         finally:
             if app.poll() is None:
                 app.kill()
+
+
+def test_a_ground_station_taking_the_vehicle_out_of_offboard_ends_the_flight(tmp_path):
+    """A second MAVLink client (a ground station) switches the vehicle to Hold mid-flight: the app
+    sees it left offboard, stops commanding, says so, and lands it (Hold is not a pilot on the RC)."""
+    from pymavlink import mavutil
+
+    gcs_port = _free_udp_port()
+    cfg = load_config([], LONG)
+
+    def ground_station_hold() -> None:
+        gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
+        gcs.wait_heartbeat(timeout=5)
+        # PX4 Hold: DO_SET_MODE(custom, AUTO, LOITER)
+        gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 129, 4, 3, 0, 0, 0, 0)
+        gcs.close()
+
+    async def fly_and_hold(v: VehicleProcess):
+        async def hold():
+            while not any("-> OFFBOARD" in line for line in v.lines):
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(1.0)
+            await asyncio.to_thread(ground_station_hold)  # pymavlink blocks: not in the app's loop
+
+        task = asyncio.create_task(hold())
+        try:
+            await fly(_request(v, tmp_path, daq="none"), cfg)
+        finally:
+            task.cancel()
+
+    with vehicle_process(overrides=LONG, extra=["--url", f"udpout://127.0.0.1:{gcs_port}"]) as v:
+        with pytest.raises(FlightError, match="left offboard \\(now HOLD\\)"):
+            asyncio.run(fly_and_hold(v))
+        v.wait_for("Disarmed", 20.0)
+        assert v.after("OFFBOARD -> AUTO_LOITER", "AUTO_LAND")

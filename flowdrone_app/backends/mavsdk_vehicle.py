@@ -51,6 +51,8 @@ from flowdrone_app.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
 
+# PX4 modes flown by a pilot on the RC: leaving offboard for one of them is a takeover, not a failsafe
+PILOT_MODES = frozenset({"MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED", "RATTITUDE"})
 OFFBOARD_PRESTREAM_S = 0.5  # hover setpoints streamed before offboard is asked for
 HOVER_SETTLE_S = 1.0  # at the hover point and still for this long before offboard starts
 URL_SCHEMES = ("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")
@@ -104,6 +106,7 @@ class MavsdkVehicle:
         self._t0_s = 0.0
         self._offboard_active = False
         self._in_air = False
+        self._pilot_in_charge = False
         self._stopped = threading.Event()  # emergency stop done: send nothing more
         self._stop_lock = threading.Lock()
         self.events: list[dict[str, Any]] = []
@@ -176,7 +179,9 @@ class MavsdkVehicle:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         try:
-            if exc is not None and (self._offboard_active or self._in_air):
+            if exc is not None and self._pilot_in_charge:
+                self._event("pilot", "a pilot has the vehicle (RC mode): the app sends no Hold or Land")
+            elif exc is not None and (self._offboard_active or self._in_air):
                 stopped = isinstance(exc, (KeyboardInterrupt, asyncio.CancelledError))
                 what = "interrupted" if stopped else "failed"
                 reason = f"flight {what}: {type(exc).__name__}: {exc}"
@@ -207,9 +212,10 @@ class MavsdkVehicle:
         return None if s is None else s.value
 
     def link_age_s(self) -> float:
-        """Seconds since the newest position or attitude telemetry (inf before any)."""
+        """Age of the state telemetry (s; inf before any): the state is as old as the oldest of its
+        position, attitude and angular velocity."""
         ages = [time.monotonic() - s.t_mono for k, s in self._latest.items() if k in _STATE_STREAMS]
-        return min(ages) if len(ages) == len(_STATE_STREAMS) else math.inf
+        return max(ages) if len(ages) == len(_STATE_STREAMS) else math.inf
 
     def flight_mode(self) -> str:
         mode = self._value("flight_mode")
@@ -242,6 +248,7 @@ class MavsdkVehicle:
             self._last_mode = mode
         if self._offboard_active and mode not in ("OFFBOARD", "UNKNOWN"):
             self._offboard_active = False  # not ours any more: whoever took over stays in charge
+            self._pilot_in_charge = mode in PILOT_MODES  # an RC takeover: the app commands nothing more
             self._event("left-offboard", f"the autopilot left offboard for {mode}")
             raise VehicleError(f"the autopilot left offboard (now {mode}): the app no longer commands it")
         return self._state_now()
@@ -400,6 +407,9 @@ class MavsdkVehicle:
         self._event("emergency-stop", reason)
         offboard, action = self._plugins.get("offboard"), self._plugins.get("action")
         if offboard is None or action is None:
+            return
+        if self._pilot_in_charge:
+            self._event("pilot", "a pilot has the vehicle (RC mode): no Hold or Land sent")
             return
         if self._offboard_active:
             self._offboard_active = False
