@@ -133,3 +133,12 @@ def test_a_failing_daq_gives_an_invalid_estimate_not_a_crash(estimator):
     est = asyncio.run(pipe.tick(_state()))
     assert not est.valid and "DAQ read failed: OSError: SPI bus gone" in est.reason
     assert pipe.summary()["daq_errors"] == 1 and pipe.summary()["invalid_ticks"] == 1
+
+
+def test_an_empty_block_is_invalid_once_not_a_gap_afterwards(unit, estimator):
+    for seq in range(3):
+        assert estimator.update(_block(unit, seq, [3.0, 0.0, 0.0]), _state(0.025 * (seq + 1))).valid
+    empty = _block(unit, 3, [3.0, 0.0, 0.0])
+    est = estimator.update(DaqBlock(3, empty.t_s[:0], empty.volts[:0]), _state(0.1))
+    assert not est.valid and "dropped block" in est.reason
+    assert estimator.update(_block(unit, 4, [3.0, 0.0, 0.0]), _state(0.125)).valid  # seq 4 follows 3

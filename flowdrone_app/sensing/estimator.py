@@ -188,7 +188,7 @@ class WindEstimator:
         if block is None:
             return self.invalid(state, "no DAQ block")
         reason = self._sequence_reason(block)
-        if block.n:
+        if block.seq >= 0:  # an empty block that has a number was delivered: no gap after it
             self._last_seq = block.seq
         if reason:
             return self.invalid(state, reason)
