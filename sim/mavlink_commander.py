@@ -286,7 +286,8 @@ class Commander:
             return self.takeoff(t_s, state, None)
         if mode is FlightMode.LAND:
             return self.land(t_s, state)
-        self._enter_hold(t_s, state)
+        # Position (sticks centred) holds where it is, as Hold does; anything else asked for here is Hold
+        self._enter_hold(t_s, state, mode=mode if mode is FlightMode.POSITION else FlightMode.HOLD)
         return ACCEPTED
 
     def takeoff(self, t_s: float, state: VehicleState, alt_above_home_m: float | None) -> CommandResult:
@@ -333,11 +334,16 @@ class Commander:
         self._set_mode(t_s, FlightMode.TAKEOFF)
 
     def _enter_hold(
-        self, t_s: float, state: VehicleState, why: str = "", at: np.ndarray | None = None
+        self,
+        t_s: float,
+        state: VehicleState,
+        why: str = "",
+        at: np.ndarray | None = None,
+        mode: FlightMode = FlightMode.HOLD,
     ) -> None:
         pos = state.pos_enu_m.copy() if at is None else at
         self._hold_sp = PositionSetpoint(pos, yaw_rad=_yaw_of(state))
-        self._set_mode(t_s, FlightMode.HOLD, why)
+        self._set_mode(t_s, mode, why)
 
     # --- every physics step --------------------------------------------------------------------
     def update(self, t_s: float, state: VehicleState, on_ground: bool) -> OnboardCommand:

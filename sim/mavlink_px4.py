@@ -40,6 +40,9 @@ class FlightMode(Enum):
     LAND = (Px4MainMode.AUTO, Px4AutoSubMode.LAND)
     RETURN = (Px4MainMode.AUTO, Px4AutoSubMode.RTL)
     OFFBOARD = (Px4MainMode.OFFBOARD, 0)
+    # Position mode as a pilot on the RC would fly it with the sticks centred: hold where it was entered
+    # (a stand-in for an RC takeover; there are no sticks here)
+    POSITION = (Px4MainMode.POSCTL, 0)
 
     @property
     def custom_mode(self) -> int:

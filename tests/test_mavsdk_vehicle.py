@@ -328,3 +328,39 @@ def test_a_ground_station_taking_the_vehicle_out_of_offboard_ends_the_flight(tmp
             asyncio.run(fly_and_hold(v))
         v.wait_for("Disarmed", 20.0)
         assert v.after("OFFBOARD -> AUTO_LOITER", "AUTO_LAND")
+
+
+def test_a_pilot_taking_over_is_left_in_charge(tmp_path):
+    """Position mode mid-flight (a pilot on the RC): the app stops commanding and sends no Hold or Land."""
+    from pymavlink import mavutil
+
+    gcs_port = _free_udp_port()
+    cfg = load_config([], LONG)
+
+    def to_position_mode() -> None:
+        gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
+        gcs.wait_heartbeat(timeout=5)
+        gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)
+        gcs.close()
+
+    async def fly_and_take_over(v: VehicleProcess):
+        async def take_over():
+            while not any("-> OFFBOARD" in line for line in v.lines):
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(1.0)
+            await asyncio.to_thread(to_position_mode)
+
+        task = asyncio.create_task(take_over())
+        try:
+            await fly(_request(v, tmp_path, daq="none"), cfg)
+        finally:
+            task.cancel()
+
+    with vehicle_process(overrides=LONG, extra=["--url", f"udpout://127.0.0.1:{gcs_port}"]) as v:
+        with pytest.raises(FlightError, match="left offboard \\(now POSCTL\\)") as err:
+            asyncio.run(fly_and_take_over(v))
+        v.wait_for("OFFBOARD -> POSCTL", 2.0)
+        time.sleep(1.0)
+        assert not any("AUTO_LAND" in line for line in v.lines)  # nobody but the pilot flies it now
+    side = json.loads(err.value.log_path.with_suffix(".json").read_text())
+    assert "pilot" in [e["kind"] for e in side["result"]["vehicle_events"]]
