@@ -9,7 +9,8 @@ has, reduced to what a companion computer can observe:
   DENIED unless forced. Landed vehicles disarm themselves after COM_DISARM_LAND s, and armed ones that
   never took off after COM_DISARM_PRFLT s.
 * Takeoff climbs at MPC_TKO_SPEED to MIS_TAKEOFF_ALT above home, then holds there (AUTO_LOITER);
-  Hold keeps the position where it was entered; Land descends at MPC_LAND_SPEED until touchdown. The
+  Hold keeps the position where it was entered (so does Position mode, POSCTL, flown as a pilot with the
+  sticks centred would: the stand-in for an RC takeover); Land descends at MPC_LAND_SPEED until touchdown. The
   climb and the descent follow trapezoidal velocity profiles (MPC_ACC_UP_MAX / MPC_ACC_DOWN_MAX), as
   PX4 smooths them, so the climb brakes into the takeoff altitude instead of overshooting it.
   All three are flown by the PX4 position/attitude controller port (``flowdrone_app.core.px4_control``)
