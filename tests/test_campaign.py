@@ -273,22 +273,22 @@ def test_interrupted_then_resumed_gives_the_same_table(
         while not (out / logs.FLIGHTS_DIR).is_dir() or not _finished_files(out):
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "no flight finished in 60 s"
-            time.sleep(0.05)
+            time.sleep(0.01)  # the other three flights take about a second: interrupt well before
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 130, (proc.returncode, err)
     status = json.loads((out / logs.CAMPAIGN_JSON).read_text())
-    assert status["status"]["state"] == "interrupted"
+    assert status["status"]["state"] == "interrupted", status["status"]
     done_before = status["status"]["done"]
-    assert 1 <= done_before < 4 and status["status"]["failed"] == 0
+    assert 1 <= done_before < 4 and status["status"]["failed"] == 0, status["status"]
     kept = _digest(_finished_files(out))
 
     run = run_campaign(short_file, out, show_progress=False)
-    assert run.state == "complete"
-    assert run.already_done == done_before and run.flown == 4 - done_before
+    assert run.state == "complete", run.summary()
+    assert run.already_done == done_before and run.flown == 4 - done_before, (run.already_done, run.flown)
     assert {k: v for k, v in _digest(_finished_files(out)).items() if k in kept} == kept  # never rewritten
     assert (build_report(out).report_dir / "table.csv").read_text() == reference[1]
     runs = json.loads((out / logs.CAMPAIGN_JSON).read_text())["runs"]
