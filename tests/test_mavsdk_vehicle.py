@@ -136,6 +136,37 @@ def _request(v: VehicleProcess, tmp_path: Path, **kw) -> FlightRequest:
     return FlightRequest(backend="mavsdk", url=v.app_url, log_dir=tmp_path, **kw)
 
 
+def _fly_and_meanwhile(v: VehicleProcess, tmp_path: Path, after_offboard_s: float, action) -> None:
+    """Fly the LONG mission against ``v`` and, ``after_offboard_s`` into offboard, run ``action`` (in a
+    thread: pymavlink and signals block, and the app's event loop must not wait for them)."""
+    cfg = load_config([], LONG)
+
+    async def run() -> None:
+        async def meanwhile() -> None:
+            while not any("-> OFFBOARD" in line for line in v.lines):
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(after_offboard_s)
+            await asyncio.to_thread(action)
+
+        task = asyncio.create_task(meanwhile())
+        try:
+            await fly(_request(v, tmp_path, daq="none"), cfg)
+        finally:
+            task.cancel()
+
+    asyncio.run(run())
+
+
+def _ground_station_sets_mode(port: int, base: int, main: int, sub: int) -> None:
+    """A second MAVLink client (a ground station, system 255) sends DO_SET_MODE to the vehicle."""
+    from pymavlink import mavutil
+
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
+    gcs.wait_heartbeat(timeout=5)
+    gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, base, main, sub, 0, 0, 0, 0)
+    gcs.close()
+
+
 def test_short_gust_flight_through_mavsdk_matches_the_sim_backend(tmp_path):
     """Arm, take off, offboard, the gust, land: the same seed flown on the sim backend gives the same
     metrics to within the start-state difference (takeoff vs placed in hover) and the wall clock."""
@@ -247,25 +278,11 @@ def test_mavsdk_reports_no_autopilot_by_name(tmp_path):
 
 
 def test_a_lost_link_is_detected_from_telemetry_age_and_ends_the_flight(tmp_path):
-    cfg = load_config([], LONG)
-
-    async def fly_and_cut(v: VehicleProcess):
-        async def cut():
-            while not any("-> OFFBOARD" in line for line in v.lines):
-                await asyncio.sleep(0.05)
-            await asyncio.sleep(0.5)
-            v.proc.send_signal(signal.SIGKILL)  # the vehicle (or the radio) is gone
-
-        cutter = asyncio.create_task(cut())
-        try:
-            await fly(_request(v, tmp_path, daq="none"), cfg)
-        finally:
-            cutter.cancel()
-
     with vehicle_process(overrides=LONG) as v:
         t0 = time.monotonic()
         with pytest.raises(FlightError, match="link lost: no telemetry") as err:
-            asyncio.run(fly_and_cut(v))
+            # the vehicle (or the radio) is gone
+            _fly_and_meanwhile(v, tmp_path, 0.5, lambda: v.proc.send_signal(signal.SIGKILL))
         assert time.monotonic() - t0 < 40.0
     side = json.loads(err.value.log_path.with_suffix(".json").read_text())
     kinds = [e["kind"] for e in side["result"]["vehicle_events"]]
@@ -298,67 +315,22 @@ def test_ctrl_c_stops_offboard_and_lands(tmp_path):
 def test_a_ground_station_taking_the_vehicle_out_of_offboard_ends_the_flight(tmp_path):
     """A second MAVLink client (a ground station) switches the vehicle to Hold mid-flight: the app
     sees it left offboard, stops commanding, says so, and lands it (Hold is not a pilot on the RC)."""
-    from pymavlink import mavutil
-
     gcs_port = _free_udp_port()
-    cfg = load_config([], LONG)
-
-    def ground_station_hold() -> None:
-        gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
-        gcs.wait_heartbeat(timeout=5)
-        # PX4 Hold: DO_SET_MODE(custom, AUTO, LOITER)
-        gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 129, 4, 3, 0, 0, 0, 0)
-        gcs.close()
-
-    async def fly_and_hold(v: VehicleProcess):
-        async def hold():
-            while not any("-> OFFBOARD" in line for line in v.lines):
-                await asyncio.sleep(0.05)
-            await asyncio.sleep(1.0)
-            await asyncio.to_thread(ground_station_hold)  # pymavlink blocks: not in the app's loop
-
-        task = asyncio.create_task(hold())
-        try:
-            await fly(_request(v, tmp_path, daq="none"), cfg)
-        finally:
-            task.cancel()
-
+    hold = (129, 4, 3)  # PX4 Hold: DO_SET_MODE(custom, AUTO, LOITER)
     with vehicle_process(overrides=LONG, extra=["--url", f"udpout://127.0.0.1:{gcs_port}"]) as v:
         with pytest.raises(FlightError, match="left offboard \\(now HOLD\\)"):
-            asyncio.run(fly_and_hold(v))
+            _fly_and_meanwhile(v, tmp_path, 1.0, lambda: _ground_station_sets_mode(gcs_port, *hold))
         v.wait_for("Disarmed", 20.0)
         assert v.after("OFFBOARD -> AUTO_LOITER", "AUTO_LAND")
 
 
 def test_a_pilot_taking_over_is_left_in_charge(tmp_path):
     """Position mode mid-flight (a pilot on the RC): the app stops commanding and sends no Hold or Land."""
-    from pymavlink import mavutil
-
     gcs_port = _free_udp_port()
-    cfg = load_config([], LONG)
-
-    def to_position_mode() -> None:
-        gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
-        gcs.wait_heartbeat(timeout=5)
-        gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)
-        gcs.close()
-
-    async def fly_and_take_over(v: VehicleProcess):
-        async def take_over():
-            while not any("-> OFFBOARD" in line for line in v.lines):
-                await asyncio.sleep(0.05)
-            await asyncio.sleep(1.0)
-            await asyncio.to_thread(to_position_mode)
-
-        task = asyncio.create_task(take_over())
-        try:
-            await fly(_request(v, tmp_path, daq="none"), cfg)
-        finally:
-            task.cancel()
-
+    position = (1, 3, 0)  # DO_SET_MODE(custom, POSCTL)
     with vehicle_process(overrides=LONG, extra=["--url", f"udpout://127.0.0.1:{gcs_port}"]) as v:
         with pytest.raises(FlightError, match="left offboard \\(now POSCTL\\)") as err:
-            asyncio.run(fly_and_take_over(v))
+            _fly_and_meanwhile(v, tmp_path, 1.0, lambda: _ground_station_sets_mode(gcs_port, *position))
         v.wait_for("OFFBOARD -> POSCTL", 2.0)
         time.sleep(1.0)
         assert not any("AUTO_LAND" in line for line in v.lines)  # nobody but the pilot flies it now
