@@ -48,17 +48,22 @@ class RollingWindFilter:
         """Add one block of samples (n, 3) in time order."""
         self.push_columns(np.atleast_2d(wind_enu_m_s).T)
 
-    def push_columns(self, wind_enu_m_s: np.ndarray) -> None:
-        """Add one block as columns: (3, n) x/y/z, or (2, n) x/y with no vertical wind (the planar MAST)."""
-        rows, n = wind_enu_m_s.shape
+    def push_columns(self, wind_enu_m_s: np.ndarray) -> tuple[float, float, float] | None:
+        """Add one block as columns: (3, n) x/y/z, or (2, n) x/y with no vertical wind (the planar MAST).
+        Returns the block's newest sample (x, y, z), None for an empty block. The block's maximum speed
+        and sums are taken in plain Python over its rows (C-level map/max/sum): cheaper than whole-array
+        numpy calls on 25 samples, and this runs every control tick."""
+        rows = wind_enu_m_s.tolist()
+        n = len(rows[0])
         if n == 0:
-            return
-        if n > self.window_samples:
-            wind_enu_m_s = wind_enu_m_s[:, n - self.window_samples :]
+            return None
+        if n > self.window_samples:  # only the newest window's worth can matter
+            rows = [r[n - self.window_samples :] for r in rows]
             n = self.window_samples
-        top = float(_max(np.hypot(wind_enu_m_s[0], wind_enu_m_s[1])))
-        sums = _sum(wind_enu_m_s, axis=1).tolist()
-        self.push_stats(n, top, sums[0], sums[1], sums[2] if rows == 3 else 0.0)
+        wx, wy = rows[0], rows[1]
+        z = rows[2] if len(rows) == 3 else None
+        self.push_stats(n, max(map(math.hypot, wx, wy)), sum(wx), sum(wy), sum(z) if z is not None else 0.0)
+        return wx[-1], wy[-1], z[-1] if z is not None else 0.0
 
     def push_stats(self, n: int, top_m_s: float, sum_x: float, sum_y: float, sum_z: float = 0.0) -> None:
         """Add one block by its statistics: ``n`` samples (at most the window), their maximum
@@ -87,10 +92,6 @@ class RollingWindFilter:
                 return np.full(3, math.nan)
             return np.array([0.0, 0.0, mz])
         return np.array([top * sx / m, top * sy / m, mz])
-
-
-_max = np.maximum.reduce  # the ufuncs' own reductions: no Python wrapper (this runs every tick)
-_sum = np.add.reduce
 
 
 class WindHistory:

@@ -169,20 +169,6 @@ class WindEstimator:
                 source = "sensor-physical"
         return air, source
 
-    def _push(self, wind: np.ndarray) -> None:
-        """One block of world-frame wind, (2, n) x/y or (3, n), into the rolling maximum: its maximum
-        horizontal speed and its sums, in plain Python over its rows (C-level map/max/sum)."""
-        rows = wind.tolist()
-        n = len(rows[0])
-        if n > self.filter.window_samples:  # only the newest window's worth can matter
-            rows = [r[n - self.filter.window_samples :] for r in rows]
-            n = self.filter.window_samples
-        wx, wy = rows[0], rows[1]
-        top = max(map(math.hypot, wx, wy))
-        z = rows[2] if len(rows) == 3 else None
-        self.filter.push_stats(n, top, sum(wx), sum(wy), sum(z) if z is not None else 0.0)
-        self._raw = (wx[-1], wy[-1], z[-1] if z is not None else 0.0)
-
     def update(self, block: DaqBlock | None, state: VehicleState) -> WindEstimate:
         """The wind estimate for this tick. Never raises on bad data: returns ``valid=False``."""
         if block is None:
@@ -224,7 +210,7 @@ class WindEstimator:
             (r00, r01, _), (r10, r11, _), _ = r
             affine = np.array([[r00, r01, r00 * bx + r01 * by + vx], [r10, r11, r10 * bx + r11 * by + vy]])
             wind = affine @ air  # (2, n)
-        self._push(wind)
+        raw = self.filter.push_columns(wind)  # the newest sample, unfiltered
         filtered = self.filter.value()
         fx, fy, fz = filtered.tolist()
         if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):  # e.g. a degenerate output
@@ -234,7 +220,6 @@ class WindEstimator:
         self._last_valid_t = float(block.t_s[-1])
         dx, dy, dz = fx - vx, fy - vy, fz - vz  # air relative to the vehicle, world; to body: R^T
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
-        raw = self._raw
         return WindEstimate(
             t_s=state.t_s,
             wind_enu_m_s=filtered,
