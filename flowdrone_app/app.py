@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -39,6 +40,8 @@ from missions.hover_gust import HoverGustMission
 
 CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward")
 MISSIONS = ("hover-gust",)
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -211,7 +214,7 @@ def _telemetry_hook(
         clock=clock.now if clock.virtual else time.perf_counter,
     )
     link_age = getattr(vehicle, "link_age_s", None)
-    errors = [0]
+    failed = [False]
 
     def on_tick(t_s, state, setpoint, out, command, wind, wind_true, stats) -> None:
         try:
@@ -231,8 +234,10 @@ def _telemetry_hook(
                     sensing.stats if sensing is not None else None,
                 )
             )
-        except Exception:  # telemetry must never stop the flight
-            errors[0] += 1
+        except Exception as exc:  # telemetry must never stop the flight; said once, not every tick
+            if not failed[0]:
+                failed[0] = True
+                log.warning("live telemetry failed (the flight goes on): %s: %s", type(exc).__name__, exc)
 
     return on_tick
 
