@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# FlowDrone's one entry point. On first use (or when pyproject.toml changes) it creates .venv and
-# installs the project into it; then it runs what you asked:
+# FlowDrone's one entry point. On first use (or when pyproject.toml or the C kernel changes) it creates
+# .venv and installs the project into it; then it runs what you asked:
 #   ./run.sh fly [flowdrone fly options]   a simulated 30 s hover-gust flight (default controller)
 #   ./run.sh test [pytest options]         the test suite
 #   ./run.sh <any flowdrone subcommand>    e.g. ./run.sh fly --help
@@ -8,7 +8,8 @@ set -euo pipefail
 cd "$(dirname "$0")"
 VENV=.venv
 PY=${PYTHON:-python3}
-stamp="$VENV/.installed-$(sha256sum pyproject.toml | cut -c1-16)"
+# the install's inputs: the metadata and the C kernel that setup.py builds
+stamp="$VENV/.installed-$(cat pyproject.toml setup.py flowdrone_app/sensing/_mast_net*.[ch] | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   echo "run.sh: setting up $VENV (first run or pyproject.toml changed)..." >&2
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"

@@ -4,8 +4,10 @@
 
 Times ``WindEstimator.update`` (checks, sensor networks, world-frame conversion, rolling max, history)
 on the DAQ blocks and vehicle states of a simulated hover-gust flight, split into ticks where the network
-answered alone and ticks where some samples fell outside its training range (calm air below 1.1 m/s
-and above 5.2 m/s) and went to the physical inversion.
+answered alone and ticks where some samples fell outside its training range (above 7.35 m/s for the
+shipped model) and went to the physical inversion; then the networks' part alone
+(``SensorModel.world_block_stats``). Each twice in the same run, interleaved tick by tick: with the
+compiled kernel (``flowdrone_app/sensing/_mast_net.c``, where it is built) and with numpy.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.types import VehicleState
 from flowdrone_app.runtime.flight_log import read_log
 from flowdrone_app.sensing.estimator import WindEstimator
+from flowdrone_app.sensing.sensor_model import DEFAULT_MODEL_DIR, SensorModel
 
 
 def main() -> None:
@@ -47,34 +50,49 @@ def main() -> None:
         for i in range(len(c["t_s"]))
     ]
     model, physical = load_sensor_models(None)
-    est = WindEstimator("sensor", model, physical)
-    net_only, with_fallback = [], []
+    models = {model.kernel: model}
+    if model.kernel != "numpy":
+        models["numpy"] = SensorModel.load(DEFAULT_MODEL_DIR, kernel=False)
+    estimators = {name: WindEstimator("sensor", m, physical) for name, m in models.items()}
+    times = {
+        (name, part): [] for name in models for part in ("network only", "with physical fallback", "nets")
+    }
     for _ in range(3):
-        est.reset()
+        for est in estimators.values():
+            est.reset()
         for block, state in zip(blocks, states, strict=False):
-            before = est.physical_samples
-            t0 = time.perf_counter()
-            est.update(block, state)
-            dt = (time.perf_counter() - t0) * 1e6
-            (with_fallback if est.physical_samples > before else net_only).append(dt)
-    nets = []
-    out = np.ones((3, 25))
+            for name, est in estimators.items():  # interleaved: both see the same machine state
+                before = est.physical_samples
+                t0 = time.perf_counter()
+                est.update(block, state)
+                dt = (time.perf_counter() - t0) * 1e6
+                times[
+                    name, "with physical fallback" if est.physical_samples > before else "network only"
+                ].append(dt)
+    affine = (0.99, -0.05, 0.1, 0.05, 0.99, -0.1)
     for block in blocks:
         if block.n == 25:
-            t0 = time.perf_counter()
-            model.predict_air_xy(block.volts, out=out)
-            nets.append((time.perf_counter() - t0) * 1e6)
-    for name, v in (
-        ("network only", net_only),
-        ("with physical fallback", with_fallback),
-        ("(the networks alone)", nets),
-    ):
+            for name, m in models.items():
+                t0 = time.perf_counter()
+                m.world_block_stats(block.volts, affine, 100)
+                times[name, "nets"].append((time.perf_counter() - t0) * 1e6)
+    print(f"WindEstimator.update per 40 Hz tick (25 samples); kernel here: {model.kernel}")
+    p50 = {}
+    for (name, part), v in times.items():
         if v:
             a = np.array(v)
+            label = "(the networks alone)" if part == "nets" else part
+            p50[name, part] = np.percentile(a, 50)
             print(
-                f"{name:24s} {len(a):5d} ticks: p50 {np.percentile(a, 50):6.1f} us, "
-                f"p99 {np.percentile(a, 99):6.1f} us"
+                f"  {name:7s} {label:24s} {len(a):5d} ticks: p50 {np.percentile(a, 50):6.1f} us, "
+                f"p90 {np.percentile(a, 90):6.1f} us, p99 {np.percentile(a, 99):6.1f} us"
             )
+    if "numpy" in models and model.kernel != "numpy":
+        for part in ("network only", "nets"):
+            if (model.kernel, part) in p50:
+                print(
+                    f"  numpy / {model.kernel} p50, {part}: {p50['numpy', part] / p50[model.kernel, part]:.1f}x"
+                )
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ Failures never raise into the control loop: they come back as ``valid=False`` wi
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -35,11 +36,16 @@ class SpeedAngleModel(Protocol):
 
 
 class AirModel(SpeedAngleModel, Protocol):
-    """A sensor model with the control loop's fast form (``SensorModel.predict_air_xy``)."""
+    """A sensor model with the control loop's fast forms (``SensorModel.world_block_stats`` for the
+    common case, ``SensorModel.predict_air_xy`` for the rest)."""
 
     def predict_air_xy(
         self, volts: np.ndarray, out: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray | None]: ...
+
+    def world_block_stats(
+        self, volts: np.ndarray, affine: tuple[float, float, float, float, float, float], window: int
+    ) -> tuple[int, float, float, float, float, float] | None: ...
 
 
 @dataclass(frozen=True)
@@ -109,7 +115,14 @@ class WindEstimator:
     def _frozen_reason(self, volts: np.ndarray) -> str:
         """A channel that gave ``frozen_samples`` identical samples in a row is frozen (a dead element
         or a stuck ADC). Plain Python over the block's rows: a channel's trailing run of equal samples
-        is found in a step or two, far cheaper than any whole-block array operation."""
+        is found in a step or two, far cheaper than any whole-block array operation; and where every
+        channel's last two samples differ (nearly every block: the ADC's noise) only they are read."""
+        if len(volts) >= 2 and self.cfg.frozen_samples > 1:
+            before, last = volts[-2:].tolist()
+            if all(map(operator.ne, before, last)):  # every channel's run is its last sample alone
+                self._last_v = last
+                self._run = [1] * N_CHANNELS
+                return ""
         rows = volts.tolist()
         n = len(rows)
         last = rows[-1]
@@ -140,6 +153,23 @@ class WindEstimator:
             buf = self._air[n] = np.ones((3, n))
         return buf
 
+    def _wind_from_volts(self, volts: np.ndarray, affine: tuple[float, ...]) -> tuple[np.ndarray | None, str]:
+        """The full path, for blocks that the one-call path (``world_block_stats``) does not take:
+        the world wind (2, n) of the samples that can be trusted (in the network's range, or
+        recovered by the physical inversion; None when there is none), and the source; "" as the
+        source when the volts themselves are bad (NaN, saturated: the reason is then
+        ``_volts_reason``)."""
+        air, source = self._air_from_volts(volts)
+        if not source:
+            return None, source
+        if source != "sensor":  # some samples went to the fallback: drop those it could not solve
+            keep = np.isfinite(air[0])
+            if not keep.any():
+                return None, source
+            air = air[:, keep]
+        r00, r01, c0, r10, r11, c1 = affine
+        return np.array([[r00, r01, c0], [r10, r11, c1]]) @ air, source
+
     def _air_from_volts(self, volts: np.ndarray) -> tuple[np.ndarray, str]:
         """Relative air (3, n) in the MAST frame from voltages: rows x, y and a row of ones (for the
         affine map to the world); samples that cannot be trusted (outside the network's range and not
@@ -169,6 +199,38 @@ class WindEstimator:
                 source = "sensor-physical"
         return air, source
 
+    def _push_sensor_block(
+        self, volts: np.ndarray, state: VehicleState, r: tuple, vx: float, vy: float
+    ) -> tuple[tuple[float, float, float] | None, str, str]:
+        """Puts the block's world wind into the rolling maximum: (the newest sample, the source, "");
+        or (None, "", the reason) when the block cannot be used."""
+        # world wind = R (air at the sensor + omega x r) + v, as one affine map of the MAST's (x, y): the
+        # MAST is planar, so only the horizontal rows of R's first two columns act, and no vertical
+        # wind is estimated
+        wx, wy, _wz = state.rate_flu_rad_s.tolist()
+        h = self.cfg.mast_height_m
+        bx, by = wy * h, -wx * h  # omega x (0, 0, h)
+        (r00, r01, _), (r10, r11, _), _ = r
+        affine = (r00, r01, r00 * bx + r01 * by + vx, r10, r11, r10 * bx + r11 * by + vy)
+        if self.model is not None:  # the common case in one call: every sample in the network's range
+            stats = self.model.world_block_stats(volts, affine, self.cfg.window_samples)
+            if stats is not None:
+                reason = self._frozen_reason(volts)
+                if reason:
+                    return None, "", reason
+                n_used, top, sum_x, sum_y, newest_x, newest_y = stats
+                self.filter.push_stats(n_used, top, sum_x, sum_y)
+                return (newest_x, newest_y, 0.0), "sensor", ""
+        wind, source = self._wind_from_volts(volts, affine)
+        if not source:
+            return None, "", self._volts_reason(volts)
+        reason = self._frozen_reason(volts)
+        if reason:
+            return None, "", reason
+        if wind is None:
+            return None, "", "every sample outside the sensor model's range"
+        return self.filter.push_columns(wind), source, ""
+
     def update(self, block: DaqBlock | None, state: VehicleState) -> WindEstimate:
         """The wind estimate for this tick. Never raises on bad data: returns ``valid=False``."""
         if block is None:
@@ -187,30 +249,12 @@ class WindEstimator:
                 reason = "this DAQ has no ground truth (truth needs the simulator)"
             if reason:
                 return self.invalid(state, reason)
-            wind = block.truth_wind_enu_m_s.T  # (3, n)
+            raw = self.filter.push_columns(block.truth_wind_enu_m_s.T)  # the newest sample, unfiltered
             source = "truth"
         else:
-            air, source = self._air_from_volts(volts)
-            if not source:
-                return self.invalid(state, self._volts_reason(volts))
-            reason = self._frozen_reason(volts)
+            raw, source, reason = self._push_sensor_block(volts, state, r, vx, vy)
             if reason:
                 return self.invalid(state, reason)
-            if source != "sensor":  # some samples went to the fallback: drop those it could not solve
-                keep = np.isfinite(air[0])
-                if not keep.any():
-                    return self.invalid(state, "every sample outside the sensor model's range")
-                air = air[:, keep]
-            # world wind = R (air at the sensor + omega x r) + v, as one affine map of (x, y, 1): the
-            # MAST is planar, so only the horizontal rows of R's first two columns act, and no
-            # vertical wind is estimated
-            wx, wy, _wz = state.rate_flu_rad_s.tolist()
-            h = self.cfg.mast_height_m
-            bx, by = wy * h, -wx * h  # omega x (0, 0, h)
-            (r00, r01, _), (r10, r11, _), _ = r
-            affine = np.array([[r00, r01, r00 * bx + r01 * by + vx], [r10, r11, r10 * bx + r11 * by + vy]])
-            wind = affine @ air  # (2, n)
-        raw = self.filter.push_columns(wind)  # the newest sample, unfiltered
         filtered = self.filter.value()
         fx, fy, fz = filtered.tolist()
         if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):  # e.g. a degenerate output
