@@ -29,7 +29,8 @@ from flowdrone_app.sensing.estimator import WindEstimator
 from flowdrone_app.sensing.sensor_model import DEFAULT_MODEL_DIR, SensorModel
 
 
-def main() -> None:
+def flight_data() -> tuple[list[DaqBlock], list[VehicleState]]:
+    """The DAQ blocks and vehicle states of the default simulated hover-gust flight."""
     with tempfile.TemporaryDirectory() as tmp:
         res = asyncio.run(fly(FlightRequest(log_dir=Path(tmp)), load_config()))
         rows = load_recording(Path(res.sensing["daq_recording"]))
@@ -49,26 +50,27 @@ def main() -> None:
         )
         for i in range(len(c["t_s"]))
     ]
-    model, physical = load_sensor_models(None)
-    models = {model.kernel: model}
-    if model.kernel != "numpy":
-        models["numpy"] = SensorModel.load(DEFAULT_MODEL_DIR, kernel=False)
+    return blocks, states
+
+
+def time_estimators(models, physical, blocks, states) -> dict[tuple[str, str], list[float]]:
+    """Microseconds per call, by (implementation, part), the implementations interleaved tick by tick
+    so that they see the same machine state."""
     estimators = {name: WindEstimator("sensor", m, physical) for name, m in models.items()}
-    times = {
+    times: dict[tuple[str, str], list[float]] = {
         (name, part): [] for name in models for part in ("network only", "with physical fallback", "nets")
     }
     for _ in range(3):
         for est in estimators.values():
             est.reset()
         for block, state in zip(blocks, states, strict=False):
-            for name, est in estimators.items():  # interleaved: both see the same machine state
+            for name, est in estimators.items():
                 before = est.physical_samples
                 t0 = time.perf_counter()
                 est.update(block, state)
                 dt = (time.perf_counter() - t0) * 1e6
-                times[
-                    name, "with physical fallback" if est.physical_samples > before else "network only"
-                ].append(dt)
+                part = "with physical fallback" if est.physical_samples > before else "network only"
+                times[name, part].append(dt)
     affine = (0.99, -0.05, 0.1, 0.05, 0.99, -0.1)
     for block in blocks:
         if block.n == 25:
@@ -76,6 +78,16 @@ def main() -> None:
                 t0 = time.perf_counter()
                 m.world_block_stats(block.volts, affine, 100)
                 times[name, "nets"].append((time.perf_counter() - t0) * 1e6)
+    return times
+
+
+def main() -> None:
+    blocks, states = flight_data()
+    model, physical = load_sensor_models(None)
+    models = {model.kernel: model}
+    if model.kernel != "numpy":
+        models["numpy"] = SensorModel.load(DEFAULT_MODEL_DIR, kernel=False)
+    times = time_estimators(models, physical, blocks, states)
     print(f"WindEstimator.update per 40 Hz tick (25 samples); kernel here: {model.kernel}")
     p50 = {}
     for (name, part), v in times.items():
@@ -87,12 +99,10 @@ def main() -> None:
                 f"  {name:7s} {label:24s} {len(a):5d} ticks: p50 {np.percentile(a, 50):6.1f} us, "
                 f"p90 {np.percentile(a, 90):6.1f} us, p99 {np.percentile(a, 99):6.1f} us"
             )
-    if "numpy" in models and model.kernel != "numpy":
-        for part in ("network only", "nets"):
-            if (model.kernel, part) in p50:
-                print(
-                    f"  numpy / {model.kernel} p50, {part}: {p50['numpy', part] / p50[model.kernel, part]:.1f}x"
-                )
+    for part in ("network only", "nets"):
+        if ("numpy", part) in p50 and (model.kernel, part) in p50 and model.kernel != "numpy":
+            ratio = p50["numpy", part] / p50[model.kernel, part]
+            print(f"  numpy / {model.kernel} p50, {part}: {ratio:.1f}x")
 
 
 if __name__ == "__main__":

@@ -185,7 +185,8 @@ def _metrics_table(result: dict, console: Console) -> None:
     if sensing:
         reasons = ", ".join(f"{k} x{v}" for k, v in sensing["invalid_reasons"].items()) or "none"
         console.print(
-            f"[dim]wind: {result.get('wind_source', 'sensor')} via the MAST pipeline, "
+            f"[dim]wind: {result.get('wind_source', 'sensor')} via the MAST pipeline "
+            f"({sensing.get('sensor_kernel', '?')}), "
             f"{sensing['samples']} samples "
             f"at 1 kHz; invalid ticks {sensing['invalid_ticks']} ({reasons}); "
             f"physical-inversion samples {sensing['physical_fallback_samples']}[/dim]"

@@ -43,6 +43,7 @@ def test_estimate_follows_the_true_wind_and_both_are_logged(sensor_flight):
     calm = (t < 1.8) & valid
     assert np.abs(cols["wind_est_enu_x_m_s"][calm]).mean() < 0.3
     assert res["sensing"]["samples"] == pytest.approx(6000, abs=30)
+    assert res["sensing"]["sensor_kernel"] in ("numpy", "c-avx2", "c-sse2", "c-neon", "c")
 
 
 def test_raw_voltages_are_recorded_at_1khz(sensor_flight):

@@ -79,5 +79,6 @@ class SensingPipeline:
             "daq_errors": s.daq_errors,
             "invalid_reasons": s.reasons,
             "physical_fallback_samples": self.estimator.physical_samples,
+            "sensor_kernel": self.estimator.kernel,
             "daq_recording": str(self.recorder.path) if self.recorder is not None else None,
         }

@@ -78,6 +78,14 @@ class WindEstimator:
         self.cfg = cfg or EstimatorConfig()
         self.reset()
 
+    @property
+    def kernel(self) -> str:
+        """What turns volts into air: the sensor model's kernel ("c-avx2", "numpy", ...), "physical"
+        (the inversion alone) or "truth"."""
+        if self.source == "truth":
+            return "truth"
+        return getattr(self.model, "kernel", "numpy") if self.model is not None else "physical"
+
     def reset(self) -> None:
         self.filter = RollingWindFilter(self.cfg.window_samples)
         self.history = WindHistory(self.cfg.history_n, self.cfg.history_spacing_ticks)
