@@ -7,6 +7,7 @@ any memory layout, both instruction-set passes, both input feature sets.
 """
 
 import math
+import pickle
 import shutil
 import sysconfig
 
@@ -153,6 +154,18 @@ def test_any_memory_layout_and_dtype(shipped, sweep):
     _assert_same(model.world_block_stats(rows[:, 2:].astype(np.float32), AFFINE, 100), ref)  # numpy path
     with pytest.raises(ValueError):
         model.world_block_stats(sweep.volts[:25, :4], AFFINE, 100)
+
+
+def test_a_model_travels_to_another_process_with_its_kernel(shipped, sweep):
+    """Campaign workers and thread pools may get models by pickling: the C network is rebuilt there."""
+    model, numpy_model = shipped
+    for m in (model, numpy_model):
+        copy = pickle.loads(pickle.dumps(m))
+        assert copy.kernel == m.kernel
+        _assert_same(
+            copy.world_block_stats(sweep.volts[:25], AFFINE, 100),
+            m.world_block_stats(sweep.volts[:25], AFFINE, 100),
+        )
 
 
 @needs_kernel

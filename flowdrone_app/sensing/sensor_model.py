@@ -204,6 +204,18 @@ class SensorModel:
         if kernel and _mast_net is not None:
             self._net = _mast_net.prepare(self._w0, self._w1, self._w2_air, self._rows[0], self._squares)
 
+    def __getstate__(self) -> dict[str, Any]:  # the kernel's network is a C object: rebuilt on load
+        state = self.__dict__.copy()
+        state["_net"] = self._net is not None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        kernel = state.pop("_net")
+        self.__dict__.update(state)
+        self._net = None
+        if kernel and _mast_net is not None:
+            self._net = _mast_net.prepare(self._w0, self._w1, self._w2_air, self._rows[0], self._squares)
+
     # -- inference -------------------------------------------------------------------------------
     def _prepare(self) -> None:
         """Precompute the inference weights (float32, the precision the networks were trained in).
