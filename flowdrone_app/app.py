@@ -72,6 +72,9 @@ def _root_cause(exc: BaseException) -> BaseException:
     return exc
 
 
+SENSOR_KERNELS = ("auto", "numpy")
+
+
 @dataclass(frozen=True)
 class FlightRequest:
     backend: str = "sim"
@@ -83,6 +86,7 @@ class FlightRequest:
     wind_source: str = "sensor"  # "sensor": from the MAST voltages; "truth": the simulator's wind
     daq: str | None = None  # None: "sim" with the sim backend
     sensor_model: Path | None = None  # None: the shipped model (policies/sensor/mast_unit1)
+    sensor_kernel: str = "auto"  # "auto": the compiled kernel where it is built; "numpy": numpy only
     policy: Path | None = None  # None: the shipped policy of the residual controller
     url: str | None = None  # --backend mavsdk: the autopilot's MAVSDK URL (None: link.url)
     fault: LoopFault | None = None  # a fault injected on purpose (tests, drills)
@@ -150,13 +154,18 @@ def build_mission(name: str, cfg: FlowdroneConfig) -> HoverGustMission:
     raise ValueError(f"unknown mission {name!r}; known: {', '.join(MISSIONS)}")
 
 
-def load_sensor_models(model_dir: Path | None) -> tuple[SpeedAngleModel, SpeedAngleModel | None]:
-    """The sensor network and the physical inversion fitted with it (its fallback)."""
+def load_sensor_models(
+    model_dir: Path | None, kernel: str = "auto"
+) -> tuple[SpeedAngleModel, SpeedAngleModel | None]:
+    """The sensor network and the physical inversion fitted with it (its fallback). ``kernel``:
+    "auto" runs the network's per-tick path in the compiled kernel where it is built, "numpy" never."""
+    if kernel not in SENSOR_KERNELS:
+        raise ValueError(f"sensor kernel must be one of {', '.join(SENSOR_KERNELS)}, got {kernel!r}")
     from flowdrone_app.sensing.mast_model import MastParams
     from flowdrone_app.sensing.physical import PhysicalInversion
     from flowdrone_app.sensing.sensor_model import DEFAULT_MODEL_DIR, SensorModel
 
-    model = SensorModel.load(model_dir or DEFAULT_MODEL_DIR)
+    model = SensorModel.load(model_dir or DEFAULT_MODEL_DIR, kernel=kernel == "auto")
     params = model.card.get("physical_params")
     physical = PhysicalInversion(MastParams.from_dict(params)) if params else None
     return model, physical
@@ -252,7 +261,7 @@ async def fly(
     controller = build_controller(req.controller, cfg, req.policy)
     # load and check the sensor model before anything is flown or written
     needs_model = req.wind_source == "sensor" and daq_spec(req) != "none"
-    models = load_sensor_models(req.sensor_model) if needs_model else None
+    models = load_sensor_models(req.sensor_model, req.sensor_kernel) if needs_model else None
     clock: Clock = WallClock() if (req.realtime or req.backend != "sim") else VirtualClock()
     rng = np.random.default_rng(np.random.SeedSequence(req.seed))
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")

@@ -16,7 +16,15 @@ from rich.console import Console
 from rich.table import Table
 
 from flowdrone_app import __version__
-from flowdrone_app.app import CONTROLLERS, MISSIONS, FlightError, FlightRequest, TelemetryOptions, fly_sync
+from flowdrone_app.app import (
+    CONTROLLERS,
+    MISSIONS,
+    SENSOR_KERNELS,
+    FlightError,
+    FlightRequest,
+    TelemetryOptions,
+    fly_sync,
+)
 from flowdrone_app.backends.factory import BACKENDS
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_config
@@ -120,6 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="DIR",
         help="sensor model directory (default: the shipped policies/sensor/mast_unit1)",
+    )
+    fly.add_argument(
+        "--sensor-kernel",
+        choices=SENSOR_KERNELS,
+        default="auto",
+        help="the sensor network's per-tick path: the compiled kernel where it is built (auto), or numpy "
+        "only, to rule the kernel out (default: auto; the flight summary says which ran)",
     )
     add_config_arguments(fly)
     fly.set_defaults(func=_cmd_fly)
@@ -232,6 +247,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         wind_source=args.wind_source,
         daq=args.daq,
         sensor_model=args.sensor_model,
+        sensor_kernel=args.sensor_kernel,
         policy=args.policy,
         url=args.url,
         fault=_parse_fault(args.inject_fault),

@@ -63,6 +63,17 @@ def test_replay_reproduces_the_recorded_estimates_exactly(sensor_flight, tmp_pat
         assert np.array_equal(np.array(a[col]), np.array(b[col]), equal_nan=True), col
 
 
+def test_the_numpy_path_flies_the_same_as_the_kernel(sensor_flight, tmp_path):
+    """``--sensor-kernel numpy`` rules the compiled kernel out: the same estimates to float32 precision."""
+    _tmp, res = sensor_flight
+    other = _fly(tmp_path, "--sensor-kernel", "numpy")
+    assert other["sensing"]["sensor_kernel"] == "numpy"
+    a = read_log(Path(res["log_path"]))
+    b = read_log(Path(other["log_path"]))
+    for col in ("wind_est_enu_x_m_s", "wind_est_enu_y_m_s", "pos_enu_x_m"):
+        assert np.allclose(np.array(a[col]), np.array(b[col]), atol=1e-4, equal_nan=True), col
+
+
 def test_truth_source(tmp_path):
     res = _fly(tmp_path, "--wind-source", "truth")
     cols = read_log(Path(res["log_path"]))
