@@ -1,4 +1,4 @@
-"""The MAST's neural sensor model (paper Sec. III-C): five voltages -> wind speed and direction, numpy only.
+"""The MAST's neural sensor model (paper Sec. III-C): five voltages -> wind speed and direction.
 
 Two networks, as in the paper: the angle network is fully connected with two hidden ReLU layers and
 predicts (cos, sin) of the flow angle, whose ``atan2`` wraps correctly across 0/360 deg; the speed
@@ -6,7 +6,8 @@ network has one hidden Tanh layer. Both take the same input features (the five v
 squares with ``features = "volts_and_squares"``: King's law is linear in E^2), normalized with the
 training data's mean and standard deviation. Trained by :mod:`flowdrone_app.sensing.training` (torch);
 inference here is plain numpy, with the normalization folded into the first layer, so the flight code
-never imports torch.
+never imports torch; the control loop's per-tick path (:meth:`SensorModel.world_block_stats`) also runs
+in C where the install built ``_mast_net.c``, numpy being its reference.
 
 A model is a directory::
 
