@@ -319,8 +319,11 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "_mast_net", "The MAST sensor networks' control-loop path (see _mast_net.c).", -1,
-    methods,
+    PyModuleDef_HEAD_INIT,
+    .m_name = "_mast_net",
+    .m_doc = "The MAST sensor networks' control-loop path (see _mast_net.c).",
+    .m_size = -1,
+    .m_methods = methods,
 };
 
 PyMODINIT_FUNC PyInit__mast_net(void) { return PyModule_Create(&module); }
