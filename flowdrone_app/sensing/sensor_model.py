@@ -201,6 +201,10 @@ class SensorModel:
                 raise SensorModelError(f"{where}: array {name!r} holds non-finite values")
             self.weights[name] = arr.astype(np.float32)
         self._prepare()
+        self._attach_kernel(kernel)
+
+    def _attach_kernel(self, kernel: bool) -> None:
+        """The C kernel's copy of the folded layers (None: numpy runs)."""
         self._net = None
         if kernel and _mast_net is not None:
             self._net = _mast_net.prepare(self._w0, self._w1, self._w2_air, self._rows[0], self._squares)
@@ -213,9 +217,7 @@ class SensorModel:
     def __setstate__(self, state: dict[str, Any]) -> None:
         kernel = state.pop("_net")
         self.__dict__.update(state)
-        self._net = None
-        if kernel and _mast_net is not None:
-            self._net = _mast_net.prepare(self._w0, self._w1, self._w2_air, self._rows[0], self._squares)
+        self._attach_kernel(kernel)
 
     # -- inference -------------------------------------------------------------------------------
     def _prepare(self) -> None:
@@ -420,7 +422,7 @@ class SensorModel:
         maximum keeps per block. None when any sample of ``volts`` (n, 5), float64, is not finite,
         lies outside the network's range or gives a non-finite air velocity: the caller then takes
         the full path (reasons, physical inversion). Runs the compiled kernel where it is built
-        (:attr:`kernel`; 10x fewer microseconds per tick), else numpy; the two agree to float32
+        (:attr:`kernel`; about 5x faster), else numpy; the two agree to float32
         precision.
         """
         if self._net is not None:
