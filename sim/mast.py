@@ -114,7 +114,9 @@ class SyntheticMast:
         ext = np.concatenate([hist, static], axis=0)
         self._history = ext[-k:]
         n = len(static)
-        filtered = sum(self._taps[j] * ext[k - j : k - j + n] for j in range(k + 1))
+        filtered = self._taps[0] * ext[k : k + n]
+        for j in range(1, k + 1):
+            filtered += self._taps[j] * ext[k - j : k - j + n]
         nz = self.noise
         if nz.drift_v > 0:
             # OU drift of each channel's offset, advanced once per block: its time constant (60 s) is
@@ -125,5 +127,8 @@ class SyntheticMast:
             )
         drift = self._drift
         v = filtered + drift + self._rng.normal(0.0, nz.noise_v, filtered.shape)
-        v = np.round(v / self._lsb_v) * self._lsb_v
-        return np.clip(v, -ADC_RANGE_V, ADC_RANGE_V - self._lsb_v)
+        np.divide(v, self._lsb_v, out=v)
+        np.round(v, out=v)
+        np.multiply(v, self._lsb_v, out=v)
+        np.maximum(v, -ADC_RANGE_V, out=v)  # the ADC's rails (np.clip's values, at a third of its cost)
+        return np.minimum(v, ADC_RANGE_V - self._lsb_v, out=v)

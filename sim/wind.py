@@ -148,8 +148,22 @@ class StepGust:
         return np.array((self._unit[0] * speed, self._unit[1] * speed, 0.0))
 
     def speeds_m_s(self, t_s: np.ndarray) -> np.ndarray:
-        """Mean speed at each time, vectorized (same as :meth:`speed_m_s`)."""
+        """Mean speed at each time, vectorized (same as :meth:`speed_m_s`). Times that all lie within
+        one phase (Low, or High away from the dip) are answered without the other phases' arithmetic:
+        the same values, bit for bit, at a fraction of the cost (the DAQ asks every tick)."""
         t = np.asarray(t_s, dtype=float)
+        if t.ndim == 1 and len(t):
+            first, last = float(t.min()), float(t.max())
+            if last < self.start_s or first >= self.end_s:  # Low
+                return np.full(len(t), max(self.base_m_s, 0.0))
+            high_t = self.high_start_s
+            dip_t0 = high_t + self.dip_start_after_high_s  # the dip's test below, as _speeds_any has it
+            no_dip = self.dip_duration_s <= 0.0 or last < dip_t0 or first - dip_t0 >= self.dip_duration_s
+            if first >= high_t and last < self.end_s and no_dip:  # High, outside the dip
+                return np.full(len(t), max(self.top_m_s, 0.0))
+        return self._speeds_any(t)
+
+    def _speeds_any(self, t: np.ndarray) -> np.ndarray:
         high_t = self.high_start_s
         speed = np.where(t < high_t, self.base_m_s + self.slope_m_s2 * (t - self.start_s), self.top_m_s)
         if self.dip_duration_s > 0.0:
@@ -164,7 +178,10 @@ class StepGust:
         speed = self.speeds_m_s(t_s)
         if self.turbulence is not None and self.top_m_s > 0.0:
             speed = np.maximum(speed + self.turbulence.at_many(np.asarray(t_s)) * speed / self.top_m_s, 0.0)
-        return np.stack([self._unit[0] * speed, self._unit[1] * speed, np.zeros_like(speed)], axis=-1)
+        out = np.zeros((len(speed), 3))
+        np.multiply(self._unit[0], speed, out=out[:, 0])
+        np.multiply(self._unit[1], speed, out=out[:, 1])
+        return out
 
     @classmethod
     def randomized(
