@@ -59,3 +59,26 @@ def test_turbulence_statistics():
     turb = Turbulence.sample(np.random.default_rng(0), std_m_s=0.3, time_const_s=0.5, duration_s=2000.0)
     assert np.std(turb.samples_m_s) == pytest.approx(0.3, rel=0.1)
     assert turb.at(-1.0) == turb.samples_m_s[0] and turb.at(1e9) == turb.samples_m_s[-1]
+
+
+def test_vectorized_speeds_equal_the_scalar_ones_bit_for_bit_in_every_phase():
+    """The per-block shortcuts (Low, High away from the dip) give exactly the full formula's values."""
+    gust = StepGust(
+        start_s=2.0,
+        base_m_s=0.4,
+        top_m_s=5.0,
+        slope_m_s2=4.0,
+        dip_start_after_high_s=1.0,
+        dip_depth_m_s=1.2,
+        dip_duration_s=0.5,
+        end_s=9.0,
+    )
+    rng = np.random.default_rng(7)
+    starts = np.concatenate([np.arange(0.0, 10.0, 0.025), rng.uniform(0.0, 10.0, 200)])
+    for t0 in starts:
+        t = t0 + np.arange(1, 26) / 1000.0  # one DAQ block
+        fast = gust.speeds_m_s(t)
+        assert np.array_equal(fast, gust._speeds_any(t)), t0
+        assert np.array_equal(fast, [gust.speed_m_s(x) for x in t]), t0
+        shuffled = rng.permutation(t)  # any order of the times
+        assert np.array_equal(gust.speeds_m_s(shuffled), gust._speeds_any(shuffled)), t0
