@@ -13,12 +13,18 @@ has, reduced to what a companion computer can observe:
   sticks centred would: the stand-in for an RC takeover); Land descends at MPC_LAND_SPEED until touchdown. The
   climb and the descent follow trapezoidal velocity profiles (MPC_ACC_UP_MAX / MPC_ACC_DOWN_MAX), as
   PX4 smooths them, so the climb brakes into the takeoff altitude instead of overshooting it.
-  All three are flown by the PX4 position/attitude controller port (``flowdrone_app.core.px4_control``)
+  Return (AUTO_RTL) flies home as PX4's default return does, without rally points or a landing delay:
+  farther than RTL_MIN_DIST from home it climbs to RTL_RETURN_ALT above home (MPC_Z_V_AUTO_UP) unless
+  already higher, flies straight home (MPC_XY_CRUISE, MPC_ACC_HOR), descends to RTL_DESCEND_ALT
+  (MPC_Z_V_AUTO_DN) and lands as Land does; closer than RTL_MIN_DIST it flies home at its altitude and
+  lands. Each leg is a rest-to-rest trapezoidal profile.
+  All of them are flown by the PX4 position/attitude controller port (``flowdrone_app.core.px4_control``)
   at ``nav_rate_hz``, as PX4 itself would fly them; its rate+thrust output goes to the simulated
   Pixhawk's rate loop like an offboard setpoint.
 * OFFBOARD can be entered only while setpoints stream (the last within 0.5 s, at more than 2 Hz);
   otherwise DO_SET_MODE is TEMPORARILY_REJECTED (MAVSDK reports COMMAND_DENIED). In OFFBOARD, no setpoint
-  for COM_OF_LOSS_T s triggers the failsafe: Hold (COM_OBL_RC_ACT = 5) or Land (4), with a message.
+  for COM_OF_LOSS_T s triggers the failsafe: Hold (COM_OBL_RC_ACT = 5), Land (4) or Return (3), with a
+  message.
   Setpoints: body rates FRD + thrust (SET_ATTITUDE_TARGET, attitude ignored), attitude + thrust, or a
   local NED position / velocity (SET_POSITION_TARGET_LOCAL_NED).
 
@@ -37,7 +43,7 @@ import numpy as np
 from flowdrone_app.core.frames import quat_ned_frd_to_enu_flu, quat_to_euler
 from flowdrone_app.core.px4_control import Px4Controller, attitude_rate_setpoint
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
-from sim.mavlink_params import OBL_ACT_LAND, ParamTable
+from sim.mavlink_params import OBL_ACT_LAND, OBL_ACT_RETURN, ParamTable
 from sim.mavlink_px4 import FlightMode
 from sim.px4_onboard import OnboardCommand
 
@@ -191,6 +197,8 @@ class Commander:
         self._next_nav_s = -math.inf
         self._last_nav_s = -math.inf
         self._nav_cmd = IDLE
+        self._return = ReturnPlan.plan(0.0, None, self.home_enu_m, params)
+        self._t_now = 0.0
 
     # --- status --------------------------------------------------------------------------------
     def ready(self, t_s: float) -> bool:
@@ -212,7 +220,9 @@ class Commander:
             return LandedState.ON_GROUND
         if self.mode is FlightMode.TAKEOFF:
             return LandedState.TAKEOFF
-        if self.mode is FlightMode.LAND:
+        if self.mode is FlightMode.LAND or (
+            self.mode is FlightMode.RETURN and self._return.landing(self._t_now)
+        ):
             return LandedState.LANDING
         return LandedState.IN_AIR
 
@@ -287,6 +297,8 @@ class Commander:
             return self.takeoff(t_s, state, None)
         if mode is FlightMode.LAND:
             return self.land(t_s, state)
+        if mode is FlightMode.RETURN:
+            return self.return_home(t_s, state)
         # Position (sticks centred) holds where it is, as Hold does; anything else asked for here is Hold
         self._enter_hold(t_s, state, mode=mode if mode is FlightMode.POSITION else FlightMode.HOLD)
         return ACCEPTED
@@ -303,6 +315,14 @@ class Commander:
     def land(self, t_s: float, state: VehicleState) -> CommandResult:
         self._start_ramp(t_s, state)
         self._set_mode(t_s, FlightMode.LAND)
+        return ACCEPTED
+
+    def return_home(self, t_s: float, state: VehicleState, why: str = "") -> CommandResult:
+        """Return (MAV_CMD_NAV_RETURN_TO_LAUNCH, or DO_SET_MODE to AUTO_RTL): home, then land."""
+        if not self.armed:
+            return self._refuse(t_s, MAV_RESULT_TEMPORARILY_REJECTED, "Return denied: disarmed")
+        self._return = ReturnPlan.plan(t_s, state, self.home_enu_m, self.params)
+        self._set_mode(t_s, FlightMode.RETURN, why)
         return ACCEPTED
 
     def on_setpoint(self, t_s: float, setpoint: OffboardSetpoint) -> None:
@@ -349,6 +369,7 @@ class Commander:
     # --- every physics step --------------------------------------------------------------------
     def update(self, t_s: float, state: VehicleState, on_ground: bool) -> OnboardCommand:
         """The rate loop's command now; also detects takeoff/landing and runs the failsafes."""
+        self._t_now = t_s
         self._track_ground(t_s, on_ground)
         self._failsafes(t_s, state)
         if not self.armed:
@@ -385,12 +406,14 @@ class Commander:
             last = self.last_setpoint_s if self.last_setpoint_s is not None else -math.inf
             lost_s = t_s - last
             if lost_s > p["COM_OF_LOSS_T"]:
-                land = int(p["COM_OBL_RC_ACT"]) == OBL_ACT_LAND
-                action = "landing" if land else "holding"
+                act = int(p["COM_OBL_RC_ACT"])
+                action = {OBL_ACT_LAND: "landing", OBL_ACT_RETURN: "returning"}.get(act, "holding")
                 text = f"Failsafe: offboard lost for {p['COM_OF_LOSS_T']:g} s, {action}"
                 self._event(t_s, SEVERITY_CRITICAL, text)
-                if land:
+                if act == OBL_ACT_LAND:
                     self.land(t_s, state)
+                elif act == OBL_ACT_RETURN:
+                    self.return_home(t_s, state, "offboard loss failsafe")
                 else:
                     self._enter_hold(t_s, state, "offboard loss failsafe")
 
@@ -423,6 +446,8 @@ class Commander:
             self._set_mode(t_s, FlightMode.HOLD, "takeoff complete")
 
     def _mode_setpoint(self, t_s: float, state: VehicleState) -> PositionSetpoint:
+        if self.mode is FlightMode.RETURN:
+            return self._return.setpoint(t_s)
         if self.mode in (FlightMode.TAKEOFF, FlightMode.LAND):
             x, y = self._ramp_xy
             z, vz, az = self._vertical_profile(t_s - self._ramp_t0)
@@ -471,6 +496,86 @@ class Commander:
         vel = np.zeros(3) if sp.vel_enu_m_s is None else np.array(sp.vel_enu_m_s)
         yaw = _yaw_of(state) if sp.yaw_rad is None else sp.yaw_rad
         return PositionSetpoint(pos, yaw_rad=yaw, vel_ff_enu_m_s=vel)
+
+
+@dataclass(frozen=True, slots=True)
+class ReturnPlan:
+    """Return's path, fixed when the mode is entered: climb, fly home, descend, land (see the module).
+
+    Times are s since boot; each leg is a rest-to-rest :func:`trapezoid`; the landing leg never ends
+    (touchdown ends it, as in Land)."""
+
+    t0_s: float
+    start_enu_m: tuple[float, float, float]
+    home_xy_m: tuple[float, float]
+    yaw_rad: float
+    return_z_m: float  # the altitude it flies home at
+    descend_z_m: float  # where the fast descent stops and the landing begins
+    climb_s: float
+    cruise_s: float
+    descend_s: float
+    params: ParamTable
+
+    @classmethod
+    def plan(
+        cls, t_s: float, state: VehicleState | None, home_enu_m: np.ndarray, params: ParamTable
+    ) -> ReturnPlan:
+        home = [float(v) for v in home_enu_m]
+        start = home if state is None else [float(v) for v in state.pos_enu_m]
+        dist = math.hypot(start[0] - home[0], start[1] - home[1])
+        z0 = start[2]
+        z_ret = z0 if dist <= params["RTL_MIN_DIST"] else max(z0, home[2] + params["RTL_RETURN_ALT"])
+        z_desc = min(z_ret, home[2] + params["RTL_DESCEND_ALT"])
+        return cls(
+            t0_s=t_s,
+            start_enu_m=(start[0], start[1], z0),
+            home_xy_m=(home[0], home[1]),
+            yaw_rad=0.0 if state is None else _yaw_of(state),
+            return_z_m=z_ret,
+            descend_z_m=z_desc,
+            climb_s=trapezoid_duration(z_ret - z0, params["MPC_Z_V_AUTO_UP"], params["MPC_ACC_UP_MAX"]),
+            cruise_s=trapezoid_duration(dist, params["MPC_XY_CRUISE"], params["MPC_ACC_HOR"]),
+            descend_s=trapezoid_duration(
+                z_ret - z_desc, params["MPC_Z_V_AUTO_DN"], params["MPC_ACC_DOWN_MAX"]
+            ),
+            params=params,
+        )
+
+    def landing(self, t_s: float) -> bool:
+        """In the last leg (MAV_LANDED_STATE_LANDING)."""
+        return t_s - self.t0_s >= self.climb_s + self.cruise_s + self.descend_s
+
+    def setpoint(self, t_s: float) -> PositionSetpoint:
+        p = self.params
+        dt = t_s - self.t0_s
+        x0, y0, z0 = self.start_enu_m
+        hx, hy = self.home_xy_m
+        x, y, z = x0, y0, z0
+        vel, acc = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        if dt < self.climb_s:
+            d, v, a = trapezoid(self.return_z_m - z0, p["MPC_Z_V_AUTO_UP"], p["MPC_ACC_UP_MAX"], dt)
+            z, vel[2], acc[2] = z0 + d, v, a
+        elif dt < self.climb_s + self.cruise_s:
+            dist = math.hypot(hx - x0, hy - y0)
+            ux, uy = (hx - x0) / dist, (hy - y0) / dist
+            d, v, a = trapezoid(dist, p["MPC_XY_CRUISE"], p["MPC_ACC_HOR"], dt - self.climb_s)
+            x, y, z = x0 + ux * d, y0 + uy * d, self.return_z_m
+            vel[0], vel[1], acc[0], acc[1] = ux * v, uy * v, ux * a, uy * a
+        else:
+            x, y = hx, hy
+            t_desc = dt - self.climb_s - self.cruise_s
+            if t_desc < self.descend_s:
+                fall = self.return_z_m - self.descend_z_m
+                d, v, a = trapezoid(fall, p["MPC_Z_V_AUTO_DN"], p["MPC_ACC_DOWN_MAX"], t_desc)
+            else:
+                d, v, a = trapezoid(
+                    math.inf, p["MPC_LAND_SPEED"], p["MPC_ACC_DOWN_MAX"], t_desc - self.descend_s
+                )
+                d += self.return_z_m - self.descend_z_m
+            z, vel[2], acc[2] = self.return_z_m - d, -v, -a
+        return PositionSetpoint(
+            np.array([x, y, z]), self.yaw_rad, vel_ff_enu_m_s=np.array(vel), acc_ff_enu_m_s2=np.array(acc)
+        )
 
 
 def trapezoid_duration(distance_m: float, v_max: float, a_max: float) -> float:

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 
-OBL_ACT_LAND = 4  # COM_OBL_RC_ACT values PX4 uses for Land and Hold
+OBL_ACT_RETURN = 3  # COM_OBL_RC_ACT values PX4 uses for Return, Land and Hold
+OBL_ACT_LAND = 4
 OBL_ACT_HOLD = 5
 
 
@@ -47,15 +48,24 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
         "COM_OBL_RC_ACT",
         OBL_ACT_HOLD,
         True,
-        OBL_ACT_LAND,
+        OBL_ACT_RETURN,
         OBL_ACT_HOLD,
-        "offboard loss action: 4 Land, 5 Hold",
+        "offboard loss action: 3 Return, 4 Land, 5 Hold",
     ),
     ParamDef("MIS_TAKEOFF_ALT", 1.0, False, 0.1, 100.0, "m above home: the takeoff altitude"),
     ParamDef("MPC_TKO_SPEED", 1.5, False, 0.1, 5.0, "m/s: climb speed in Takeoff"),
     ParamDef("MPC_LAND_SPEED", 0.7, False, 0.1, 3.0, "m/s: descent speed in Land"),
     ParamDef("MPC_ACC_UP_MAX", 4.0, False, 0.5, 15.0, "m/s^2: vertical acceleration limit, climbing"),
     ParamDef("MPC_ACC_DOWN_MAX", 3.0, False, 0.5, 15.0, "m/s^2: vertical acceleration limit, descending"),
+    ParamDef("MPC_Z_V_AUTO_UP", 3.0, False, 0.5, 8.0, "m/s: climb speed in Return"),
+    ParamDef(
+        "MPC_Z_V_AUTO_DN", 1.5, False, 0.5, 4.0, "m/s: descent speed in Return, down to RTL_DESCEND_ALT"
+    ),
+    ParamDef("MPC_XY_CRUISE", 5.0, False, 1.0, 20.0, "m/s: horizontal speed in Return"),
+    ParamDef("MPC_ACC_HOR", 3.0, False, 2.0, 15.0, "m/s^2: horizontal acceleration limit in Return"),
+    ParamDef("RTL_RETURN_ALT", 60.0, False, 0.0, 150.0, "m above home: lowest altitude Return flies home at"),
+    ParamDef("RTL_DESCEND_ALT", 30.0, False, 2.0, 100.0, "m above home: Return lands slowly from here"),
+    ParamDef("RTL_MIN_DIST", 5.0, False, 0.5, 100.0, "m: closer to home, Return lands without climbing"),
     ParamDef("COM_DISARM_LAND", 2.0, False, -1.0, 20.0, "s landed before auto-disarm (< 0: never)"),
     ParamDef(
         "COM_DISARM_PRFLT", 10.0, False, -1.0, 60.0, "s armed without takeoff before disarm (< 0: never)"

@@ -5,7 +5,8 @@ is shared across threads). What PX4 answers, as far as a companion computer or g
 
 * COMMAND_LONG / COMMAND_INT, each answered with a COMMAND_ACK to its sender:
   COMPONENT_ARM_DISARM (param2 21196 forces), DO_SET_MODE (PX4 custom modes: Hold, Takeoff, Land,
-  Offboard; others DENIED), NAV_TAKEOFF (param7 = altitude AMSL, NaN: MIS_TAKEOFF_ALT), NAV_LAND,
+  Return, Offboard, Position; others DENIED), NAV_TAKEOFF (param7 = altitude AMSL, NaN: MIS_TAKEOFF_ALT),
+  NAV_LAND, NAV_RETURN_TO_LAUNCH,
   REQUEST_MESSAGE / GET_HOME_POSITION / REQUEST_AUTOPILOT_CAPABILITIES (ACK, then the message; an
   unknown message DENIED; HOME_POSITION TEMPORARILY_REJECTED before the estimator is ready),
   SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL; anything else UNSUPPORTED. A refusal also goes out as
@@ -191,6 +192,10 @@ class Px4Protocol:
         v = self.vehicle
         return v.commander.land(v.now_s(), v.state), None
 
+    def _cmd_return(self, p: tuple[float, ...]) -> CommandReply:
+        v = self.vehicle
+        return v.commander.return_home(v.now_s(), v.state), None
+
     def _cmd_request_message(self, p: tuple[float, ...]) -> CommandReply:
         if not math.isfinite(p[0]):
             return CommandResult(MAV_RESULT_DENIED), None
@@ -227,6 +232,7 @@ class Px4Protocol:
         _M.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
         _M.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
         _M.MAV_CMD_NAV_LAND: _cmd_land,
+        _M.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_return,
         _M.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
         _M.MAV_CMD_GET_HOME_POSITION: _cmd_home,
         _M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_capabilities,

@@ -61,7 +61,7 @@ from flowdrone_app.core.frames import quat_from_euler, quat_to_euler
 from flowdrone_app.core.types import VehicleState
 from sim.mavlink_commander import SEVERITY_WARNING, Commander, Event, LandedState
 from sim.mavlink_link import DEFAULT_URL, Fanout, LinkUrl, MavlinkLink, parse_link_url
-from sim.mavlink_params import OBL_ACT_HOLD, OBL_ACT_LAND, ParamError, ParamTable
+from sim.mavlink_params import OBL_ACT_HOLD, OBL_ACT_LAND, OBL_ACT_RETURN, ParamError, ParamTable
 from sim.mavlink_protocol import AUTOPILOT_COMPONENT, Px4Protocol
 from sim.mavlink_px4 import FlightMode
 from sim.mavlink_telemetry import PX4_SITL_ORIGIN, Snapshot, Telemetry
@@ -91,6 +91,9 @@ _OPTION_OF_PARAM = {
 }
 
 
+OF_LOSS_ACTIONS = {"hold": OBL_ACT_HOLD, "land": OBL_ACT_LAND, "return": OBL_ACT_RETURN}  # COM_OBL_RC_ACT
+
+
 @dataclass(frozen=True)
 class SimVehicleOptions:
     """How the vehicle runs; PX4 parameter names where PX4 has one (defaults are PX4's)."""
@@ -99,7 +102,7 @@ class SimVehicleOptions:
     mast_url: str | None = DEFAULT_MAST_URL  # None: no MAST side channel
     mast_truth: bool = True  # send the true wind and relative air with the voltages
     seed: int = 0
-    of_loss_action: str = "hold"  # COM_OBL_RC_ACT: "hold" (5) or "land" (4)
+    of_loss_action: str = "hold"  # COM_OBL_RC_ACT: "hold" (5), "land" (4) or "return" (3)
     of_loss_timeout_s: float = 1.0  # COM_OF_LOSS_T
     takeoff_alt_m: float | None = None  # MIS_TAKEOFF_ALT; None: the mission's hover height (1 m)
     disarm_land_s: float = 2.0  # COM_DISARM_LAND
@@ -121,8 +124,10 @@ class SimVehicleOptions:
                 parse_mast_url(self.mast_url)
             except MastLinkError as exc:
                 raise ConfigError(f"--mast-url: {exc}") from None
-        if self.of_loss_action not in ("hold", "land"):
-            raise ConfigError(f"--of-loss-action {self.of_loss_action!r}: expected hold or land")
+        if self.of_loss_action not in OF_LOSS_ACTIONS:
+            raise ConfigError(
+                f"--of-loss-action {self.of_loss_action!r}: expected one of {', '.join(OF_LOSS_ACTIONS)}"
+            )
         if self.seed < 0:
             raise ConfigError(f"--seed {self.seed}: must be >= 0")
         if not 1 <= self.sysid <= 254:
@@ -139,7 +144,7 @@ class SimVehicleOptions:
         return ParamTable(
             {
                 "COM_OF_LOSS_T": self.of_loss_timeout_s,
-                "COM_OBL_RC_ACT": OBL_ACT_LAND if self.of_loss_action == "land" else OBL_ACT_HOLD,
+                "COM_OBL_RC_ACT": OF_LOSS_ACTIONS[self.of_loss_action],
                 "MIS_TAKEOFF_ALT": mission_hover_alt_m if self.takeoff_alt_m is None else self.takeoff_alt_m,
                 "COM_DISARM_LAND": self.disarm_land_s,
                 "COM_DISARM_PRFLT": self.disarm_preflight_s,
@@ -471,7 +476,7 @@ def add_sim_vehicle_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_config_arguments(p)
     p.add_argument(
         "--of-loss-action",
-        choices=("hold", "land"),
+        choices=tuple(OF_LOSS_ACTIONS),
         default="hold",
         help="offboard loss failsafe (COM_OBL_RC_ACT)",
     )

@@ -42,8 +42,10 @@ from sim.mavlink_commander import (
     MAV_RESULT_TEMPORARILY_REJECTED,
     AttitudeSetpoint,
     Commander,
+    LandedState,
     PositionTarget,
     RateSetpoint,
+    ReturnPlan,
 )
 from sim.mavlink_link import parse_link_url
 from sim.mavlink_params import ParamError, ParamTable
@@ -272,6 +274,50 @@ def test_commander_offboard_rules_and_land_failsafe(cfg):
     assert c.mode is FlightMode.LAND
     assert any("Failsafe" in e.text and "landing" in e.text for e in c.events)
     assert c.disarm(3.3, force=True).accepted and not c.armed  # param2 21196: even in the air
+
+
+def test_return_plan_climbs_flies_home_descends_and_lands(cfg):
+    """Far from home: up to RTL_RETURN_ALT, straight home, down to RTL_DESCEND_ALT, then Land's descent;
+    every leg continuous and within its speed limit."""
+    params = ParamTable({"RTL_RETURN_ALT": 4.0, "RTL_DESCEND_ALT": 2.5})
+    start = VehicleState(0.0, np.array([8.0, 6.0, 2.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    plan = ReturnPlan.plan(10.0, start, np.array([0.0, 0.0, 0.0]), params)
+    assert plan.return_z_m == 4.0 and plan.descend_z_m == 2.5
+    t = 10.0 + np.arange(0.0, plan.climb_s + plan.cruise_s + plan.descend_s + 2.0, 0.01)
+    sps = [plan.setpoint(x) for x in t]
+    pos = np.array([sp.pos_enu_m for sp in sps])
+    vel = np.array([sp.vel_ff_enu_m_s for sp in sps])
+    assert np.allclose(pos[0], [8.0, 6.0, 2.0])
+    assert np.abs(np.diff(pos, axis=0)).max() < 0.06  # no jump: at most 5 m/s for 10 ms
+    climb = t - 10.0 < plan.climb_s
+    assert np.allclose(pos[climb, :2], [8.0, 6.0]) and pos[climb, 2].max() <= 4.0 + 1e-9
+    assert vel[climb, 2].max() <= params["MPC_Z_V_AUTO_UP"] + 1e-9
+    cruise = ~climb & (t - 10.0 < plan.climb_s + plan.cruise_s)
+    assert np.allclose(pos[cruise, 2], 4.0)
+    assert np.linalg.norm(vel[cruise, :2], axis=1).max() <= params["MPC_XY_CRUISE"] + 1e-9
+    home = t - 10.0 >= plan.climb_s + plan.cruise_s
+    assert np.allclose(pos[home, :2], 0.0) and np.all(np.diff(pos[home, 2]) <= 1e-12)
+    assert not plan.landing(t[home][0]) and plan.landing(t[-1])
+    assert -vel[-1, 2] == pytest.approx(params["MPC_LAND_SPEED"])  # the last leg is Land's descent
+    near = VehicleState(0.0, np.array([1.0, 0.5, 1.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    short = ReturnPlan.plan(0.0, near, np.zeros(3), params)  # within RTL_MIN_DIST: no climb
+    assert short.return_z_m == 1.0 and short.climb_s == 0.0 and short.descend_s == 0.0
+
+
+def test_commander_return_on_command_and_as_the_offboard_loss_failsafe(cfg):
+    c = _commander(cfg, COM_OBL_RC_ACT=3, COM_OF_LOSS_T=0.5)
+    assert c.set_mode(0.5, _state(0.0), FlightMode.RETURN).result == MAV_RESULT_TEMPORARILY_REJECTED
+    assert c.arm(1.5, _state(0.0)).accepted and c.takeoff(1.5, _state(0.0), None).accepted
+    c.update(1.6, _state(0.5), on_ground=False)
+    sp = RateSetpoint((0.0, 0.0, 0.0), 0.5)
+    for t in (2.0, 2.1, 2.2):
+        c.on_setpoint(t, sp)
+    assert c.set_mode(2.2, _state(1.0), FlightMode.OFFBOARD).accepted
+    c.update(2.75, _state(1.0), on_ground=False)  # 0.55 s without a setpoint
+    assert c.mode is FlightMode.RETURN
+    assert any("Failsafe" in e.text and "returning" in e.text for e in c.events)
+    c.update(2.8, _state(1.0), on_ground=False)
+    assert c.landed_state() is LandedState.LANDING  # at home already: straight to the landing leg
 
 
 def test_commander_refuses_takeoff_when_disarmed(cfg):
@@ -637,6 +683,65 @@ def test_ground_station_flight_offboard_rules_failsafe_and_land(cfg):
         finally:
             gcs.close()
         assert any("OFFBOARD -> AUTO_LOITER (offboard loss failsafe)" in e for e in events)
+
+    asyncio.run(scenario())
+
+
+def test_return_flies_home_and_lands_in_the_physics(cfg):
+    """A ground station flies the vehicle 3.6 m from home (offboard position targets), then commands
+    Return: it climbs to RTL_RETURN_ALT, flies home, descends and lands there, and disarms, in AUTO_RTL
+    throughout."""
+    M = mavutil.mavlink
+    target_enu = (3.0, -2.0, 1.5)
+
+    async def scenario() -> None:
+        gcs = Gcs()
+        try:
+            async with MavlinkSimVehicle(cfg, options(gcs.port)) as v:
+                assert await gcs.pump(2.0, lambda: "HEARTBEAT" in gcs.latest)
+                for name, value in (("RTL_RETURN_ALT", 2.5), ("RTL_MIN_DIST", 1.0), ("RTL_DESCEND_ALT", 2.0)):
+                    gcs.conn.mav.param_set_send(1, 1, name.encode(), value, M.MAV_PARAM_TYPE_REAL32)
+                assert await gcs.pump(1.0, lambda: v.params["RTL_DESCEND_ALT"] == 2.0)
+                await gcs.pump(0.6)  # preflight checks pass 0.5 s after boot
+                assert await gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV_RESULT_ACCEPTED
+                assert await gcs.command(M.MAV_CMD_NAV_TAKEOFF, *NAN7) == MAV_RESULT_ACCEPTED
+                assert await gcs.pump(5.0, lambda: gcs.mode() == HOLD and abs(gcs.alt_m() - 1.0) < 0.1)
+
+                stop = asyncio.Event()
+
+                async def position_stream() -> None:
+                    x, y, z = target_enu
+                    while not stop.is_set():
+                        gcs.conn.mav.set_position_target_local_ned_send(
+                            0, 1, 1, 1, 0b110111111000, y, x, -z, 0, 0, 0, 0, 0, 0, 0, 0
+                        )
+                        await asyncio.sleep(0.05)
+
+                sender = asyncio.create_task(position_stream())
+                await gcs.pump(0.3)
+                assert await gcs.command(M.MAV_CMD_DO_SET_MODE, 1, 6, 0) == MAV_RESULT_ACCEPTED
+                away = await gcs.pump(8.0, lambda: np.linalg.norm(v.state.pos_enu_m - target_enu) < 0.15)
+                stop.set()
+                await sender
+                assert away, v.state.pos_enu_m
+                assert await gcs.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == MAV_RESULT_ACCEPTED
+                assert v.mode is FlightMode.RETURN
+                top, modes, landing = 0.0, set(), False
+
+                def watch() -> bool:
+                    nonlocal top, landing
+                    top = max(top, float(v.state.pos_enu_m[2]))
+                    modes.add(v.mode)
+                    landing |= v.commander.landed_state() is LandedState.LANDING
+                    return not gcs.armed()
+
+                assert await gcs.pump(20.0, watch), (v.state.pos_enu_m, v.mode)
+                assert 2.35 < top < 2.7  # climbed to RTL_RETURN_ALT first
+                assert np.linalg.norm(v.state.pos_enu_m[:2]) < 0.15 and v.state.pos_enu_m[2] == 0.0
+                assert modes == {FlightMode.RETURN} and landing  # landed by Return itself, not by Land
+                assert any("Disarmed by landing" in t for t in gcs.texts)
+        finally:
+            gcs.close()
 
     asyncio.run(scenario())
 

@@ -78,10 +78,14 @@ class VehicleProcess:
             time.sleep(0.05)
         raise AssertionError(f"vehicle never said {text!r}:\n" + "\n".join(self.lines))
 
+    def after_lines(self, first: str) -> list[str]:
+        """The lines after the first line that holds ``first`` (none if no line does)."""
+        idx = next((i for i, line in enumerate(self.lines) if first in line), None)
+        return [] if idx is None else self.lines[idx + 1 :]
+
     def after(self, first: str, then: str) -> bool:
         """``then`` appears in a line after the first line that holds ``first``."""
-        idx = next((i for i, line in enumerate(self.lines) if first in line), None)
-        return idx is not None and any(then in line for line in self.lines[idx + 1 :])
+        return any(then in line for line in self.after_lines(first))
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -312,16 +316,33 @@ def test_ctrl_c_stops_offboard_and_lands(tmp_path):
                 app.kill()
 
 
-def test_a_ground_station_taking_the_vehicle_out_of_offboard_ends_the_flight(tmp_path):
-    """A second MAVLink client (a ground station) switches the vehicle to Hold mid-flight: the app
-    sees it left offboard, stops commanding, says so, and lands it (Hold is not a pilot on the RC)."""
+def test_a_ground_station_taking_the_vehicle_out_of_offboard_is_left_in_charge(tmp_path):
+    """A second MAVLink client (a ground station) switches the vehicle to Hold mid-flight: the app sees
+    it left offboard, stops commanding, says so, and sends no Land: the vehicle holds where it is."""
     gcs_port = _free_udp_port()
     hold = (129, 4, 3)  # PX4 Hold: DO_SET_MODE(custom, AUTO, LOITER)
     with vehicle_process(overrides=LONG, extra=["--url", f"udpout://127.0.0.1:{gcs_port}"]) as v:
-        with pytest.raises(FlightError, match="left offboard \\(now HOLD\\)"):
+        with pytest.raises(FlightError, match="left offboard \\(now HOLD\\)") as err:
             _fly_and_meanwhile(v, tmp_path, 1.0, lambda: _ground_station_sets_mode(gcs_port, *hold))
-        v.wait_for("Disarmed", 20.0)
-        assert v.after("OFFBOARD -> AUTO_LOITER", "AUTO_LAND")
+        v.wait_for("OFFBOARD -> AUTO_LOITER", 2.0)
+        time.sleep(1.5)
+        assert not any("AUTO_LAND" in line or "Landing detected" in line for line in v.lines)
+    side = json.loads(err.value.log_path.with_suffix(".json").read_text())
+    kinds = [e["kind"] for e in side["result"]["vehicle_events"]]
+    assert "handed-over" in kinds and "action" not in kinds[kinds.index("left-offboard") :]
+
+
+def test_a_return_from_the_ground_station_is_flown_home_not_overruled(tmp_path):
+    """The ground station commands Return mid-flight: the vehicle lands at home in AUTO_RTL by itself;
+    the app ends the flight and sends no Hold or Land over the Return."""
+    gcs_port = _free_udp_port()
+    rtl = (129, 4, 5)  # PX4 Return: DO_SET_MODE(custom, AUTO, RTL)
+    with vehicle_process(overrides=LONG, extra=["--url", f"udpout://127.0.0.1:{gcs_port}"]) as v:
+        with pytest.raises(FlightError, match="left offboard \\(now RETURN_TO_LAUNCH\\)"):
+            _fly_and_meanwhile(v, tmp_path, 1.0, lambda: _ground_station_sets_mode(gcs_port, *rtl))
+        v.wait_for("Disarmed by landing", 20.0)
+        assert v.after("OFFBOARD -> AUTO_RTL", "Landing detected")
+        assert not any("AUTO_LAND" in line or "AUTO_LOITER" in line for line in v.after_lines("AUTO_RTL"))
 
 
 def test_a_pilot_taking_over_is_left_in_charge(tmp_path):

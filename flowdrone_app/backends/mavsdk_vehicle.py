@@ -23,8 +23,10 @@ Safety at this edge:
   the same.
 * Telemetry older than ``link.link_lost_s`` is a lost link: ``read_state`` raises (the flight
   aborts; PX4's own offboard-loss failsafe takes over if the app cannot reach it).
-* If the autopilot leaves offboard by itself (its failsafe, a pilot taking over with the RC), the app
-  stops commanding and sends no mode change: whoever took over stays in charge.
+* If the vehicle leaves offboard for any mode the app did not ask for (a ground station's Hold or
+  Return, the autopilot's own failsafe, a pilot taking over with the RC), the app stops commanding,
+  ends the flight with the reason and sends no Hold or Land, not even on the way out: whoever took over
+  stays in charge (a Land from the app would undo a Return home or a pilot's landing spot).
 * Every refused command raises :class:`VehicleError` with MAVSDK's result code; nothing is swallowed.
   Events (mode changes, link gaps, failsafes) are kept in :attr:`events` for the flight log.
 """
@@ -51,7 +53,7 @@ from flowdrone_app.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
 
-# PX4 modes flown by a pilot on the RC: leaving offboard for one of them is a takeover, not a failsafe
+# PX4 modes flown by a pilot on the RC (leaving offboard for one is a takeover; the events say "pilot")
 PILOT_MODES = frozenset({"MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED", "RATTITUDE"})
 OFFBOARD_PRESTREAM_S = 0.5  # hover setpoints streamed before offboard is asked for
 HOVER_SETTLE_S = 1.0  # at the hover point and still for this long before offboard starts
@@ -106,7 +108,7 @@ class MavsdkVehicle:
         self._t0_s = 0.0
         self._offboard_active = False
         self._in_air = False
-        self._pilot_in_charge = False
+        self._handed_over: str | None = None  # the mode someone else put the vehicle in, mid-offboard
         self._stopped = threading.Event()  # emergency stop done: send nothing more
         self._stop_lock = threading.Lock()
         self.events: list[dict[str, Any]] = []
@@ -179,8 +181,8 @@ class MavsdkVehicle:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         try:
-            if exc is not None and self._pilot_in_charge:
-                self._event("pilot", "a pilot has the vehicle (RC mode): the app sends no Hold or Land")
+            if exc is not None and self._handed_over is not None:
+                self._event(*self._handover_note())
             elif exc is not None and (self._offboard_active or self._in_air):
                 stopped = isinstance(exc, (KeyboardInterrupt, asyncio.CancelledError))
                 what = "interrupted" if stopped else "failed"
@@ -247,8 +249,11 @@ class MavsdkVehicle:
             self._event("mode", f"flight mode {mode}")
             self._last_mode = mode
         if self._offboard_active and mode not in ("OFFBOARD", "UNKNOWN"):
-            self._offboard_active = False  # not ours any more: whoever took over stays in charge
-            self._pilot_in_charge = mode in PILOT_MODES  # an RC takeover: the app commands nothing more
+            # not ours any more: whoever took over stays in charge (a pilot on the RC, a ground station,
+            # or the autopilot's own failsafe: Hold, Return, Land as COM_OBL_RC_ACT says), and the
+            # app sends no Hold or Land over it: landing where it is could undo a Return home
+            self._offboard_active = False
+            self._handed_over = mode
             self._event("left-offboard", f"the autopilot left offboard for {mode}")
             raise VehicleError(f"the autopilot left offboard (now {mode}): the app no longer commands it")
         return self._state_now()
@@ -397,6 +402,16 @@ class MavsdkVehicle:
         self._in_air = False
         self._event("landed", "on the ground, disarmed")
 
+    def _handover_note(self) -> tuple[str, str]:
+        mode = self._handed_over
+        if mode in PILOT_MODES:
+            return "pilot", f"a pilot has the vehicle ({mode}, an RC mode): the app sends no Hold or Land"
+        return (
+            "handed-over",
+            f"the autopilot flies {mode} (a ground station's command or its own failsafe): "
+            "the app sends no Hold or Land",
+        )
+
     def emergency_stop(self, reason: str) -> None:
         """Stop offboard (PX4 Hold) and land, now; synchronous and thread-safe (the watchdog's thread).
         Sends nothing more afterwards. Failures are logged with MAVSDK's result, not raised."""
@@ -408,8 +423,8 @@ class MavsdkVehicle:
         offboard, action = self._plugins.get("offboard"), self._plugins.get("action")
         if offboard is None or action is None:
             return
-        if self._pilot_in_charge:
-            self._event("pilot", "a pilot has the vehicle (RC mode): no Hold or Land sent")
+        if self._handed_over is not None:
+            self._event(*self._handover_note())
             return
         if self._offboard_active:
             self._offboard_active = False
