@@ -204,6 +204,11 @@ def test_params_bytewise_ints_and_ranges():
         params.set("MAV_SYS_ID", 2)
     with pytest.raises(ParamError, match="unknown parameter"):
         params.set("NOPE", 1)
+    with pytest.raises(ParamError, match="out of range"):
+        params.set("COM_OBL_RC_ACT", 2)  # Manual: needs an RC, which this vehicle has not
+    assert SimVehicleOptions(of_loss_action="return").param_table()["COM_OBL_RC_ACT"] == 3
+    with pytest.raises(ConfigError, match="--of-loss-action 'rtl': expected one of hold, land, return"):
+        SimVehicleOptions(of_loss_action="rtl").validated()
 
 
 def test_keyed_wind_is_calm_until_keyed_then_starts_at_zero():
