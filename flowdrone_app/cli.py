@@ -169,7 +169,45 @@ def build_parser() -> argparse.ArgumentParser:
     from sim.mavlink_vehicle import add_sim_vehicle_parser
 
     add_sim_vehicle_parser(sub)
+
+    check = sub.add_parser(
+        "check", help="check this installation for a job: simulator, vehicle (MAVSDK, MCC118) or training"
+    )
+    check.add_argument(
+        "--for",
+        dest="role",
+        choices=("sim", "vehicle", "training", "all"),
+        default="sim",
+        help="the job whose needs decide the exit status (default: sim, the README's main job)",
+    )
+    check.add_argument("--sensor-model", type=Path, default=None, metavar="DIR", help="the model to check")
+    check.add_argument("--json", action="store_true", help="print the checks as JSON")
+    check.set_defaults(func=_cmd_check)
     return parser
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from flowdrone_app.install_check import failures, run_checks
+
+    checks = run_checks(args.sensor_model, with_torch=args.role in ("training", "all"))
+    failed = failures(checks, args.role)
+    if args.json:
+        doc = {"role": args.role, "ok": not failed, "checks": [c.as_dict() for c in checks]}
+        print(json.dumps(doc, indent=2))
+        return 1 if failed else 0
+    console = Console(highlight=False)
+    table = Table(title=f"flowdrone check: ready for {args.role}?")
+    for col in ("check", "status", "needed for", "detail"):
+        table.add_column(col, overflow="fold")
+    style = {"ok": "green", "warn": "yellow", "fail": "bold red"}
+    for c in checks:
+        table.add_row(c.name, f"[{style[c.status]}]{c.status}[/]", ", ".join(sorted(c.roles)), c.detail)
+    console.print(table)
+    if failed:
+        console.print(f"[bold red]not ready for {args.role}:[/] {', '.join(c.name for c in failed)}")
+        return 1
+    console.print(f"[green]ready for {args.role}[/]")
+    return 0
 
 
 def _metrics_table(result: dict, console: Console) -> None:
