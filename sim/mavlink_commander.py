@@ -197,7 +197,7 @@ class Commander:
         self._next_nav_s = -math.inf
         self._last_nav_s = -math.inf
         self._nav_cmd = IDLE
-        self._return = ReturnPlan.plan(0.0, None, self.home_enu_m, params)
+        self._return: ReturnPlan | None = None  # the path of the last Return
         self._t_now = 0.0
 
     # --- status --------------------------------------------------------------------------------
@@ -220,9 +220,8 @@ class Commander:
             return LandedState.ON_GROUND
         if self.mode is FlightMode.TAKEOFF:
             return LandedState.TAKEOFF
-        if self.mode is FlightMode.LAND or (
-            self.mode is FlightMode.RETURN and self._return.landing(self._t_now)
-        ):
+        returning = self.mode is FlightMode.RETURN and self._return is not None
+        if self.mode is FlightMode.LAND or (returning and self._return.landing(self._t_now)):
             return LandedState.LANDING
         return LandedState.IN_AIR
 
@@ -446,7 +445,7 @@ class Commander:
             self._set_mode(t_s, FlightMode.HOLD, "takeoff complete")
 
     def _mode_setpoint(self, t_s: float, state: VehicleState) -> PositionSetpoint:
-        if self.mode is FlightMode.RETURN:
+        if self.mode is FlightMode.RETURN and self._return is not None:
             return self._return.setpoint(t_s)
         if self.mode in (FlightMode.TAKEOFF, FlightMode.LAND):
             x, y = self._ramp_xy
@@ -517,11 +516,9 @@ class ReturnPlan:
     params: ParamTable
 
     @classmethod
-    def plan(
-        cls, t_s: float, state: VehicleState | None, home_enu_m: np.ndarray, params: ParamTable
-    ) -> ReturnPlan:
+    def plan(cls, t_s: float, state: VehicleState, home_enu_m: np.ndarray, params: ParamTable) -> ReturnPlan:
         home = [float(v) for v in home_enu_m]
-        start = home if state is None else [float(v) for v in state.pos_enu_m]
+        start = [float(v) for v in state.pos_enu_m]
         dist = math.hypot(start[0] - home[0], start[1] - home[1])
         z0 = start[2]
         z_ret = z0 if dist <= params["RTL_MIN_DIST"] else max(z0, home[2] + params["RTL_RETURN_ALT"])
@@ -530,7 +527,7 @@ class ReturnPlan:
             t0_s=t_s,
             start_enu_m=(start[0], start[1], z0),
             home_xy_m=(home[0], home[1]),
-            yaw_rad=0.0 if state is None else _yaw_of(state),
+            yaw_rad=_yaw_of(state),
             return_z_m=z_ret,
             descend_z_m=z_desc,
             climb_s=trapezoid_duration(z_ret - z0, params["MPC_Z_V_AUTO_UP"], params["MPC_ACC_UP_MAX"]),
