@@ -78,6 +78,23 @@ def test_angle_error_wraps_around():
     assert set(m) == set(METRIC_KEYS)
 
 
+def test_still_air_has_no_angle_error_but_a_speed_error():
+    """A sweep's fans-off rows have no flow direction: left out of the angle errors, kept for speed."""
+    m = accuracy_metrics(
+        np.array([0.1, 3.0]), np.radians([90.0, 10.0]), np.array([0.0, 3.0]), np.radians([0.0, 12.0])
+    )
+    assert m["angle_mean_deg"] == pytest.approx(2.0) and m["angle_p95_deg"] == pytest.approx(2.0)
+    assert m["speed_mean_m_s"] == pytest.approx(0.05)
+    calm = accuracy_metrics(np.array([0.1]), np.array([1.0]), np.array([0.0]), np.array([0.0]))
+    assert math.isnan(calm["angle_mean_deg"]) and calm["speed_mean_m_s"] == pytest.approx(0.1)
+    still = random_sweep(
+        np.random.default_rng(3), n_points=10, samples_per_point=2, speed_range_m_s=(0.0, 0.04)
+    )
+    r = evaluate(SensorModel.load(DEFAULT_MODEL_DIR), still)
+    assert r["still_air_rows"] == r["n_samples"] == 20 and r["ratio"]["angle_mean_deg"] is None
+    assert math.isnan(r["network"]["angle_mean_deg"]) and r["network"]["speed_mean_m_s"] < 0.1
+
+
 # -- training and accuracy -------------------------------------------------------------------------
 def test_small_sweep_reaches_the_stated_accuracy(trained, test_sweep):
     _, model, report = trained

@@ -194,6 +194,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         "csv": str(args.csv),
         "csv_sha256": data.sha256,
         "n_samples": result["n_samples"],
+        "still_air_rows": result["still_air_rows"],
         "in_range_fraction": result["in_range_fraction"],
         "network": result["network"],
         "physical": result["physical"],
@@ -213,7 +214,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"{args.model_dir} on {args.csv.name} ({out['n_samples']} samples)",
             result,
             caption=f"{out['in_range_fraction']:.1%} of the rows within the training input range; "
-            f"physical inversion with the card's fitted parameters",
+            f"physical inversion with the card's fitted parameters"
+            + (
+                f"; {out['still_air_rows']} still-air rows (no flow direction) left out of the angle errors"
+                if out["still_air_rows"]
+                else ""
+            ),
         )
     )
     return 0

@@ -508,15 +508,24 @@ class SensorModel:
 METRIC_KEYS = ("angle_mean_deg", "angle_p95_deg", "speed_mean_m_s", "speed_p95_m_s")
 
 
+STILL_AIR_M_S = 0.05  # below this true speed the flow has no direction to find: no angle error counted
+
+
 def accuracy_metrics(
     speed_m_s: np.ndarray, angle_rad: np.ndarray, true_speed_m_s: np.ndarray, true_angle_rad: np.ndarray
 ) -> dict[str, float]:
-    """Mean and 95th-percentile absolute errors: angle in deg (wrapped across 0/360), speed in m/s."""
-    ang = angle_error_deg(angle_rad, true_angle_rad)
-    spd = np.abs(np.asarray(speed_m_s) - np.asarray(true_speed_m_s))
+    """Mean and 95th-percentile absolute errors: angle in deg (wrapped across 0/360), speed in m/s.
+
+    The angle errors leave out still air (true speed below :data:`STILL_AIR_M_S`: a tunnel sweep's
+    fans-off rows), where the flow has no direction; NaN when every row is still air. The speed errors
+    count every row."""
+    true_speed = np.asarray(true_speed_m_s)
+    moving = true_speed >= STILL_AIR_M_S
+    ang = angle_error_deg(np.asarray(angle_rad)[moving], np.asarray(true_angle_rad)[moving])
+    spd = np.abs(np.asarray(speed_m_s) - true_speed)
     return {
-        "angle_mean_deg": float(np.mean(ang)),
-        "angle_p95_deg": float(np.percentile(ang, 95)),
+        "angle_mean_deg": float(np.mean(ang)) if len(ang) else math.nan,
+        "angle_p95_deg": float(np.percentile(ang, 95)) if len(ang) else math.nan,
         "speed_mean_m_s": float(np.mean(spd)),
         "speed_p95_m_s": float(np.percentile(spd, 95)),
     }
@@ -525,7 +534,8 @@ def accuracy_metrics(
 def evaluate(model: SensorModel, data: CalibrationData, physical: MastParams | None = None) -> dict[str, Any]:
     """The network's and the physical inversion's errors on ``data``, and their ratio (network/physical).
 
-    ``physical`` defaults to the parameters in the model's card. Every row counts, in range or not.
+    ``physical`` defaults to the parameters in the model's card. Every row counts, in range or not;
+    still-air rows count for the speed errors only (``still_air_rows`` says how many there were).
     """
     speed, angle, in_range = model.predict(data.volts)
     p_speed, p_angle, _ = PhysicalInversion(physical or model.physical_params).predict(data.volts)
@@ -533,6 +543,7 @@ def evaluate(model: SensorModel, data: CalibrationData, physical: MastParams | N
     phys = accuracy_metrics(p_speed, p_angle, data.speed_m_s, data.angle_rad)
     return {
         "n_samples": len(data),
+        "still_air_rows": int(np.sum(np.asarray(data.speed_m_s) < STILL_AIR_M_S)),
         "in_range_fraction": float(np.mean(in_range)),
         "network": net,
         "physical": phys,
