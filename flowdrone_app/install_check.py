@@ -68,8 +68,10 @@ def _sensor_model(model_dir: Path | None) -> Callable[[], tuple[str, str]]:
         model = SensorModel.load(model_dir or DEFAULT_MODEL_DIR)
         data = model.card["training_data"]
         net = model.card.get("test_metrics", {}).get("network", {})
-        speed = f", test speed error {net['speed_mean_m_s']:.3f} m/s mean" if "speed_mean_m_s" in net else ""
-        return "ok", f"{model_dir or DEFAULT_MODEL_DIR} ({data['rows']} tunnel rows{speed})"
+        errors = ""
+        if "angle_mean_deg" in net and "speed_mean_m_s" in net:
+            errors = f", test errors {net['angle_mean_deg']:.2f} deg, {net['speed_mean_m_s']:.3f} m/s mean"
+        return "ok", f"{model_dir or DEFAULT_MODEL_DIR} ({data['rows']} tunnel rows{errors})"
 
     return check
 
