@@ -255,7 +255,11 @@ class MavsdkVehicle:
             self._offboard_active = False
             self._handed_over = mode
             self._event("left-offboard", f"the autopilot left offboard for {mode}")
-            raise VehicleError(f"the autopilot left offboard (now {mode}): the app no longer commands it")
+            raise VehicleError(
+                f"the autopilot left offboard (now {mode}): the app no longer commands it and sends no "
+                "Hold or Land; whoever switched the mode (a pilot, a ground station, PX4's failsafe) "
+                "is in charge"
+            )
         return self._state_now()
 
     # --- the mission ----------------------------------------------------------------------------
