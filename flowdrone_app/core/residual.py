@@ -8,9 +8,17 @@ baseline is not clipped. The policy's raw outputs are squashed by tanh and scale
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+# The most authority a residual may be given, whatever its card says: the policy's residual is bounded
+# here, and the flight envelope (``core.envelope``) hands control back to the unclipped PX4 baseline
+# when the vehicle leaves it. The paper's values (0.3 rad/s, 1 N, 0.1 rad/s clip) sit inside.
+MAX_RESIDUAL_RATE_RAD_S = 0.5
+MAX_RESIDUAL_THRUST_N = 2.0
+MAX_PX4_RATE_CLIP_RAD_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -18,6 +26,17 @@ class ResidualSpec:
     rate_scale_rad_s: float = 0.3
     thrust_scale_n: float = 1.0
     px4_rate_clip_rad_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, value, lo, hi in (
+            ("rate_scale_rad_s", self.rate_scale_rad_s, 0.0, MAX_RESIDUAL_RATE_RAD_S),
+            ("thrust_scale_n", self.thrust_scale_n, 0.0, MAX_RESIDUAL_THRUST_N),
+            ("px4_rate_clip_rad_s", self.px4_rate_clip_rad_s, 0.0, MAX_PX4_RATE_CLIP_RAD_S),
+        ):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"residual.{name}: {value!r} is not a number")
+            if not math.isfinite(value) or not lo <= value <= hi:
+                raise ValueError(f"residual.{name} = {value!r}: must be finite, in [{lo}, {hi}]")
 
     def as_dict(self) -> dict[str, float]:
         return {
