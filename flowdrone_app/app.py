@@ -27,6 +27,7 @@ from flowdrone_app.core.controllers import (
     ResidualController,
     WindFeedforwardController,
 )
+from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
 from flowdrone_app.core.safety import CommandLimits
 from flowdrone_app.runtime.clock import Clock, VirtualClock, WallClock
@@ -146,6 +147,11 @@ def command_limits(cfg: FlowdroneConfig) -> CommandLimits:
         max_thrust_n=c.MPC_THR_MAX * max_n,
         hover_thrust_n=hover_n,
     )
+
+
+def build_envelope(cfg: FlowdroneConfig) -> FlightEnvelope:
+    """The flight envelope every controller flies inside; home is the ENU origin (z = 0 on the ground)."""
+    return FlightEnvelope(EnvelopeLimits.from_params(cfg.envelope.model_dump()), home_alt_m=0.0)
 
 
 def build_mission(name: str, cfg: FlowdroneConfig) -> HoverGustMission:
@@ -320,6 +326,7 @@ async def fly(
                 stall_margin_s=cfg.link.stall_margin_s,
                 fault=req.fault,
                 on_tick=on_tick,
+                envelope=build_envelope(cfg),
             )
         result.wall_time_s = time.perf_counter() - t0
         await _end_telemetry(hub, dashboard)

@@ -1,7 +1,7 @@
 """The ``flowdrone`` command line.
 
 Exit status: 0 success; 2 bad usage or configuration (the message names the field, value and why);
-1 the flight failed (the log written so far is kept and named).
+1 the flight failed, or left the flight envelope (the log written so far is kept and named).
 """
 
 from __future__ import annotations
@@ -245,6 +245,8 @@ def _metrics_table(result: dict, console: Console) -> None:
             f"physical-inversion samples {sensing['physical_fallback_samples']}[/dim]"
         )
     console.print(f"flight log: {result['log_path']}")
+    if not result.get("success", True):
+        console.print(f"[bold red]FLIGHT NOT A SUCCESS: {result['outcome']}[/]")
 
 
 def _serve_address(text: str | None) -> tuple[str, int] | None:
@@ -327,7 +329,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         _metrics_table(out, console)
         if args.plot is not None:
             console.print(f"plot: {args.plot}")
-    return 0
+    return 0 if result.success else 1
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

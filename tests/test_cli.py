@@ -103,7 +103,7 @@ def _run(*args):
 def test_bad_config_value_exits_2_naming_field_and_value(tmp_path):
     r = _run("fly", "--set", "vehicle.mass_kg=-2", "--log-dir", str(tmp_path))
     assert r.returncode == 2
-    assert "vehicle.mass_kg" in r.stderr and "-2" in r.stderr and "greater than 0" in r.stderr
+    assert "vehicle.mass_kg" in r.stderr and "-2" in r.stderr and "greater than or equal to 0.1" in r.stderr
     assert not list(tmp_path.iterdir())  # nothing flown, nothing written
 
 

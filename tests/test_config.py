@@ -27,7 +27,7 @@ def test_override_and_file(tmp_path):
 @pytest.mark.parametrize(
     ("override", "expect"),
     [
-        ("vehicle.mass_kg=-1", ["vehicle.mass_kg", "-1", "greater than 0"]),
+        ("vehicle.mass_kg=-1", ["vehicle.mass_kg", "-1", "greater than or equal to 0.1"]),
         ("vehicle.mass_kg=heavy", ["vehicle.mass_kg", "heavy"]),
         ("controller.MC_YAW_WEIGHT=2", ["controller.MC_YAW_WEIGHT", "2"]),
         ("sim.bogus=1", ["sim.bogus", "unknown field"]),
@@ -63,3 +63,71 @@ def test_parse_override():
     assert parse_override("a=word") == {"a": "word"}
     with pytest.raises(ConfigError):
         parse_override("novalue")
+
+
+def _numeric_fields(model: type, prefix: str = "") -> list[tuple[str, bool]]:
+    """Every number a user can set: (dotted name, is a list of numbers)."""
+    from pydantic import BaseModel
+
+    out: list[tuple[str, bool]] = []
+    for name, info in model.model_fields.items():
+        ann = info.annotation
+        dotted = f"{prefix}{name}"
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            out.extend(_numeric_fields(ann, dotted + "."))
+        elif ann in (float, int) or "float" in str(ann) and "list" not in str(ann):
+            out.append((dotted, False))
+        elif "list[" in str(ann) and ("float" in str(ann) or "int" in str(ann)):
+            out.append((dotted, True))
+    return out
+
+
+NUMERIC_FIELDS = _numeric_fields(__import__("flowdrone_app.config.models", fromlist=["x"]).FlowdroneConfig)
+
+
+def test_the_walk_finds_the_numbers():
+    names = {n for n, _ in NUMERIC_FIELDS}
+    assert {"link.stall_margin_s", "envelope.GF_MAX_HOR_DIST", "mission.setpoint_enu_m", "sim.seed"} <= names
+    assert len(names) > 90
+
+
+@pytest.mark.parametrize(("field", "is_list"), NUMERIC_FIELDS, ids=[n for n, _ in NUMERIC_FIELDS])
+def test_every_number_is_finite_and_bounded(field, is_list):
+    """No setting takes NaN, an infinity or an absurd magnitude: each is refused naming the field."""
+    cfg = load_config()
+    section, _, key = field.rpartition(".")
+    current = cfg
+    for part in section.split(".") if section else []:
+        current = getattr(current, part)
+    default = getattr(current, key)
+    for bad in ("nan", "inf", "-inf", "1e30", "-1e30"):
+        value = f"[{', '.join([bad] * len(default))}]" if is_list else bad
+        with pytest.raises(ConfigError) as info:
+            load_config(overrides=[f"{field}={value}"])
+        assert field in str(info.value), (field, bad, str(info.value))
+
+
+@pytest.mark.parametrize(
+    ("override", "expect"),
+    [
+        ("link.stall_margin_s=inf", "finite"),  # the watchdog cannot be switched off
+        ("link.stall_margin_s=5", "less than or equal to 1"),
+        ("link.link_lost_s=60", "less than or equal to 5"),
+        ("envelope.GF_MAX_HOR_DIST=0", "greater than or equal to 0.5"),  # PX4's 0 = off is refused
+        ("envelope.FDE_POS_ERR=9", "below GF_MAX_HOR_DIST"),
+        ("envelope.FDE_TILT=70", "below FD_FAIL_R"),
+        ("mission.setpoint_enu_m=[0, 0, 0.1]", "must be between"),  # below the floor
+        ("mission.setpoint_enu_m=[0, 0, 40]", "must be between"),  # above the vertical fence
+        ("sim.control_rate_hz=0.001", "greater than or equal to 10"),
+        ("mission.gust_time_s=1e9", "less than or equal to 600"),
+        ("controller.MPC_TILTMAX_AIR=70", "FD_FAIL_R"),
+    ],
+)
+def test_safety_settings_cannot_switch_a_protection_off(override, expect):
+    with pytest.raises(ConfigError, match=expect):
+        load_config(overrides=[override])
+
+
+def test_a_mission_lasts_at_least_a_second():
+    with pytest.raises(ConfigError, match="at least 1 s"):
+        load_config(overrides=["mission.calm_time_s=0", "mission.gust_time_s=0.5"])

@@ -189,6 +189,8 @@ class MavsdkVehicle:
                 reason = f"flight {what}: {type(exc).__name__}: {exc}"
                 await asyncio.get_running_loop().run_in_executor(None, self.emergency_stop, reason)
                 await self._wait_landed(raise_on_timeout=False)
+            elif exc is None and self._stopped.is_set() and self._handed_over is None and self._in_air:
+                await self._wait_landed(raise_on_timeout=False)  # ended by the flight envelope: landing
         finally:
             for _plugin, unsubscribe, handle in self._subscriptions:
                 try:

@@ -2,12 +2,16 @@
 
 Controller gains keep their PX4 parameter names (PositionControl / AttitudeControl /
 MulticopterRateControl); their defaults are the authors' X500 values (``defaults/controller.toml``).
+
+Every number is finite (``allow_inf_nan=False``) and in a physical range; the PX4 parameters' ranges are
+PX4 v1.15's parameter metadata, widened only where the authors' values sit outside it. The safety
+settings (``link``, ``envelope``) are bounded on both sides: no value switches a protection off.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -18,40 +22,68 @@ NonNegative = Annotated[float, Field(ge=0.0)]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 
 
+def In(lo: float, hi: float, *, open_lo: bool = False, open_hi: bool = False) -> Any:
+    """A float in [lo, hi] (or open at either end): ``Annotated[float, In(0, 2)]``."""
+    return Field(
+        gt=lo if open_lo else None, ge=None if open_lo else lo, lt=hi if open_hi else None,
+        le=None if open_hi else hi,
+    )
+
+
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
 
 class AeroConfig(_Strict):
     """Drag of Craig, Yeo & Paley 2020 (bluff body + rotor induced), from the relative air velocity."""
 
-    air_density_kg_m3: Positive = 1.225
-    frontal_area_m2: Positive = Field(0.06, description="bluff-body reference area A (calibrated)")
-    drag_coeff: Positive = Field(0.8, description="bluff-body C_d")
+    air_density_kg_m3: Annotated[float, In(0.5, 1.5)] = Field(1.225, description="sea level to ~6 km")
+    frontal_area_m2: Annotated[float, In(0.0, 2.0, open_lo=True)] = Field(
+        0.06, description="bluff-body reference area A (calibrated)"
+    )
+    drag_coeff: Annotated[float, In(0.0, 3.0, open_lo=True)] = Field(0.8, description="bluff-body C_d")
     induced_drag: bool = True
-    inflow_ratio: Positive = Field(0.075, description="lambda_0")
-    blade_root_pitch_deg: float = Field(16.0, description="theta_0")
-    blade_twist_deg: float = Field(-6.6, description="theta_tw")
-    n_blades: int = Field(2, ge=1)
-    blade_chord_m: Positive = Field(0.030, description="c, scaled to the X500's 10-inch propellers")
-    blade_radius_m: Positive = Field(0.127, description="rbar, scaled to the X500's 10-inch propellers")
-    lift_slope_per_rad: Positive = Field(2 * math.pi, description="C_l_alpha")
+    inflow_ratio: Annotated[float, In(0.0, 0.5, open_lo=True)] = Field(0.075, description="lambda_0")
+    blade_root_pitch_deg: Annotated[float, In(-45.0, 45.0)] = Field(16.0, description="theta_0")
+    blade_twist_deg: Annotated[float, In(-45.0, 45.0)] = Field(-6.6, description="theta_tw")
+    n_blades: int = Field(2, ge=1, le=8)
+    blade_chord_m: Annotated[float, In(0.0, 0.2, open_lo=True)] = Field(
+        0.030, description="c, scaled to the X500's 10-inch propellers"
+    )
+    blade_radius_m: Annotated[float, In(0.0, 1.0, open_lo=True)] = Field(
+        0.127, description="rbar, scaled to the X500's 10-inch propellers"
+    )
+    lift_slope_per_rad: Annotated[float, In(0.0, 10.0, open_lo=True)] = Field(
+        2 * math.pi, description="C_l_alpha"
+    )
 
 
 class VehicleConfig(_Strict):
     """The airframe (Holybro X500 class) and its rotors."""
 
     name: str = "x500"
-    mass_kg: Positive = Field(1.8, description="authors' controller config (their URDF says 1.21 kg)")
-    inertia_kg_m2: Vec3 = Field(default_factory=lambda: [0.020, 0.020, 0.038])
-    arm_length_m: Positive = Field(0.25, description="centre to motor, 500 mm wheelbase / 2")
-    thrust_coeff_n_s2: Positive = Field(8.75e-6, description="k_f: rotor thrust = k_f * omega^2")
-    torque_coeff_nm_s2: Positive = Field(1.40e-7, description="k_m: rotor drag torque = k_m * omega^2")
-    motor_time_constant_s: Positive = Field(0.02, description="first-order motor speed response")
-    max_rpm: Positive = Field(9600.0, description="authors' config")
-    min_rpm: NonNegative = Field(1000.0, description="idle speed when armed")
-    hover_thrust_norm: Annotated[float, Field(gt=0.0, lt=1.0)] | None = Field(
-        None, description="MPC_THR_HOVER; None derives it from the rotor model"
+    mass_kg: Annotated[float, In(0.1, 30.0)] = Field(
+        1.8, description="authors' controller config (their URDF says 1.21 kg)"
+    )
+    inertia_kg_m2: Annotated[list[Annotated[float, In(0.0, 10.0, open_lo=True)]], Field(
+        min_length=3, max_length=3
+    )] = Field(default_factory=lambda: [0.020, 0.020, 0.038])
+    arm_length_m: Annotated[float, In(0.02, 2.0)] = Field(
+        0.25, description="centre to motor, 500 mm wheelbase / 2"
+    )
+    thrust_coeff_n_s2: Annotated[float, In(0.0, 1e-3, open_lo=True)] = Field(
+        8.75e-6, description="k_f: rotor thrust = k_f * omega^2"
+    )
+    torque_coeff_nm_s2: Annotated[float, In(0.0, 1e-4, open_lo=True)] = Field(
+        1.40e-7, description="k_m: rotor drag torque = k_m * omega^2"
+    )
+    motor_time_constant_s: Annotated[float, In(0.001, 0.5)] = Field(
+        0.02, description="first-order motor speed response"
+    )
+    max_rpm: Annotated[float, In(100.0, 60000.0)] = Field(9600.0, description="authors' config")
+    min_rpm: Annotated[float, In(0.0, 60000.0)] = Field(1000.0, description="idle speed when armed")
+    hover_thrust_norm: Annotated[float, In(0.05, 0.95)] | None = Field(
+        None, description="MPC_THR_HOVER (PX4 range 0.1-0.8); None derives it from the rotor model"
     )
     aero: AeroConfig = Field(default_factory=AeroConfig)
 
@@ -96,29 +128,31 @@ class VehicleConfig(_Strict):
 class ControllerConfig(_Strict):
     """PX4 position and attitude controller (runs on the companion computer), PX4 parameter names."""
 
-    MPC_XY_P: NonNegative = 0.95
-    MPC_Z_P: NonNegative = 1.0
-    MPC_XY_VEL_P_ACC: NonNegative = 1.8
-    MPC_XY_VEL_I_ACC: NonNegative = 0.4
-    MPC_XY_VEL_D_ACC: NonNegative = 0.01
-    MPC_Z_VEL_P_ACC: NonNegative = 4.0
-    MPC_Z_VEL_I_ACC: NonNegative = 2.0
-    MPC_Z_VEL_D_ACC: NonNegative = 0.0
-    MPC_XY_VEL_MAX: Positive = Field(12.0, description="m/s")
-    MPC_Z_VEL_MAX_UP: Positive = Field(3.0, description="m/s")
-    MPC_Z_VEL_MAX_DN: Positive = Field(1.5, description="m/s")
-    MPC_TILTMAX_AIR: Annotated[float, Field(gt=0.0, lt=90.0)] = Field(45.0, description="deg")
-    MPC_THR_MIN: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.12
-    MPC_THR_MAX: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
-    MPC_THR_XY_MARG: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.3
-    MPC_VELD_LP: Positive = Field(5.0, description="Hz, low-pass of the velocity derivative")
-    MC_ROLL_P: NonNegative = 6.5
-    MC_PITCH_P: NonNegative = 6.5
-    MC_YAW_P: NonNegative = 2.8
-    MC_YAW_WEIGHT: Annotated[float, Field(ge=0.0, le=1.0)] = 0.4
-    MC_ROLLRATE_MAX: Positive = Field(220.0, description="deg/s")
-    MC_PITCHRATE_MAX: Positive = Field(220.0, description="deg/s")
-    MC_YAWRATE_MAX: Positive = Field(200.0, description="deg/s")
+    MPC_XY_P: Annotated[float, In(0.0, 2.0)] = 0.95
+    MPC_Z_P: Annotated[float, In(0.0, 1.5)] = 1.0
+    MPC_XY_VEL_P_ACC: Annotated[float, In(0.0, 5.0)] = Field(1.8, description="PX4 range 1.2-5")
+    MPC_XY_VEL_I_ACC: Annotated[float, In(0.0, 60.0)] = 0.4
+    MPC_XY_VEL_D_ACC: Annotated[float, In(0.0, 2.0)] = Field(0.01, description="PX4 range 0.1-2")
+    MPC_Z_VEL_P_ACC: Annotated[float, In(0.0, 15.0)] = Field(4.0, description="PX4 range 2-15")
+    MPC_Z_VEL_I_ACC: Annotated[float, In(0.0, 3.0)] = Field(2.0, description="PX4 range 0.2-3")
+    MPC_Z_VEL_D_ACC: Annotated[float, In(0.0, 2.0)] = 0.0
+    MPC_XY_VEL_MAX: Annotated[float, In(0.0, 20.0, open_lo=True)] = Field(12.0, description="m/s")
+    MPC_Z_VEL_MAX_UP: Annotated[float, In(0.5, 8.0)] = Field(3.0, description="m/s")
+    MPC_Z_VEL_MAX_DN: Annotated[float, In(0.5, 4.0)] = Field(1.5, description="m/s")
+    MPC_TILTMAX_AIR: Annotated[float, In(20.0, 89.0)] = Field(45.0, description="deg")
+    MPC_THR_MIN: Annotated[float, In(0.05, 0.5)] = 0.12
+    MPC_THR_MAX: Annotated[float, In(0.0, 1.0, open_lo=True)] = 1.0
+    MPC_THR_XY_MARG: Annotated[float, In(0.0, 0.5)] = 0.3
+    MPC_VELD_LP: Annotated[float, In(0.0, 10.0, open_lo=True)] = Field(
+        5.0, description="Hz, low-pass of the velocity derivative"
+    )
+    MC_ROLL_P: Annotated[float, In(0.0, 12.0)] = 6.5
+    MC_PITCH_P: Annotated[float, In(0.0, 12.0)] = 6.5
+    MC_YAW_P: Annotated[float, In(0.0, 5.0)] = 2.8
+    MC_YAW_WEIGHT: Annotated[float, In(0.0, 1.0)] = 0.4
+    MC_ROLLRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(220.0, description="deg/s")
+    MC_PITCHRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(220.0, description="deg/s")
+    MC_YAWRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(200.0, description="deg/s")
 
     @model_validator(mode="after")
     def _check(self) -> ControllerConfig:
@@ -132,26 +166,28 @@ class ControllerConfig(_Strict):
 class RateLoopConfig(_Strict):
     """PX4 body-rate controller and mixer: what the Pixhawk runs (simulated in ``sim/``)."""
 
-    MC_ROLLRATE_P: NonNegative = 0.15
-    MC_ROLLRATE_I: NonNegative = 0.2
-    MC_ROLLRATE_D: NonNegative = 0.003
-    MC_PITCHRATE_P: NonNegative = 0.15
-    MC_PITCHRATE_I: NonNegative = 0.2
-    MC_PITCHRATE_D: NonNegative = 0.003
-    MC_YAWRATE_P: NonNegative = 0.2
-    MC_YAWRATE_I: NonNegative = 0.1
-    MC_YAWRATE_D: NonNegative = 0.0
-    MC_RR_INT_LIM: NonNegative = 0.3
-    MC_PR_INT_LIM: NonNegative = 0.3
-    MC_YR_INT_LIM: NonNegative = 0.3
+    MC_ROLLRATE_P: Annotated[float, In(0.01, 0.5)] = 0.15
+    MC_ROLLRATE_I: Annotated[float, In(0.0, 5.0)] = 0.2
+    MC_ROLLRATE_D: Annotated[float, In(0.0, 0.01)] = 0.003
+    MC_PITCHRATE_P: Annotated[float, In(0.01, 0.6)] = 0.15
+    MC_PITCHRATE_I: Annotated[float, In(0.0, 5.0)] = 0.2
+    MC_PITCHRATE_D: Annotated[float, In(0.0, 0.01)] = 0.003
+    MC_YAWRATE_P: Annotated[float, In(0.0, 0.6)] = 0.2
+    MC_YAWRATE_I: Annotated[float, In(0.0, 5.0)] = 0.1
+    MC_YAWRATE_D: Annotated[float, In(0.0, 0.01)] = 0.0
+    MC_RR_INT_LIM: Annotated[float, In(0.0, 1.0)] = 0.3
+    MC_PR_INT_LIM: Annotated[float, In(0.0, 1.0)] = 0.3
+    MC_YR_INT_LIM: Annotated[float, In(0.0, 1.0)] = 0.3
 
 
 class SimConfig(_Strict):
-    physics_rate_hz: Positive = 240.0
-    control_rate_hz: Positive = 40.0
-    seed: int = Field(0, ge=0)
+    physics_rate_hz: Annotated[float, In(100.0, 2000.0)] = 240.0
+    control_rate_hz: Annotated[float, In(10.0, 250.0)] = Field(
+        40.0, description="the paper's 40 Hz; PX4 offboard needs >= 2 Hz, the controllers were tuned at 40"
+    )
+    seed: int = Field(0, ge=0, le=2**63 - 1)
     drag: bool = True
-    drag_scale: Positive = Field(
+    drag_scale: Annotated[float, In(0.1, 5.0)] = Field(
         1.0,
         description="the simulated vehicle's true drag / the nominal model (controllers keep the nominal)",
     )
@@ -178,13 +214,30 @@ class GustConfig(_Strict):
     Each range is [low, high]; a flight draws one value from each with its seeded generator.
     """
 
-    base_speed_m_s: Annotated[list[NonNegative], Field(min_length=2, max_length=2)] = [0.0, 0.0]
-    slope_m_s2: Annotated[list[Positive], Field(min_length=2, max_length=2)] = [5.0, 10.0]
-    dip_depth_m_s: Annotated[list[NonNegative], Field(min_length=2, max_length=2)] = [0.5, 1.5]
-    dip_duration_s: Annotated[list[NonNegative], Field(min_length=2, max_length=2)] = [0.3, 1.0]
-    dip_start_after_high_s: Annotated[list[NonNegative], Field(min_length=2, max_length=2)] = [2.0, 10.0]
-    turbulence_m_s: NonNegative = Field(0.25, description="std of the Ornstein-Uhlenbeck component")
-    turbulence_time_s: Positive = Field(0.5, description="correlation time of the turbulence")
+    base_speed_m_s: Annotated[list[Annotated[float, In(0.0, 30.0)]], Field(min_length=2, max_length=2)] = [
+        0.0,
+        0.0,
+    ]
+    slope_m_s2: Annotated[
+        list[Annotated[float, In(0.0, 100.0, open_lo=True)]], Field(min_length=2, max_length=2)
+    ] = [5.0, 10.0]
+    dip_depth_m_s: Annotated[list[Annotated[float, In(0.0, 30.0)]], Field(min_length=2, max_length=2)] = [
+        0.5,
+        1.5,
+    ]
+    dip_duration_s: Annotated[list[Annotated[float, In(0.0, 60.0)]], Field(min_length=2, max_length=2)] = [
+        0.3,
+        1.0,
+    ]
+    dip_start_after_high_s: Annotated[
+        list[Annotated[float, In(0.0, 600.0)]], Field(min_length=2, max_length=2)
+    ] = [2.0, 10.0]
+    turbulence_m_s: Annotated[float, In(0.0, 10.0)] = Field(
+        0.25, description="std of the Ornstein-Uhlenbeck component"
+    )
+    turbulence_time_s: Annotated[float, In(0.01, 60.0)] = Field(
+        0.5, description="correlation time of the turbulence"
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> GustConfig:
@@ -205,14 +258,28 @@ class MissionConfig(_Strict):
     """The paper's 30 s hover-gust protocol."""
 
     name: Literal["hover-gust"] = "hover-gust"
-    setpoint_enu_m: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 1.0])
-    setpoint_yaw_rad: float = 0.0
-    calm_time_s: NonNegative = 12.0
-    gust_time_s: NonNegative = 18.0
-    peak_speed_m_s: NonNegative = 5.0
-    direction_deg: float = Field(0.0, description="direction the wind blows toward, from +X (East), CCW")
-    initial_offset_m: NonNegative = Field(0.05, description="max start offset from the setpoint, per axis")
+    setpoint_enu_m: Annotated[list[Annotated[float, In(-1000.0, 1000.0)]], Field(
+        min_length=3, max_length=3
+    )] = Field(default_factory=lambda: [0.0, 0.0, 1.0], description="m ENU from home; z above home")
+    setpoint_yaw_rad: Annotated[float, In(-2 * math.pi, 2 * math.pi)] = 0.0
+    calm_time_s: Annotated[float, In(0.0, 600.0)] = 12.0
+    gust_time_s: Annotated[float, In(0.0, 600.0)] = 18.0
+    peak_speed_m_s: Annotated[float, In(0.0, 30.0)] = 5.0
+    direction_deg: Annotated[float, In(-360.0, 360.0)] = Field(
+        0.0, description="direction the wind blows toward, from +X (East), CCW"
+    )
+    initial_offset_m: Annotated[float, In(0.0, 1.0)] = Field(
+        0.05, description="max start offset from the setpoint, per axis"
+    )
     gust: GustConfig = Field(default_factory=GustConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> MissionConfig:
+        if self.duration_s < 1.0:
+            raise ValueError(
+                f"calm_time_s + gust_time_s = {self.duration_s} s: a mission must last at least 1 s"
+            )
+        return self
 
     @property
     def duration_s(self) -> float:
@@ -230,16 +297,86 @@ class LinkConfig(_Strict):
         "udp://127.0.0.1:14600",
         description="where the MAST samples arrive from a simulated vehicle (--daq udp)",
     )
-    connect_timeout_s: Positive = Field(10.0, description="wait this long for an autopilot's heartbeat")
-    ready_timeout_s: Positive = Field(15.0, description="wait this long for health (position, home, armable)")
-    takeoff_timeout_s: Positive = Field(20.0, description="reach the hover point within this")
-    land_timeout_s: Positive = Field(30.0, description="be on the ground and disarmed within this")
-    hover_tolerance_m: Positive = Field(0.10, description="how close to the hover point offboard may start")
-    stall_margin_s: Positive = Field(
-        0.1, description="a control tick later than its deadline by this stops offboard (Hold) and lands"
+    connect_timeout_s: Annotated[float, In(0.5, 600.0)] = Field(
+        10.0, description="wait this long for an autopilot's heartbeat"
     )
-    link_lost_s: Positive = Field(0.5, description="telemetry older than this: the link is lost")
-    telemetry_rate_hz: Positive = Field(50.0, description="rate asked of the autopilot for state telemetry")
+    ready_timeout_s: Annotated[float, In(0.5, 600.0)] = Field(
+        15.0, description="wait this long for health (position, home, armable)"
+    )
+    takeoff_timeout_s: Annotated[float, In(1.0, 300.0)] = Field(
+        20.0, description="reach the hover point within this"
+    )
+    land_timeout_s: Annotated[float, In(1.0, 600.0)] = Field(
+        30.0, description="be on the ground and disarmed within this"
+    )
+    hover_tolerance_m: Annotated[float, In(0.01, 1.0)] = Field(
+        0.10, description="how close to the hover point offboard may start"
+    )
+    stall_margin_s: Annotated[float, In(0.005, 1.0)] = Field(
+        0.1,
+        description="a control tick later than its deadline by this stops offboard (Hold) and lands "
+        "(PX4's own offboard loss, COM_OF_LOSS_T, is 1 s: the margin stays below it)",
+    )
+    link_lost_s: Annotated[float, In(0.05, 5.0)] = Field(
+        0.5, description="telemetry older than this: the link is lost"
+    )
+    telemetry_rate_hz: Annotated[float, In(5.0, 500.0)] = Field(
+        50.0, description="rate asked of the autopilot for state telemetry"
+    )
+
+
+class EnvelopeConfig(_Strict):
+    """The flight envelope every controller flies inside (``core/envelope.py``).
+
+    ``GF_*`` and ``FD_FAIL_*`` are PX4's geofence and failure-detector parameters with PX4's meaning
+    (GF_MAX_HOR_DIST counts from the mission's hover point here, PX4's from home); breaching one ends the
+    flight (a real vehicle: Hold, then Land). ``FDE_*`` are FlowDrone's controller envelope: leaving it
+    hands a learned or model-based controller's authority back to the PX4 baseline at once, and whoever
+    is in charge must be back inside within ``FDE_RECOVER_T``. Defaults from 72 normal flights (four
+    controllers; 5, 7 and 9 m/s gusts, turbulence 1 m/s, 225 deg, drag x1.3): the largest position error
+    of a flight that did not diverge 2.3 m (baseline, 9 m/s), tilt 43 deg (wind-aware, 9 m/s), body rate
+    52 deg/s, lowest altitude 0.66 m. Every limit is bounded: none can be switched off (PX4's 0 = off is
+    not accepted).
+    """
+
+    GF_MAX_HOR_DIST: Annotated[float, In(0.5, 500.0)] = Field(
+        5.0, description="m, horizontal distance from the hover point"
+    )
+    GF_MAX_VER_DIST: Annotated[float, In(0.5, 500.0)] = Field(5.0, description="m above home")
+    FD_FAIL_R: Annotated[float, In(20.0, 85.0)] = Field(60.0, description="deg, PX4's default")
+    FD_FAIL_P: Annotated[float, In(20.0, 85.0)] = Field(60.0, description="deg, PX4's default")
+    FD_FAIL_R_TTRI: Annotated[float, In(0.02, 1.0)] = Field(0.3, description="s, PX4's default")
+    FD_FAIL_P_TTRI: Annotated[float, In(0.02, 1.0)] = Field(0.3, description="s, PX4's default")
+    FDE_POS_ERR: Annotated[float, In(0.2, 100.0)] = Field(
+        2.5, description="m, position error from the setpoint, FDE_LOOKAHEAD ahead"
+    )
+    FDE_TILT: Annotated[float, In(10.0, 80.0)] = Field(50.0, description="deg")
+    FDE_RATE: Annotated[float, In(30.0, 720.0)] = Field(150.0, description="deg/s, body rate magnitude")
+    FDE_MIN_ALT: Annotated[float, In(0.05, 100.0)] = Field(0.3, description="m above home, the floor")
+    FDE_LOOKAHEAD: Annotated[float, In(0.1, 2.0)] = Field(
+        0.5, description="s, how far ahead the position error's growth is projected"
+    )
+    FDE_RECOVER_T: Annotated[float, In(0.5, 30.0)] = Field(
+        5.0, description="s, to be back inside the controller envelope after leaving it"
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> EnvelopeConfig:
+        if self.FDE_POS_ERR >= self.GF_MAX_HOR_DIST:
+            raise ValueError(
+                f"FDE_POS_ERR ({self.FDE_POS_ERR} m) must be below GF_MAX_HOR_DIST ({self.GF_MAX_HOR_DIST} m)"
+                ": the baseline must get control back before the geofence ends the flight"
+            )
+        if self.FDE_TILT >= min(self.FD_FAIL_R, self.FD_FAIL_P):
+            raise ValueError(
+                f"FDE_TILT ({self.FDE_TILT} deg) must be below FD_FAIL_R ({self.FD_FAIL_R}) and "
+                f"FD_FAIL_P ({self.FD_FAIL_P})"
+            )
+        if self.FDE_MIN_ALT >= self.GF_MAX_VER_DIST:
+            raise ValueError(
+                f"FDE_MIN_ALT ({self.FDE_MIN_ALT} m) must be below GF_MAX_VER_DIST ({self.GF_MAX_VER_DIST} m)"
+            )
+        return self
 
 
 class FlowdroneConfig(_Strict):
@@ -248,3 +385,27 @@ class FlowdroneConfig(_Strict):
     sim: SimConfig = Field(default_factory=SimConfig)
     mission: MissionConfig = Field(default_factory=MissionConfig)
     link: LinkConfig = Field(default_factory=LinkConfig)
+    envelope: EnvelopeConfig = Field(default_factory=EnvelopeConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> FlowdroneConfig:
+        env, sp = self.envelope, self.mission.setpoint_enu_m
+        margin = 0.2  # m: the hover point is not on a limit
+        if not env.FDE_MIN_ALT + margin <= sp[2] <= env.GF_MAX_VER_DIST - margin:
+            raise ValueError(
+                f"mission.setpoint_enu_m z = {sp[2]} m must be between envelope.FDE_MIN_ALT + {margin} "
+                f"({env.FDE_MIN_ALT + margin:g} m) and envelope.GF_MAX_VER_DIST - {margin} "
+                f"({env.GF_MAX_VER_DIST - margin:g} m) above home"
+            )
+        if self.mission.initial_offset_m * math.sqrt(3) >= env.FDE_POS_ERR:
+            raise ValueError(
+                f"mission.initial_offset_m = {self.mission.initial_offset_m} m would start the flight "
+                f"outside the envelope (FDE_POS_ERR {env.FDE_POS_ERR} m)"
+            )
+        if self.controller.MPC_TILTMAX_AIR > env.FD_FAIL_R or self.controller.MPC_TILTMAX_AIR > env.FD_FAIL_P:
+            raise ValueError(
+                f"controller.MPC_TILTMAX_AIR ({self.controller.MPC_TILTMAX_AIR} deg) above the failure "
+                f"detector's FD_FAIL_R/FD_FAIL_P ({env.FD_FAIL_R}/{env.FD_FAIL_P} deg): PX4 itself would "
+                "command a tilt that ends the flight"
+            )
+        return self

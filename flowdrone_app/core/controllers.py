@@ -35,6 +35,10 @@ class FlightController(Protocol):
 
     def reset(self) -> None: ...
 
+    def hand_back(self, reason: str) -> None:
+        """Give control to the PX4 baseline for the rest of the flight (the flight envelope was left);
+        the baseline itself has no one to hand back to and ignores it."""
+
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
     ) -> ControlOutput: ...
@@ -50,6 +54,9 @@ class BaselineController:
 
     def reset(self) -> None:
         self.px4.reset()
+
+    def hand_back(self, reason: str) -> None:
+        return None
 
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
@@ -89,7 +96,9 @@ class ResidualController:
 
     Falls back for the tick, and says why in ``fallback_reason``: to ``fallback`` (e.g. the wind-unaware
     policy) or to the unclipped PX4 baseline when the wind estimate is invalid for a wind-aware policy,
-    and to the baseline when the policy raises or returns non-finite values.
+    and to the baseline when the policy raises or returns non-finite values. After :meth:`hand_back`
+    (the flight envelope was left) the unclipped PX4 baseline flies the rest of the flight. PX4's
+    integrators run every tick whoever is in charge, so the handover has no bump.
     """
 
     def __init__(
@@ -99,9 +108,15 @@ class ResidualController:
         self.px4 = px4
         self.policy = policy
         self.fallback = fallback
+        self.handed_back = ""
 
     def reset(self) -> None:
         self.px4.reset()
+        self.handed_back = ""
+
+    def hand_back(self, reason: str) -> None:
+        if not self.handed_back:
+            self.handed_back = f"flight envelope left ({reason}): baseline in charge"
 
     def _baseline(self, out: Px4Output, reason: str) -> ControlOutput:
         return ControlOutput(
@@ -124,6 +139,8 @@ class ResidualController:
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
     ) -> ControlOutput:
         out = self.px4.step(state, setpoint, dt_s)
+        if self.handed_back:
+            return self._baseline(out, self.handed_back)
         policy, name, reason = self.policy, self.name, ""
         if self.policy.layout.wind_axes and (not wind.valid or wind.history_enu_m_s is None):
             reason = f"wind estimate invalid ({wind.reason or 'no estimate'})"
@@ -155,9 +172,15 @@ class WindFeedforwardController:
         self.drag = drag
         self.mass_kg = mass_kg
         self.rotor_speed_sum_rad_s = rotor_speed_sum_rad_s
+        self.handed_back = ""
 
     def reset(self) -> None:
         self.px4.reset()
+        self.handed_back = ""
+
+    def hand_back(self, reason: str) -> None:
+        if not self.handed_back:
+            self.handed_back = f"flight envelope left ({reason}): baseline in charge, no feedforward"
 
     def feedforward_acc(self, state: VehicleState, wind_enu_m_s: np.ndarray) -> np.ndarray:
         r = quat_to_rotmat(state.quat_enu_flu)
@@ -169,7 +192,9 @@ class WindFeedforwardController:
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
     ) -> ControlOutput:
         reason = ""
-        if wind.valid:
+        if self.handed_back:
+            sp, reason = setpoint, self.handed_back
+        elif wind.valid:
             sp = replace(
                 setpoint,
                 acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + self.feedforward_acc(state, wind.wind_enu_m_s),

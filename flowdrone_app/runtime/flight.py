@@ -19,6 +19,7 @@ import numpy as np
 
 from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.core.controllers import ControlOutput, FlightController
+from flowdrone_app.core.envelope import INSIDE, FlightEnvelope
 from flowdrone_app.core.metrics import AxisMetrics, axis_metrics
 from flowdrone_app.core.safety import CommandLimits, limit_command
 from flowdrone_app.core.types import (
@@ -124,9 +125,29 @@ class FlightResult:
     loop: dict[str, Any]
     sensing: dict[str, Any] | None = None
     vehicle_events: list[dict[str, Any]] = field(default_factory=list)
+    envelope: dict[str, Any] | None = None
+
+    @property
+    def outcome(self) -> str:
+        """"ok", or why the flight is not a success (it left the flight envelope, or was ended)."""
+        env = self.envelope or {}
+        if env.get("terminated"):
+            return f"ended by the flight envelope at t = {env['events'][-1]['t_s']:.2f} s: {env['terminated']}"
+        if env.get("left"):
+            return (
+                f"left the flight envelope at t = {env['first_left_at_s']:.2f} s ({env['first_reason']}); "
+                f"{env['ticks_outside']} ticks outside"
+            )
+        return "ok"
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "ok"
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            "success": self.success,
+            "outcome": self.outcome,
             "controller": self.controller,
             "mission": self.mission,
             "backend": self.backend,
@@ -139,6 +160,7 @@ class FlightResult:
             "loop": self.loop,
             "sensing": self.sensing,
             "vehicle_events": self.vehicle_events,
+            "envelope": self.envelope,
         }
 
 
@@ -163,10 +185,13 @@ async def _control_loop(
     watchdog: LoopWatchdog | None,
     fault: LoopFault | None,
     on_tick: TickHook | None,
+    envelope: FlightEnvelope | None,
 ) -> float:
     dt_s = 1.0 / rate_hz
     n_ticks = round(mission.duration_s * rate_hz)
     controller.reset()
+    if envelope is not None:
+        envelope.reset()
     await vehicle.start_mission()
     t0 = clock.now()
     if sensing is not None:
@@ -196,9 +221,14 @@ async def _control_loop(
             wind = await sensing.tick(state)
         else:
             wind = wind_true if wind_true is not None else NO_WIND_ESTIMATE
+        # the envelope first: a controller that left it has handed back before it computes this tick
+        verdict = envelope.check(t_s, state, setpoint) if envelope is not None else INSIDE
+        if verdict.outside:
+            controller.hand_back(verdict.outside)
         out = controller.step(state, setpoint, wind, dt_s)
         command, limit_reason = limit_command(out.command, limits)
-        await vehicle.send(command)
+        if not verdict.terminate:
+            await vehicle.send(command)
         compute_us = (time.perf_counter() - c0) * 1e6
         stats.ticks += 1
         stats.compute_us.append(compute_us)
@@ -222,6 +252,13 @@ async def _control_loop(
         )
         if on_tick is not None:
             on_tick(t_s, state, setpoint, out, command, wind, wind_true, stats)
+        if verdict.terminate:  # Hold, then Land (a real vehicle); the app commands nothing more
+            if watchdog is not None:
+                watchdog.stop()
+            await asyncio.get_running_loop().run_in_executor(
+                None, vehicle.emergency_stop, f"flight envelope: {verdict.terminate}"
+            )
+            return t_s + dt_s
     if watchdog is not None:
         watchdog.stop()
         if watchdog.tripped:
@@ -269,6 +306,7 @@ async def run_flight(
     stall_margin_s: float | None = None,
     fault: LoopFault | None = None,
     on_tick: TickHook | None = None,
+    envelope: FlightEnvelope | None = None,
 ) -> FlightResult:
     """Fly ``mission`` once; the vehicle must already be entered (``async with``).
 
@@ -277,6 +315,9 @@ async def run_flight(
     ``stall_margin_s``, a :class:`LoopWatchdog` thread calls the vehicle's ``emergency_stop`` when a tick
     is later than its deadline by more than the margin (the flight then ends with :class:`LoopStalled`).
     ``on_tick`` sees every tick's values (the telemetry snapshot for the dashboard and the server).
+    ``envelope`` is checked every tick before the controller runs: leaving it hands the controller back to
+    the baseline, breaching its hard limits ends the flight through the vehicle's ``emergency_stop``; the
+    result's ``success`` is False either way.
     """
     positions: list[np.ndarray] = []
     stats = LoopStats()
@@ -311,6 +352,7 @@ async def run_flight(
                     watchdog=watchdog,
                     fault=fault,
                     on_tick=on_tick,
+                    envelope=envelope,
                 )
             )
             loop_task.add_done_callback(lambda _t: done.set())
@@ -336,4 +378,5 @@ async def run_flight(
         loop=stats.summary(),
         sensing=sensing.summary() if sensing is not None else None,
         vehicle_events=list(getattr(vehicle, "events", [])),
+        envelope=envelope.summary() if envelope is not None else None,
     )
