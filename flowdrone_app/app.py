@@ -329,6 +329,7 @@ async def fly(
                 envelope=build_envelope(cfg),
             )
         result.wall_time_s = time.perf_counter() - t0
+        result.vehicle_events = list(getattr(vehicle, "events", []))  # with what leaving the vehicle did
         await _end_telemetry(hub, dashboard)
     except (KeyboardInterrupt, asyncio.CancelledError):
         await _end_telemetry(hub, dashboard)

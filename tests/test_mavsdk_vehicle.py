@@ -357,3 +357,33 @@ def test_a_pilot_taking_over_is_left_in_charge(tmp_path):
         assert not any("AUTO_LAND" in line for line in v.lines)  # nobody but the pilot flies it now
     side = json.loads(err.value.log_path.with_suffix(".json").read_text())
     assert "pilot" in [e["kind"] for e in side["result"]["vehicle_events"]]
+
+
+def test_a_flight_the_envelope_ends_is_held_then_landed(tmp_path):
+    """A policy that flies away (the wind-unaware policy with its roll output biased to saturation) is
+    handed back to the baseline, which here gets only FDE_RECOVER_T = 0.5 s to be back inside: too
+    little, so the app puts the vehicle in Hold, then Land, waits for the ground, and reports the flight
+    as not a success."""
+    import shutil
+
+    from flowdrone_app.models.policy import shipped_policy_dir
+
+    hostile = tmp_path / "hostile"
+    shutil.copytree(shipped_policy_dir("wind-unaware"), hostile)
+    z = dict(np.load(hostile / "policy.npz"))
+    last = max(int(k[1:]) for k in z if k.startswith("b"))
+    z[f"b{last}"] = z[f"b{last}"] + np.array([50.0, 0.0, 0.0, 0.0])
+    np.savez(hostile / "policy.npz", **z)
+    mission = ["mission.calm_time_s=12", "mission.gust_time_s=0"]
+    app_cfg = load_config([], [*mission, "envelope.FDE_RECOVER_T=0.5"])
+    with vehicle_process(overrides=mission) as v:
+        req = _request(v, tmp_path, daq="none", controller="wind-unaware", policy=hostile)
+        res = fly_sync(req, app_cfg)
+        v.wait_for("Disarmed", 30.0)
+        assert v.after("-> OFFBOARD", "OFFBOARD -> AUTO_LOITER")  # Hold ...
+        assert v.after("OFFBOARD -> AUTO_LOITER", "AUTO_LAND")  # ... then land
+    assert not res.success and res.envelope["terminated"].startswith("FDE_RECOVER_T")
+    assert res.envelope["first_reason"].startswith("FDE_POS_ERR")
+    kinds = [e["kind"] for e in res.vehicle_events]
+    assert kinds.count("emergency-stop") == 1 and "landed" in kinds  # the app saw it down
+    assert res.sim_time_s < 12.0
