@@ -23,6 +23,7 @@ Angles follow ``mast_model``: the flow moves TOWARD ``angle_rad`` in the MAST fr
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -35,6 +36,7 @@ import numpy as np
 
 from flowdrone_app.sensing.calibration import CalibrationData
 from flowdrone_app.sensing.mast_model import N_ELEMENTS, MastParams, angle_error_deg
+from flowdrone_app.sensing.physical import _BOUNDS as FIT_BOUNDS  # the fit's limits per constant
 from flowdrone_app.sensing.physical import PhysicalInversion
 
 try:  # the optional C accelerator of world_block_stats (setup.py builds it where a compiler exists)
@@ -43,6 +45,7 @@ except ImportError:  # pragma: no cover - depends on the build
     _mast_net = None
 
 FORMAT_VERSION = 1
+MAST_PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(MastParams))
 EXCESS_SCALE = 1e6  # see SensorModel._prepare
 MODEL_FILE = "model.npz"
 CARD_FILE = "card.json"
@@ -74,6 +77,21 @@ REQUIRED_CARD_FIELDS: dict[str, type | tuple[type, ...]] = {
 }
 
 
+# The card's own sections (dotted paths) and the keys each may hold: anything else in them is refused
+# (a misspelt key would otherwise be ignored). Other top-level keys are metadata: kind, created_utc,
+# training_data's extras, training, test_metrics, notes.
+CARD_SECTIONS: dict[str, frozenset[str]] = {
+    "architecture": frozenset({"features", "angle_net", "speed_net", "angle_convention"}),
+    "architecture.angle_net": frozenset({"layers", "activation", "output"}),
+    "architecture.speed_net": frozenset({"layers", "activation", "output"}),
+    "input_normalization": frozenset({"mean", "std"}),
+    "output_normalization": frozenset({"speed_mean_m_s", "speed_std_m_s"}),
+    "training_input_range_v": frozenset({"min", "max", "margin_v"}),
+    "training_speed_range_m_s": frozenset({"min", "max", "margin_m_s"}),
+    "physical_params": frozenset(MAST_PARAM_FIELDS),
+}
+NORM_STD_MIN = 1e-6  # smallest input scale accepted (the shipped model's smallest is about 0.17)
+
 _max = np.maximum.reduce  # the ufunc's own reduction: no Python wrapper
 
 
@@ -90,14 +108,33 @@ def _field(card: Mapping[str, Any], dotted: str) -> Any:
     return node
 
 
+def _show(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _vector(where: str, name: str, value: Any, n: int) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise SensorModelError(f"{where}: {name} must be a list of {n} numbers, got {value!r}") from None
-    if arr.shape != (n,) or not np.isfinite(arr).all():
-        raise SensorModelError(f"{where}: {name} must be {n} finite numbers, got {value!r}")
+        raise SensorModelError(f"{where}: {name} must be a list of {n} numbers, got {_show(value)}") from None
+    if arr.shape != (n,) or not np.isfinite(arr).all() or any(isinstance(x, bool) for x in value):
+        raise SensorModelError(f"{where}: {name} must be {n} finite numbers, got {_show(value)}")
     return arr
+
+
+def _scalar(where: str, name: str, value: float) -> float:
+    if not math.isfinite(value):
+        raise SensorModelError(f"{where}: {name} = {value!r}: must be a finite number")
+    return float(value)
+
+
+def _first_bad(where: str, name: str, arr: np.ndarray, ok: np.ndarray, why: str) -> None:
+    """SensorModelError naming the first element of ``arr`` where ``ok`` is False."""
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        i = int(bad[0])
+        raise SensorModelError(f"{where}: {name}[{i}] = {arr[i].item()!r}: {why}")
 
 
 def _check_card(card: Any, where: str) -> None:
@@ -109,19 +146,34 @@ def _check_card(card: Any, where: str) -> None:
         raise SensorModelError(
             f"{where}: format_version {card['format_version']!r} is not supported (expected {FORMAT_VERSION})"
         )
+    _check_sections(card, where)
     for dotted, kind in REQUIRED_CARD_FIELDS.items():
         try:
             value = _field(card, dotted)
         except KeyError:
             raise SensorModelError(f"{where}: missing field {dotted!r}") from None
         if not isinstance(value, kind) or isinstance(value, bool):
-            raise SensorModelError(f"{where}: field {dotted!r} has the wrong type: {value!r}")
+            raise SensorModelError(f"{where}: field {dotted!r} has the wrong type: {_show(value)}")
     _check_architecture(card["architecture"], where)
     _check_vectors(card, where)
-    try:
-        MastParams.from_dict(card["physical_params"])
-    except (TypeError, ValueError) as exc:
-        raise SensorModelError(f"{where}: physical_params: {exc}") from None
+    _check_physical(card["physical_params"], where)
+
+
+def _check_sections(card: Mapping[str, Any], where: str) -> None:
+    """The card's own sections are JSON objects that hold only the keys this code knows."""
+    for section, known in CARD_SECTIONS.items():
+        try:
+            node = _field(card, section)
+        except KeyError:  # a missing section: the required fields say which
+            continue
+        if not isinstance(node, Mapping):
+            raise SensorModelError(f"{where}: {section} = {_show(node)}: must be a JSON object")
+        for key in node:
+            if key not in known:
+                raise SensorModelError(
+                    f"{where}: {section}.{key} = {_show(node[key])}: unknown key "
+                    f"(known: {', '.join(sorted(known))})"
+                )
 
 
 def _check_architecture(arch: Mapping[str, Any], where: str) -> None:
@@ -132,7 +184,9 @@ def _check_architecture(arch: Mapping[str, Any], where: str) -> None:
     n_in = FEATURES[arch["features"]]
     for net, n_layers, act, n_out in (("angle_net", 4, "relu", 2), ("speed_net", 3, "tanh", 1)):
         layers = arch[net]["layers"]
-        ok = len(layers) == n_layers and all(isinstance(x, int) and x > 0 for x in layers)
+        ok = len(layers) == n_layers and all(
+            isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in layers
+        )
         if not ok or layers[0] != n_in or layers[-1] != n_out:
             raise SensorModelError(
                 f"{where}: architecture.{net}.layers must be {n_layers} positive integers from {n_in} inputs "
@@ -146,21 +200,64 @@ def _check_vectors(card: Mapping[str, Any], where: str) -> None:
     n_in = FEATURES[card["architecture"]["features"]]
     _vector(where, "input_normalization.mean", card["input_normalization"]["mean"], n_in)
     std = _vector(where, "input_normalization.std", card["input_normalization"]["std"], n_in)
-    if (std <= 0).any():
-        raise SensorModelError(f"{where}: input_normalization.std must be > 0, got {std.tolist()}")
+    _first_bad(
+        where,
+        "input_normalization.std",
+        std,
+        std >= NORM_STD_MIN,
+        f"std must be > 0 (at least {NORM_STD_MIN}): the inputs are divided by it",
+    )
     rng = card["training_input_range_v"]
     lo = _vector(where, "training_input_range_v.min", rng["min"], N_ELEMENTS)
     hi = _vector(where, "training_input_range_v.max", rng["max"], N_ELEMENTS)
-    _vector(where, "training_input_range_v.margin_v", rng["margin_v"], N_ELEMENTS)
-    if (lo > hi).any():
-        raise SensorModelError(f"{where}: training_input_range_v.min exceeds max")
+    margin = _vector(where, "training_input_range_v.margin_v", rng["margin_v"], N_ELEMENTS)
+    empty = np.flatnonzero(~(lo < hi))
+    if empty.size:
+        i = int(empty[0])
+        raise SensorModelError(
+            f"{where}: training_input_range_v.min[{i}] = {lo[i].item()!r}: min exceeds max or equals it "
+            f"(training_input_range_v.max[{i}] = {hi[i].item()!r}): a channel's range must have a width"
+        )
+    _first_bad(where, "training_input_range_v.margin_v", margin, margin >= 0, "must be >= 0")
     srng = card["training_speed_range_m_s"]
+    for key in ("min", "max", "margin_m_s"):
+        _scalar(where, f"training_speed_range_m_s.{key}", srng[key])
     if not 0 <= srng["min"] <= srng["max"] or srng["margin_m_s"] < 0:
         raise SensorModelError(
             f"{where}: training_speed_range_m_s: need 0 <= min <= max and margin_m_s >= 0, got {srng}"
         )
-    if card["output_normalization"]["speed_std_m_s"] <= 0:
-        raise SensorModelError(f"{where}: output_normalization.speed_std_m_s must be > 0")
+    out = card["output_normalization"]
+    _scalar(where, "output_normalization.speed_mean_m_s", out["speed_mean_m_s"])
+    if not _scalar(where, "output_normalization.speed_std_m_s", out["speed_std_m_s"]) > 0:
+        raise SensorModelError(
+            f"{where}: output_normalization.speed_std_m_s = {out['speed_std_m_s']!r}: must be > 0 "
+            "(the speed network's output is scaled by it)"
+        )
+
+
+def _check_physical(params: Mapping[str, Any], where: str) -> None:
+    """``physical_params``: every MastParams field, 5 finite numbers each, the fitted ones within the
+    limits the fit holds them to (``physical.fit_mast_params``)."""
+    missing = [name for name in MAST_PARAM_FIELDS if name not in params]
+    if missing:
+        raise SensorModelError(
+            f"{where}: physical_params.{missing[0]}: missing field (one number per element)"
+        )
+    for name in MAST_PARAM_FIELDS:
+        value = _vector(where, f"physical_params.{name}", params[name], N_ELEMENTS)
+        if name in FIT_BOUNDS:
+            low, high = FIT_BOUNDS[name]
+            _first_bad(
+                where,
+                f"physical_params.{name}",
+                value,
+                (value >= low) & (value <= high),
+                f"outside the physical limits [{low}, {high}] the fit holds it within",
+            )
+    try:
+        MastParams.from_dict(params)
+    except (TypeError, ValueError) as exc:
+        raise SensorModelError(f"{where}: physical_params: {exc}") from None
 
 
 def weight_shapes(card: Mapping[str, Any]) -> dict[str, tuple[int, ...]]:
@@ -172,6 +269,39 @@ def weight_shapes(card: Mapping[str, Any]) -> dict[str, tuple[int, ...]]:
             shapes[f"{prefix}_w{i}"] = (n_in, n_out)
             shapes[f"{prefix}_b{i}"] = (n_out,)
     return shapes
+
+
+def _check_weights(
+    weights: Mapping[str, np.ndarray], shapes: Mapping[str, tuple[int, ...]], where: str
+) -> dict[str, np.ndarray]:
+    """The arrays of ``shapes`` as float32: each present, floating point, of its shape and finite (also
+    once in float32); no other array."""
+    for name in weights:
+        if name not in shapes:
+            raise SensorModelError(
+                f"{where}: array {name!r}: unexpected; the card's architecture has {', '.join(shapes)}"
+            )
+    out: dict[str, np.ndarray] = {}
+    for name, shape in shapes.items():
+        if name not in weights:
+            raise SensorModelError(f"{where}: missing array {name!r} (expected shape {shape})")
+        arr = np.asarray(weights[name])
+        if arr.dtype.kind != "f":
+            raise SensorModelError(f"{where}: array {name!r} must be floating point, got {arr.dtype}")
+        if arr.shape != shape:
+            raise SensorModelError(f"{where}: array {name!r} has shape {arr.shape}, expected {shape}")
+        with np.errstate(over="ignore"):
+            f4 = arr.astype(np.float32)
+        bad = ~np.isfinite(f4)
+        if bad.any():
+            idx = tuple(int(i) for i in np.argwhere(bad)[0])
+            at = "[" + ", ".join(map(str, idx)) + "]"
+            raise SensorModelError(
+                f"{where}: array {name!r} holds non-finite values (in float32): "
+                f"{name}{at} = {arr[idx].item()!r}, {int(bad.sum())} of {arr.size} values"
+            )
+        out[name] = f4
+    return out
 
 
 class SensorModel:
@@ -188,19 +318,15 @@ class SensorModel:
         """``kernel=False``: :meth:`world_block_stats` runs numpy even where the C kernel is built."""
         _check_card(card, where)
         self.card: dict[str, Any] = json.loads(json.dumps(card))  # a plain, private copy
-        self.weights: dict[str, np.ndarray] = {}
-        for name, shape in weight_shapes(self.card).items():
-            if name not in weights:
-                raise SensorModelError(f"{where}: missing array {name!r} (expected shape {shape})")
-            arr = np.asarray(weights[name])
-            if arr.dtype.kind != "f":
-                raise SensorModelError(f"{where}: array {name!r} must be floating point, got {arr.dtype}")
-            if arr.shape != shape:
-                raise SensorModelError(f"{where}: array {name!r} has shape {arr.shape}, expected {shape}")
-            if not np.isfinite(arr).all():
-                raise SensorModelError(f"{where}: array {name!r} holds non-finite values")
-            self.weights[name] = arr.astype(np.float32)
-        self._prepare()
+        self.weights = _check_weights(weights, weight_shapes(self.card), where)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused just below
+            self._prepare()
+        for name in ("_w0", "_w1", "_w2", "_w2_air"):  # float32 products of the weights and the card
+            if not np.isfinite(getattr(self, name)).all():
+                raise SensorModelError(
+                    f"{where}: the weights folded with the card's normalization overflow float32 "
+                    "(weights or input_normalization / output_normalization values far too large)"
+                )
         self._attach_kernel(kernel)
 
     def _attach_kernel(self, kernel: bool) -> None:
