@@ -28,9 +28,11 @@ from flowdrone_app.core.controllers import (
     WindFeedforwardController,
 )
 from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
+from flowdrone_app.core.faults import Fault, faults_for
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
 from flowdrone_app.core.safety import CommandLimits
 from flowdrone_app.runtime.clock import Clock, VirtualClock, WallClock
+from flowdrone_app.runtime.fault_injection import FaultInjector, FaultyDaq, FaultyPolicy
 from flowdrone_app.runtime.flight import FlightResult, LoopFault, TickHook, run_flight
 from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.flight_log import FlightLog
@@ -90,7 +92,8 @@ class FlightRequest:
     sensor_kernel: str = "auto"  # "auto": the compiled kernel where it is built; "numpy": numpy only
     policy: Path | None = None  # None: the shipped policy of the residual controller
     url: str | None = None  # --backend mavsdk: the autopilot's MAVSDK URL (None: link.url)
-    fault: LoopFault | None = None  # a fault injected on purpose (tests, drills)
+    fault: LoopFault | None = None  # the control loop's stall drill (also loop:slow in ``faults``)
+    faults: tuple[Fault, ...] = ()  # faults injected on purpose (drills): --inject-fault TARGET:TYPE@T:S
 
 
 def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
@@ -149,6 +152,33 @@ def command_limits(cfg: FlowdroneConfig) -> CommandLimits:
     )
 
 
+def check_faults(req: FlightRequest) -> LoopFault | None:
+    """The faults this flight can inject, or :class:`ConfigError` naming the one it cannot; returns the
+    control loop's stall drill, if any."""
+    loop = [f for f in req.faults if f.target == "loop"]
+    if len(loop) + (req.fault is not None) > 1:
+        raise ConfigError("--inject-fault: at most one loop stall per flight")
+    if faults_for(req.faults, "link") and req.backend != "sim":
+        raise ConfigError(
+            "--inject-fault link:...: over MAVSDK the link is the vehicle's: run flowdrone sim-vehicle "
+            "--inject-fault link:TYPE@T:S (a real PX4: MAV_CMD_INJECT_FAILURE)"
+        )
+    sensor = faults_for(req.faults, "mast", "daq")
+    if sensor and daq_spec(req) == "none":
+        raise ConfigError(f"--inject-fault {sensor[0].text}: there is no DAQ to fail (--daq none)")
+    if loop:
+        return LoopFault(loop[0].at_s, loop[0].for_s)
+    return req.fault
+
+
+def fault_injector(req: FlightRequest, mission: HoverGustMission) -> FaultInjector | None:
+    """The flight's faults on their own random stream: the flight without them is unchanged."""
+    if not req.faults:
+        return None
+    rng = np.random.default_rng(np.random.SeedSequence([req.seed, 0xFA17]))
+    return FaultInjector(tuple(req.faults), rng, mission.gust_axis_enu)
+
+
 def build_envelope(cfg: FlowdroneConfig) -> FlightEnvelope:
     """The flight envelope every controller flies inside; home is the ENU origin (z = 0 on the ground)."""
     return FlightEnvelope(EnvelopeLimits.from_params(cfg.envelope.model_dump()), home_alt_m=0.0)
@@ -192,10 +222,13 @@ def build_sensing(
     clock: Clock,
     rng: np.random.Generator,
     log: FlightLog,
+    injector: FaultInjector | None = None,
 ) -> tuple[DaqSource, SensingPipeline] | None:
     if daq_spec(req) == "none":
         return None
     daq = make_daq(daq_spec(req), vehicle, clock, rng, mast_url=cfg.link.mast_url)
+    if injector is not None and faults_for(injector.faults, "mast", "daq"):
+        daq = FaultyDaq(daq, injector)
     if models is not None:
         estimator = WindEstimator("sensor", *models)
     else:
@@ -264,11 +297,21 @@ async def fly(
     the live dashboard and web server, fed one snapshot per control tick."""
     t0 = time.perf_counter()
     mission = build_mission(req.mission, cfg)
+    loop_fault = check_faults(req)
     controller = build_controller(req.controller, cfg, req.policy)
     # load and check the sensor model before anything is flown or written
     needs_model = req.wind_source == "sensor" and daq_spec(req) != "none"
     models = load_sensor_models(req.sensor_model, req.sensor_kernel) if needs_model else None
     clock: Clock = WallClock() if (req.realtime or req.backend != "sim") else VirtualClock()
+    if isinstance(controller, ResidualController):
+        # a policy's answer later than its budget is not used: wall time where the clock is the wall's;
+        # in virtual time the thread's CPU time (a busy machine's preemption is no fault of the policy's)
+        controller.timer = time.perf_counter if not clock.virtual else time.thread_time
+    injector = fault_injector(req, mission)
+    if injector is not None and isinstance(controller, ResidualController):
+        controller.policy = FaultyPolicy(controller.policy, injector)
+        if controller.fallback is not None:
+            controller.fallback.policy = FaultyPolicy(controller.fallback.policy, injector)
     rng = np.random.default_rng(np.random.SeedSequence(req.seed))
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     stem = f"{stamp}_{req.mission}_{req.controller}_{req.backend}_s{req.seed}"
@@ -303,9 +346,12 @@ async def fly(
             if hub is not None and telemetry.serve is not None:  # a port in use fails before any flying
                 await _start_server(stack, hub, telemetry, {"log_path": str(log.csv_path), "seed": req.seed})
             vehicle = await stack.enter_async_context(
-                make_vehicle(req.backend, cfg, mission, clock, vehicle_rng, url=req.url)
+                make_vehicle(
+                    req.backend, cfg, mission, clock, vehicle_rng, url=req.url,
+                    faults=faults_for(req.faults, "link"),
+                )
             )
-            built = build_sensing(req, cfg, models, vehicle, clock, daq_rng, log)
+            built = build_sensing(req, cfg, models, vehicle, clock, daq_rng, log, injector)
             if built is not None:
                 daq, sensing = built
                 await stack.enter_async_context(daq)
@@ -324,9 +370,10 @@ async def fly(
                 seed=req.seed,
                 sensing=sensing,
                 stall_margin_s=cfg.link.stall_margin_s,
-                fault=req.fault,
+                fault=loop_fault,
                 on_tick=on_tick,
                 envelope=build_envelope(cfg),
+                injector=injector,
             )
         result.wall_time_s = time.perf_counter() - t0
         result.vehicle_events = list(getattr(vehicle, "events", []))  # with what leaving the vehicle did

@@ -29,7 +29,7 @@ from flowdrone_app.backends.factory import BACKENDS
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_config
 from flowdrone_app.models.policy import PolicyError
-from flowdrone_app.runtime.flight import LoopFault
+from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.sensing.calibration import CalibrationError
 from flowdrone_app.sensing.sensor_model import SensorModelError
 from flowdrone_app.ui.dashboard import should_show
@@ -111,9 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fly.add_argument(
         "--inject-fault",
-        default=None,
-        metavar="stall@T:S",
-        help="drill: block the control loop for S s at mission time T (the watchdog must stop offboard)",
+        action="append",
+        default=[],
+        metavar="TARGET:TYPE@T:S",
+        help="drill, repeatable: TARGET fails as TYPE from mission time T for S seconds, as PX4's "
+        "MAV_CMD_INJECT_FAILURE: mast0-4|mast|daq|policy|estimator|link|loop, off|stuck|garbage|wrong|"
+        "slow|delayed|intermittent (daq also overrun); e.g. mast2:stuck@12:5, policy:off@14:2; "
+        "stall@T:S blocks the control loop (the watchdog must stop offboard). docs/RELIABILITY.md",
     )
     fly.add_argument(
         "--policy",
@@ -244,6 +248,9 @@ def _metrics_table(result: dict, console: Console) -> None:
             f"at 1 kHz; invalid ticks {sensing['invalid_ticks']} ({reasons}); "
             f"physical-inversion samples {sensing['physical_fallback_samples']}[/dim]"
         )
+    for f in result.get("faults") or []:
+        when = "never active" if f["first_active_t_s"] is None else f"from t = {f['first_active_t_s']:.2f} s"
+        console.print(f"[yellow]injected fault {f['fault']}: {when}, {f['effects']} effects[/]")
     console.print(f"flight log: {result['log_path']}")
     if not result.get("success", True):
         console.print(f"[bold red]FLIGHT NOT A SUCCESS: {result['outcome']}[/]")
@@ -260,12 +267,10 @@ def _serve_address(text: str | None) -> tuple[str, int] | None:
         raise ConfigError(str(exc)) from None
 
 
-def _parse_fault(text: str | None) -> LoopFault | None:
-    if text is None:
-        return None
+def _parse_faults(texts: list[str]) -> tuple[Fault, ...]:
     try:
-        return LoopFault.parse(text)
-    except ValueError as exc:
+        return tuple(Fault.parse(t) for t in texts)
+    except FaultSpecError as exc:
         raise ConfigError(str(exc)) from None
 
 
@@ -290,7 +295,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         sensor_kernel=args.sensor_kernel,
         policy=args.policy,
         url=args.url,
-        fault=_parse_fault(args.inject_fault),
+        faults=_parse_faults(args.inject_fault),
     )
     if args.wind_source == "truth" and args.backend != "sim" and not (args.daq or "udp").startswith("udp"):
         raise ConfigError(
@@ -312,7 +317,12 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         serve=_serve_address(args.serve),
         on_serving=lambda url: console.print(f"live telemetry: {url} (read-only)"),
     )
-    result = fly_sync(req, cfg, telemetry)
+    try:
+        result = fly_sync(req, cfg, telemetry)
+    except FlightError as exc:
+        if args.json:  # a script reading the JSON learns of the abort too
+            print(json.dumps({"success": False, "outcome": f"aborted: {exc}", "log_path": str(exc.log_path)}))
+        raise
     out = result.as_dict()
     out["wind_source"] = req.wind_source
     if args.plot is not None:
@@ -362,10 +372,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except (ConfigError, CalibrationError, SensorModelError, DaqError, PolicyError) as exc:
-        err.print(f"flowdrone: error: {exc}", markup=False)
+        err.print(f"flowdrone: error: {exc}", markup=False, soft_wrap=True)
         return 2
     except FlightError as exc:
-        err.print(f"flowdrone: {exc}\nflowdrone: the flight log so far is kept: {exc.log_path}", markup=False)
+        err.print(
+            f"flowdrone: {exc}\nflowdrone: the flight log so far is kept: {exc.log_path}",
+            markup=False,
+            soft_wrap=True,
+        )
         return 1
     except KeyboardInterrupt:
         err.print("flowdrone: interrupted; the flight log so far is kept", markup=False)

@@ -4,16 +4,25 @@ The physics is a function of the clock: each call catches the simulation up to `
 the command latched last (as PX4 holds the last offboard setpoint), then reads or latches. With a
 ``VirtualClock`` a 30 s mission runs as fast as the CPU allows; with a ``WallClock`` in real time.
 The command arrives as MAVSDK would send it to PX4: FRD body rates and normalized thrust.
+
+``link:*`` faults (``flowdrone_app.core.faults``) act on the commands as a lossy radio link would: off
+drops them, intermittent drops every other one, delayed latches each 0.3 s after it was sent. As PX4,
+the vehicle flies the last command it received; with none for ``COM_OF_LOSS_T`` (1 s, PX4's default)
+PX4 leaves offboard for its failsafe, which this lockstep backend does not fly: the flight ends there,
+as it does over MAVSDK when the autopilot leaves offboard.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from types import TracebackType
 from typing import Self
 
 import numpy as np
 
 from flowdrone_app.config.models import FlowdroneConfig
+from flowdrone_app.backends.vehicle import VehicleError
+from flowdrone_app.core.faults import Fault
 from flowdrone_app.core.frames import world_to_body
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 from flowdrone_app.runtime.clock import Clock
@@ -23,11 +32,20 @@ from sim.quadrotor import GRAVITY_M_S2, QuadrotorSim
 from sim.wind import WindProfile
 
 
+COM_OF_LOSS_T_S = 1.0  # PX4's default offboard-loss timeout
+LINK_DELAY_S = 0.3
+
+
 class SimVehicle:
     name = "sim"
 
     def __init__(
-        self, cfg: FlowdroneConfig, clock: Clock, wind: WindProfile, start_pos_enu_m: np.ndarray
+        self,
+        cfg: FlowdroneConfig,
+        clock: Clock,
+        wind: WindProfile,
+        start_pos_enu_m: np.ndarray,
+        faults: tuple[Fault, ...] = (),
     ) -> None:
         self.cfg = cfg
         self.clock = clock
@@ -39,6 +57,14 @@ class SimVehicle:
         self.events: list[dict[str, object]] = []
         # N -> PX4 normalized thrust, through the hover-thrust calibration (linear)
         self._thrust_norm_per_n = cfg.vehicle.thrust_n_to_norm(1.0)
+        if any(f.target != "link" for f in faults):
+            raise ValueError(f"SimVehicle injects link faults only, got {[f.text for f in faults]}")
+        self.link_faults = tuple(faults)
+        self.setpoints_dropped = 0
+        self.setpoints_delayed = 0
+        self._sent = 0
+        self._delayed: deque[tuple[float, OnboardCommand]] = deque()
+        self._last_setpoint_s = 0.0
 
     async def __aenter__(self) -> Self:
         self._sim = build_quadrotor(self.cfg, self.wind)
@@ -69,9 +95,23 @@ class SimVehicle:
         self.sim.reset(pos_enu_m=self.start_pos_enu_m, t_s=0.0, rotors_at_hover=True)
         self._last_state = None
         self._t0_s = self.clock.now()
+        self._delayed.clear()
+        self._last_setpoint_s = 0.0
 
     async def read_state(self) -> VehicleState:
-        return self.sync()
+        st = self.sync()
+        if self.link_faults:
+            self._release_delayed()
+            lost_s = self.sim.t_s - self._last_setpoint_s
+            if lost_s > COM_OF_LOSS_T_S:
+                text = (
+                    f"the autopilot left offboard (now AUTO_LOITER): no setpoint for {lost_s:.2f} s "
+                    f"(COM_OF_LOSS_T {COM_OF_LOSS_T_S:g} s); PX4's failsafe is in charge, which the "
+                    "lockstep simulator does not fly"
+                )
+                self.events.append({"t_s": round(self.sim.t_s, 3), "kind": "left-offboard", "text": text})
+                raise VehicleError(text)
+        return st
 
     def sync(self) -> VehicleState:
         """Catch the physics up to the clock; the true state now (also used by ``sim.daq.SimDaq``)."""
@@ -85,7 +125,31 @@ class SimVehicle:
         self._catch_up()
         # the one conversion to what PX4 takes: FLU -> FRD rates, newtons -> normalized thrust
         r = command.rate_flu_rad_s.tolist()
-        self.sim.set_command(OnboardCommand((r[0], -r[1], -r[2]), command.thrust_n * self._thrust_norm_per_n))
+        onboard = OnboardCommand((r[0], -r[1], -r[2]), command.thrust_n * self._thrust_norm_per_n)
+        if not self.link_faults:
+            self.sim.set_command(onboard)
+            return
+        self._sent += 1
+        t = self.sim.t_s
+        active = {f.kind for f in self.link_faults if f.active(t)}
+        if "off" in active or ("intermittent" in active and self._sent % 2 == 0):
+            self.setpoints_dropped += 1
+            return
+        if "delayed" in active:
+            self.setpoints_delayed += 1
+            self._delayed.append((t + LINK_DELAY_S, onboard))
+            self._release_delayed()
+            return
+        self._delayed.clear()  # a fresh setpoint supersedes the ones still on their way
+        self._latch(onboard)
+
+    def _latch(self, onboard: OnboardCommand) -> None:
+        self.sim.set_command(onboard)
+        self._last_setpoint_s = self.sim.t_s
+
+    def _release_delayed(self) -> None:
+        while self._delayed and self._delayed[0][0] <= self.sim.t_s + 1e-9:
+            self._latch(self._delayed.popleft()[1])
 
     async def finish_mission(self) -> None:
         return None

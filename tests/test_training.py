@@ -10,7 +10,7 @@ import torch
 
 import sim.training.run as run
 from flowdrone_app.cli import main
-from flowdrone_app.models.policy import ResidualPolicy
+from flowdrone_app.models.policy import PolicyError, ResidualPolicy
 from flowdrone_app.runtime.flight_log import read_log
 from sim.batched_env import BatchedHoverEnv
 from sim.training.ppo import PpoTrainer
@@ -95,28 +95,23 @@ def test_bad_training_arguments(tmp_path):
     assert main(["train", "--controller", "wind-aware", "--steps", "0", "--out", str(tmp_path)]) == 2
 
 
-def test_a_nan_policy_flies_on_the_baseline_and_the_log_says_so(tmp_path, capsys):
-    pol_dir = tmp_path / "nan"
-    rng = np.random.default_rng(0)
+def test_a_nan_policy_is_refused_and_one_that_answers_nan_flies_on_the_baseline(tmp_path, capsys):
     from flowdrone_app.core.observation import LAYOUTS
 
     size = LAYOUTS["wind-unaware"].size
+    rng = np.random.default_rng(0)
     weights = [(rng.normal(size=(8, size)), np.zeros(8)), (np.full((4, 8), np.nan), np.zeros(4))]
-    ResidualPolicy(LAYOUTS["wind-unaware"], weights, "tanh", np.zeros(size), np.ones(size)).save(pol_dir, {})
+    with pytest.raises(PolicyError, match="finite"):  # nothing NaN is ever written as a policy
+        ResidualPolicy(LAYOUTS["wind-unaware"], weights, "tanh", np.zeros(size), np.ones(size)).save(
+            tmp_path / "nan", {}
+        )
+    assert not (tmp_path / "nan" / "policy.npz").exists()
+    # a policy that answers NaN in flight (an injected fault for the whole flight): the baseline flies
     rc = main(
         [
-            "fly",
-            "--controller",
-            "wind-unaware",
-            "--policy",
-            str(pol_dir),
-            "--json",
-            "--log-dir",
-            str(tmp_path),
-            "--set",
-            "mission.calm_time_s=1",
-            "--set",
-            "mission.gust_time_s=1",
+            "fly", "--controller", "wind-unaware", "--json", "--log-dir", str(tmp_path / "logs"),
+            "--set", "mission.calm_time_s=1", "--set", "mission.gust_time_s=1",
+            "--inject-fault", "policy:garbage@0:2",
         ]
     )
     assert rc == 0

@@ -12,6 +12,7 @@ from flowdrone_app.runtime.clock import Clock
 
 if TYPE_CHECKING:
     from flowdrone_app.backends.daq import DaqSource
+    from flowdrone_app.core.faults import Fault
     from flowdrone_app.backends.vehicle import VehicleBackend
     from missions.hover_gust import HoverGustMission
 
@@ -26,9 +27,11 @@ def make_vehicle(
     clock: Clock,
     rng: np.random.Generator,
     url: str | None = None,
+    faults: tuple[Fault, ...] = (),
 ) -> VehicleBackend:
     """``sim``: the pybullet quadrotor in lockstep with ``clock``; ``mavsdk``: a PX4 autopilot at ``url``
-    (default ``link.url``), real, SITL or ``flowdrone sim-vehicle``."""
+    (default ``link.url``), real, SITL or ``flowdrone sim-vehicle``. ``faults``: ``link:*`` faults the
+    simulated vehicle injects on the setpoints it receives (``sim`` only)."""
     if backend == "mavsdk":
         from flowdrone_app.backends.mavsdk_vehicle import MavsdkVehicle
 
@@ -43,6 +46,7 @@ def make_vehicle(
             clock,
             wind=mission_gust(cfg.mission, gust_rng),
             start_pos_enu_m=mission.initial_position(start_rng),
+            faults=faults,
         )
     raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
 

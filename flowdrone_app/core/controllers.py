@@ -7,6 +7,8 @@ expected drag forward. All share one interface, so the runtime never knows which
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -71,6 +73,29 @@ class BaselineController:
         )
 
 
+SATURATED_ACTION = 0.95  # |tanh(action)|: at its limit
+SATURATED_TICKS = 2  # every output at its limit this many ticks in a row: the policy is not flying
+MAX_PLAUSIBLE_WIND_M_S = 25.0  # past the MAST's range and what an X500 can hover in: not a wind estimate
+
+
+def wind_unusable(wind: WindEstimate) -> str:
+    """Why the controllers must not use ``wind`` ("" when they may): invalid, not finite, or beyond any
+    wind the vehicle could hover in (an estimate that passed the estimator's checks and is still absurd
+    is a fault downstream of them: defence in depth)."""
+    if not wind.valid:
+        return f"wind estimate invalid ({wind.reason or 'no estimate'})"
+    w = wind.wind_enu_m_s.tolist()
+    speed = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    hist = wind.history_enu_m_s
+    if not math.isfinite(speed) or (hist is not None and not np.isfinite(hist).all()):
+        return "wind estimate not finite"
+    if speed > MAX_PLAUSIBLE_WIND_M_S or (
+        hist is not None and float(np.abs(hist).max()) > MAX_PLAUSIBLE_WIND_M_S
+    ):
+        return f"wind estimate implausible ({speed:.3g} m/s > {MAX_PLAUSIBLE_WIND_M_S:g} m/s)"
+    return ""
+
+
 class Policy(Protocol):
     """What a residual controller needs of a policy (``flowdrone_app.models.policy.ResidualPolicy``)."""
 
@@ -96,23 +121,35 @@ class ResidualController:
 
     Falls back for the tick, and says why in ``fallback_reason``: to ``fallback`` (e.g. the wind-unaware
     policy) or to the unclipped PX4 baseline when the wind estimate is invalid for a wind-aware policy,
-    and to the baseline when the policy raises or returns non-finite values. After :meth:`hand_back`
-    (the flight envelope was left) the unclipped PX4 baseline flies the rest of the flight. PX4's
-    integrators run every tick whoever is in charge, so the handover has no bump.
+    and to the baseline when the policy raises, returns non-finite values, or (with a ``timer``) takes
+    longer than ``budget_s``: a late answer is not used. After :meth:`hand_back` (the flight envelope
+    was left) the unclipped PX4 baseline flies the rest of the flight. PX4's integrators run every tick
+    whoever is in charge, so the handover has no bump.
     """
 
     def __init__(
-        self, name: str, px4: Px4Controller, policy: Policy, fallback: ResidualController | None = None
+        self,
+        name: str,
+        px4: Px4Controller,
+        policy: Policy,
+        fallback: ResidualController | None = None,
+        *,
+        timer: Callable[[], float] | None = None,
+        budget_s: float = 0.010,
     ):
         self.name = name
         self.px4 = px4
         self.policy = policy
         self.fallback = fallback
+        self.timer = timer
+        self.budget_s = budget_s
         self.handed_back = ""
+        self._saturated_ticks = 0
 
     def reset(self) -> None:
         self.px4.reset()
         self.handed_back = ""
+        self._saturated_ticks = 0
 
     def hand_back(self, reason: str) -> None:
         if not self.handed_back:
@@ -124,9 +161,25 @@ class ResidualController:
         )
 
     def _with_residual(self, policy: Policy, name: str, obs: np.ndarray, out: Px4Output, reason: str):
-        action = policy.act(obs)
+        if self.timer is None:
+            action = policy.act(obs)
+        else:
+            t0 = self.timer()
+            action = policy.act(obs)
+            took = self.timer() - t0
+            if took > self.budget_s:
+                raise TimeoutError(f"took {took * 1e3:.0f} ms, over its {self.budget_s * 1e3:.0f} ms budget")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"non-finite action {action}")
+        # Every output at its limit at once (full roll, pitch and yaw rate and thrust) is no way to hover:
+        # the shipped policies never did it for a single tick in 36 flights (5-9 m/s, turbulence 1 m/s),
+        # though one output or another sits at its limit most of the time. A broken or corrupted policy does.
+        if float(np.min(np.abs(np.tanh(action)))) > SATURATED_ACTION:
+            self._saturated_ticks += 1
+            if self._saturated_ticks >= SATURATED_TICKS:
+                raise ValueError(f"every output at its limit for {self._saturated_ticks} ticks")
+        else:
+            self._saturated_ticks = 0
         res_rate, res_thrust = residual_from_action(action, policy.residual)
         rate, thrust = compose(
             out.rate_sp_flu_rad_s, out.thrust_n, res_rate, float(res_thrust), policy.residual
@@ -142,8 +195,9 @@ class ResidualController:
         if self.handed_back:
             return self._baseline(out, self.handed_back)
         policy, name, reason = self.policy, self.name, ""
-        if self.policy.layout.wind_axes and (not wind.valid or wind.history_enu_m_s is None):
-            reason = f"wind estimate invalid ({wind.reason or 'no estimate'})"
+        unusable = wind_unusable(wind) if self.policy.layout.wind_axes else ""
+        if unusable or (self.policy.layout.wind_axes and wind.history_enu_m_s is None):
+            reason = unusable or "wind estimate invalid (no history)"
             if self.fallback is None:
                 return self._baseline(out, reason)
             policy, name = self.fallback.policy, self.fallback.name
@@ -192,15 +246,16 @@ class WindFeedforwardController:
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
     ) -> ControlOutput:
         reason = ""
+        unusable = wind_unusable(wind)
         if self.handed_back:
             sp, reason = setpoint, self.handed_back
-        elif wind.valid:
+        elif not unusable:
             sp = replace(
                 setpoint,
                 acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + self.feedforward_acc(state, wind.wind_enu_m_s),
             )
         else:
-            sp, reason = setpoint, f"wind estimate invalid ({wind.reason or 'no estimate'}): no feedforward"
+            sp, reason = setpoint, f"{unusable}: no feedforward"
         out = self.px4.step(state, sp, dt_s)
         return ControlOutput(
             RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),

@@ -30,6 +30,7 @@ from flowdrone_app.core.types import (
     WindEstimate,
 )
 from flowdrone_app.runtime.clock import Clock
+from flowdrone_app.runtime.fault_injection import FaultInjector
 from flowdrone_app.runtime.flight_log import FLUSH_PERIOD_S, FlightLog, make_row
 from flowdrone_app.runtime.sensing import SensingPipeline
 from flowdrone_app.runtime.watchdog import LoopWatchdog
@@ -126,6 +127,7 @@ class FlightResult:
     sensing: dict[str, Any] | None = None
     vehicle_events: list[dict[str, Any]] = field(default_factory=list)
     envelope: dict[str, Any] | None = None
+    faults: list[dict[str, Any]] | None = None  # what the injected faults did (drills)
 
     @property
     def outcome(self) -> str:
@@ -161,6 +163,7 @@ class FlightResult:
             "sensing": self.sensing,
             "vehicle_events": self.vehicle_events,
             "envelope": self.envelope,
+            "faults": self.faults,
         }
 
 
@@ -186,6 +189,7 @@ async def _control_loop(
     fault: LoopFault | None,
     on_tick: TickHook | None,
     envelope: FlightEnvelope | None,
+    injector: FaultInjector | None,
 ) -> float:
     dt_s = 1.0 / rate_hz
     n_ticks = round(mission.duration_s * rate_hz)
@@ -214,6 +218,8 @@ async def _control_loop(
             time.sleep(fault.for_s)  # the injected hang: blocks the event loop, as a real one would
             fault = None
         c0 = time.perf_counter()
+        if injector is not None:
+            injector.t_s = t_s
         state = await vehicle.read_state()
         setpoint = mission.setpoint(t_s)
         wind_true = vehicle.true_wind()
@@ -221,6 +227,8 @@ async def _control_loop(
             wind = await sensing.tick(state)
         else:
             wind = wind_true if wind_true is not None else NO_WIND_ESTIMATE
+        if injector is not None:
+            wind = injector.wind(wind)
         # the envelope first: a controller that left it has handed back before it computes this tick
         verdict = envelope.check(t_s, state, setpoint) if envelope is not None else INSIDE
         if verdict.outside:
@@ -307,6 +315,7 @@ async def run_flight(
     fault: LoopFault | None = None,
     on_tick: TickHook | None = None,
     envelope: FlightEnvelope | None = None,
+    injector: FaultInjector | None = None,
 ) -> FlightResult:
     """Fly ``mission`` once; the vehicle must already be entered (``async with``).
 
@@ -353,6 +362,7 @@ async def run_flight(
                     fault=fault,
                     on_tick=on_tick,
                     envelope=envelope,
+                    injector=injector,
                 )
             )
             loop_task.add_done_callback(lambda _t: done.set())
@@ -379,4 +389,5 @@ async def run_flight(
         sensing=sensing.summary() if sensing is not None else None,
         vehicle_events=list(getattr(vehicle, "events", [])),
         envelope=envelope.summary() if envelope is not None else None,
+        faults=injector.summary() if injector is not None else None,
     )
