@@ -30,7 +30,7 @@ from flowdrone_app.sensing.mast_model import (
 
 # The fitted constants of one element, in this order; pitch_h is held (see the module docstring).
 FIT_FIELDS = ("azimuth_rad", "king_a_v2", "king_b", "king_n", "yaw_k", "lee_factor")
-_BOUNDS = {  # physical limits each fitted constant is held within
+FIT_BOUNDS = {  # physical limits each fitted constant is held within
     "azimuth_rad": (-math.inf, math.inf),
     "king_a_v2": (1e-6, math.inf),
     "king_b": (1e-6, math.inf),
@@ -63,7 +63,7 @@ def _initial_azimuths(data: CalibrationData) -> np.ndarray:
 
 
 def _clip(p: np.ndarray) -> np.ndarray:
-    return np.array([np.clip(x, *_BOUNDS[f]) for f, x in zip(FIT_FIELDS, p, strict=True)])
+    return np.array([np.clip(x, *FIT_BOUNDS[f]) for f, x in zip(FIT_FIELDS, p, strict=True)])
 
 
 def _linear_king(p: np.ndarray, speed: np.ndarray, angle: np.ndarray, volts: np.ndarray) -> np.ndarray:

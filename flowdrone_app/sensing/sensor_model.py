@@ -36,7 +36,7 @@ import numpy as np
 
 from flowdrone_app.sensing.calibration import CalibrationData
 from flowdrone_app.sensing.mast_model import N_ELEMENTS, MastParams, angle_error_deg
-from flowdrone_app.sensing.physical import _BOUNDS as FIT_BOUNDS  # the fit's limits per constant
+from flowdrone_app.sensing.physical import FIT_BOUNDS  # the fit's limits per constant
 from flowdrone_app.sensing.physical import PhysicalInversion
 
 try:  # the optional C accelerator of world_block_stats (setup.py builds it where a compiler exists)
