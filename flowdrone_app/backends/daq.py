@@ -10,19 +10,26 @@ call as one :class:`DaqBlock` (possibly empty), without blocking the control loo
 The recording format (``<flight>.daq.npy``) is a standard ``.npy`` float64 array with one row per
 sample and the columns of :data:`RECORD_COLUMNS`: mission time, block number, the five voltages and
 the block's flags (bit 0: overrun, samples were lost before this block). It is written as the flight
-goes; if the flight dies before the header is finalized, :func:`load_recording` recovers the rows
-from the file size.
+goes, its header's row count kept right at every flush; if the flight dies in between,
+:func:`load_recording` recovers the complete rows from the file size. A disk that fills stops the
+recording, never the flight (:attr:`DaqRecorder.storage` says what was lost).
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import logging
 import math
+import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Protocol, Self
+from typing import Any, BinaryIO, Protocol, Self
 
 import numpy as np
+from numpy.lib import format as npformat
 
 from flowdrone_app.runtime.clock import Clock
 
@@ -30,6 +37,9 @@ N_CHANNELS = 5
 SAMPLE_RATE_HZ = 1000.0
 RECORD_COLUMNS = ("t_s", "block", "v1", "v2", "v3", "v4", "v5", "flags")
 FLAG_OVERRUN = 1
+SAMPLE_RATE_TOLERANCE = 0.05  # a recording's rate (median sample spacing) may be off by this fraction
+
+log = logging.getLogger(__name__)
 
 
 class DaqError(RuntimeError):
@@ -69,64 +79,275 @@ class DaqSource(Protocol):
 
 
 class DaqRecorder:
-    """Appends every block to ``<path>`` (.npy, float64, columns :data:`RECORD_COLUMNS`)."""
+    """Appends every block to ``<path>`` (.npy, float64, columns :data:`RECORD_COLUMNS`).
+
+    Blocks are buffered and written at :meth:`flush` (the logger's period); each flush writes whole rows
+    and then rewrites the fixed 128-byte header with the row count, so the file is a valid ``.npy`` of the
+    rows in it at any time. A disk that fails (full, say) stops the recording, not the flight: nothing
+    here raises for the disk; :attr:`storage` says why, from when and how many samples were lost.
+    """
 
     _HEADER_LEN = 128
+    _ROW_BYTES = 8 * len(RECORD_COLUMNS)
+    _MAX_BUFFERED_ROWS = 20_000  # written at once past this, should flush() not come (20 s at 1 kHz)
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.rows = 0
-        self._fh = path.open("wb")
-        self._write_header()
+        self.rows = 0  # complete rows in the file (what its header says)
+        self._lost_in_append = 0  # samples appended after the stop (the appending thread only)
+        self._lost_in_flush = 0  # samples whose write failed, or taken after the stop (under the lock)
+        self._fd: int | None = None
+        self._buf: list[np.ndarray] = []
+        self._buf_rows = 0
+        self._lock = threading.Lock()  # append and flush may run in different threads
+        self._last_t: float | None = None
+        self._stopped = False
+        self._stop_reason: str | None = None
+        self._stop_errno: str | None = None
+        self._stop_t: float | None = None
+        try:
+            self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+            self._write_header()
+        except OSError as exc:
+            if self._fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(self._fd)
+                self._fd = None
+            with contextlib.suppress(OSError):
+                path.unlink()
+            self._stop(exc, "cannot create the recording: ")
 
-    def _write_header(self) -> None:
+    def _header(self) -> bytes:
         header = {"descr": "<f8", "fortran_order": False, "shape": (self.rows, len(RECORD_COLUMNS))}
         text = repr(header).encode("latin1")
         magic = b"\x93NUMPY\x01\x00"
         pad = self._HEADER_LEN - len(magic) - 2 - len(text) - 1
         blob = magic + (self._HEADER_LEN - len(magic) - 2).to_bytes(2, "little") + text + b" " * pad + b"\n"
         assert len(blob) == self._HEADER_LEN
-        pos = self._fh.tell()
-        self._fh.seek(0)
-        self._fh.write(blob)
-        self._fh.seek(max(pos, self._HEADER_LEN))
+        return blob
+
+    def _write_header(self) -> None:
+        """The header at offset 0: rewriting it never needs disk space."""
+        assert self._fd is not None
+        _pwrite_all(self._fd, self._header(), 0)
 
     def append(self, block: DaqBlock) -> None:
         if block.n == 0:
             return
-        rows = np.empty((block.n, len(RECORD_COLUMNS)))
+        if self._stopped:
+            self._lost_in_append += block.n
+            return
+        rows = np.empty((block.n, len(RECORD_COLUMNS)), dtype="<f8")
         rows[:, 0] = block.t_s
         rows[:, 1] = block.seq
         rows[:, 2:7] = block.volts
         rows[:, 7] = FLAG_OVERRUN if block.overrun else 0
-        self._fh.write(rows.astype("<f8").tobytes())
-        self.rows += block.n
+        with self._lock:
+            self._buf.append(rows)
+            self._buf_rows += block.n
+        if self._buf_rows >= self._MAX_BUFFERED_ROWS:
+            self.flush()
 
     def flush(self) -> None:
-        if not self._fh.closed:
-            self._fh.flush()
+        """Write the buffered rows, whole rows only, and the header's new row count."""
+        with self._lock:
+            if not self._buf:
+                return
+            rows = np.concatenate(self._buf) if len(self._buf) > 1 else self._buf[0]
+            self._buf, self._buf_rows = [], 0
+            if self._stopped or self._fd is None:
+                self._lost_in_flush += len(rows)
+                return
+            data = rows.tobytes()
+            start = self._HEADER_LEN + self.rows * self._ROW_BYTES
+            try:
+                _pwrite_all(self._fd, data, start)
+            except OSError as exc:
+                written = getattr(exc, "written", 0)
+                complete = written // self._ROW_BYTES
+                extra = ""
+                try:
+                    os.ftruncate(self._fd, start + complete * self._ROW_BYTES)  # a partial row goes
+                except OSError as exc2:
+                    extra = f"; the partial row could not be cut off: {exc2.strerror}"
+                self.rows += complete
+                self._lost_in_flush += len(rows) - complete
+                if complete:
+                    self._last_t = float(rows[complete - 1, 0])
+                self._stop_t = float(rows[complete, 0])
+                self._stop(exc, suffix=extra)
+                self._header_best_effort()
+                return
+            self.rows += len(rows)
+            self._last_t = float(rows[-1, 0])
+            try:
+                self._write_header()
+            except OSError as exc:
+                self._stop_t = float(rows[-1, 0])
+                self._stop(exc, "cannot update the header: ")
+
+    def _header_best_effort(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            self._write_header()
+        except OSError as exc:
+            self._stop_reason = f"{self._stop_reason}; the header could not be updated: {exc.strerror}"
+
+    def _stop(self, exc: OSError, prefix: str = "", suffix: str = "") -> None:
+        self._stopped = True
+        self._stop_reason = prefix + (exc.strerror or str(exc)) + suffix
+        self._stop_errno = errno.errorcode.get(exc.errno or 0)
+        at = self._stop_t if self._stop_t is not None else self._last_t
+        log.error(
+            "DAQ recording %s: recording stopped at t = %s s: %s; the flight goes on, %d samples in the file",
+            self.path,
+            "?" if at is None else f"{at:.2f}",
+            self._stop_reason,
+            self.rows,
+        )
+
+    @property
+    def rows_lost(self) -> int:
+        """Samples appended that are not in the file (the recording had stopped, or their write failed)."""
+        return self._lost_in_append + self._lost_in_flush
+
+    @property
+    def storage(self) -> dict[str, Any]:
+        """What reached the disk, with the keys of ``FlightLog.storage`` (rows are samples): ``ok``,
+        ``reason``, ``errno``, ``logging_stopped_at_t_s`` (mission time of the first sample lost),
+        ``last_logged_t_s``, ``rows_written`` (in the file, and in its header), ``rows_lost``."""
+        at = None
+        if self._stopped:
+            at = self._stop_t if self._stop_t is not None else self._last_t
+        return {
+            "ok": not self._stopped,
+            "reason": self._stop_reason,
+            "errno": self._stop_errno,
+            "logging_stopped_at_t_s": at,
+            "last_logged_t_s": self._last_t,
+            "rows_written": self.rows,
+            "rows_lost": self.rows_lost,
+        }
 
     def close(self) -> None:
-        if self._fh.closed:
-            return
-        self._write_header()
-        self._fh.close()
+        """Write what is buffered and close; never raises for the disk."""
+        self.flush()
+        with self._lock:
+            if self._fd is None:
+                return
+            fd, self._fd = self._fd, None
+        try:
+            os.close(fd)
+        except OSError as exc:
+            if not self._stopped:
+                self._stop(exc, "closing: ")
+
+
+def _pwrite_all(fd: int, data: bytes, offset: int) -> None:
+    """All of ``data`` at ``offset``; an OSError after a short write carries ``written``."""
+    view = memoryview(data)
+    done = 0
+    try:
+        while done < len(view):
+            n = os.pwrite(fd, view[done:], offset + done)
+            if n <= 0:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            done += n
+    except OSError as exc:
+        exc.written = done  # type: ignore[attr-defined]
+        raise
+
+
+def _bad(path: Path, what: str) -> DaqError:
+    return DaqError(f"DAQ recording {path}: {what}")
+
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
 
 
 def load_recording(path: Path) -> np.ndarray:
-    """Rows (n, 8) of a DAQ recording; recovers the rows of a recording cut short by a crash."""
+    """Rows (n, 8) of a DAQ recording, checked; recovers the rows of a recording cut short by a crash.
+
+    The real ``.npy`` header is read (versions 1.0 and 2.0): float64 little-endian (``<f8``), C order,
+    2-D with the :data:`RECORD_COLUMNS` columns. The rows are the complete rows the file holds, whatever
+    the header's row count says (0 or too many: the recorder died before updating it; a partial last row
+    is dropped). Then: ``t_s`` finite and strictly increasing (one time per sample), at
+    :data:`SAMPLE_RATE_HZ` within 5 % (median spacing); ``block`` whole numbers >= 0, never decreasing;
+    ``flags`` whole numbers >= 0; voltages finite or NaN (a NaN is a recorded sensor fault, which the
+    estimator flags; an infinity no ADC gives: the file is damaged). Raises :class:`DaqError` naming the
+    file and what is wrong.
+    """
+    path = Path(path)
     if not path.is_file():
         raise DaqError(f"DAQ recording {path} does not exist")
-    raw = path.read_bytes()
-    if not raw.startswith(b"\x93NUMPY"):
-        raise DaqError(f"{path}: not a DAQ recording (.npy magic missing)")
-    header_len = DaqRecorder._HEADER_LEN
-    data = raw[header_len:]
     width = len(RECORD_COLUMNS)
+    try:
+        with path.open("rb") as fh:
+            shape = _read_header(path, fh)
+            data = fh.read()
+    except OSError as exc:
+        raise _bad(path, f"cannot read: {exc.strerror or exc}") from None
     n = len(data) // (8 * width)
     if n == 0:
-        raise DaqError(f"{path}: recording holds no samples")
-    return np.frombuffer(data[: n * 8 * width], dtype="<f8").reshape(n, width).copy()
+        raise _bad(path, "recording holds no samples")
+    if shape[0] != n:
+        log.info("DAQ recording %s: the header says %d samples, %d are in the file", path, shape[0], n)
+    rows = np.frombuffer(data, dtype="<f8", count=n * width).reshape(n, width).copy()
+    _check_rows(path, rows)
+    return rows
+
+
+def _read_header(path: Path, fh: BinaryIO) -> tuple[int, ...]:
+    """The shape in the ``.npy`` header, checked to be a recording's; leaves ``fh`` at the data."""
+    try:
+        version = npformat.read_magic(fh)
+    except ValueError:
+        raise _bad(path, "not a DAQ recording (.npy magic missing)") from None
+    readers = {(1, 0): npformat.read_array_header_1_0, (2, 0): npformat.read_array_header_2_0}
+    if version not in readers:
+        raise _bad(path, f".npy format version {version[0]}.{version[1]} is not supported")
+    try:
+        shape, fortran, dtype = readers[version](fh)
+    except ValueError as exc:
+        raise _bad(path, f"not a DAQ recording (bad .npy header: {exc})") from None
+    width = len(RECORD_COLUMNS)
+    if dtype != np.dtype("<f8"):
+        raise _bad(path, f"data type {dtype.str}, a DAQ recording is float64 (<f8)")
+    if fortran:
+        raise _bad(path, "stored in Fortran (column-major) order, a DAQ recording is C order")
+    if len(shape) != 2:
+        raise _bad(path, f"shape {shape}, a DAQ recording is 2-D (samples x {width} columns)")
+    if shape[1] != width:
+        raise _bad(path, f"{shape[1]} columns, a DAQ recording has {width} ({', '.join(RECORD_COLUMNS)})")
+    return shape
+
+
+def _check_rows(path: Path, rows: np.ndarray) -> None:
+    t, block, volts, flags = rows[:, 0], rows[:, 1], rows[:, 2:7], rows[:, 7]
+    if not np.isfinite(t).all():
+        raise _bad(path, f"t_s is not finite at row {_first(~np.isfinite(t))}")
+    dt = np.diff(t)
+    if (dt <= 0).any():
+        k = _first(dt <= 0) + 1
+        raise _bad(path, f"t_s does not increase at row {k} ({t[k - 1]!r} then {t[k]!r})")
+    if len(dt):
+        rate = 1.0 / float(np.median(dt))
+        if abs(rate / SAMPLE_RATE_HZ - 1.0) > SAMPLE_RATE_TOLERANCE:
+            raise _bad(path, f"sampled at {rate:.4g} Hz, a MAST recording is {SAMPLE_RATE_HZ:.0f} Hz")
+    for name, col in (("block", block), ("flags", flags)):
+        bad = ~np.isfinite(col) | (col < 0) | (col != np.floor(col))
+        if bad.any():
+            k = _first(bad)
+            raise _bad(path, f"{name} is not a whole number >= 0 at row {k} ({col[k]!r})")
+    if (np.diff(block) < 0).any():
+        k = _first(np.diff(block) < 0) + 1
+        raise _bad(path, f"block numbers go back at row {k} ({int(block[k - 1])} then {int(block[k])})")
+    inf = np.isinf(volts)
+    if inf.any():
+        k, c = np.argwhere(inf)[0]
+        raise _bad(path, f"v{c + 1} is infinite at row {k} (NaN marks a sensor fault; an infinity is damage)")
 
 
 class ReplayDaq:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import fcntl
+import json
 import os
 import tempfile
 import time
@@ -41,6 +42,20 @@ from flowdrone_app.campaign.spec import Campaign, FlightSpec, load_campaign
 from flowdrone_app.config.loader import ConfigError
 
 STATUS_WRITE_PERIOD_S = 1.0
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    """``logs.write_json_atomic`` (a temp file renamed over ``path``) that leaves no temp file behind when
+    the write fails (a full disk): the error is raised, the old ``path`` kept as it was."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with tmp.open("w", encoding="utf-8") as fh:
+            fh.write(json.dumps(data, indent=2, default=str) + "\n")
+        tmp.replace(path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 # --- the worker side --------------------------------------------------------------------------------
@@ -287,7 +302,7 @@ class _StatusFile:
         data.update(
             status=self.run.summary(), runs=self.history, flights=[f.as_dict() for f in self.run.flights]
         )
-        logs.write_json_atomic(self.path, data)
+        _write_json_atomic(self.path, data)
 
 
 def _previous_runs(out_dir: Path) -> list[dict[str, Any]]:
@@ -363,7 +378,7 @@ def _fly(
                 status = queue.popleft()
                 fdir = out_dir / logs.FLIGHTS_DIR / status.spec.id
                 fdir.mkdir(parents=True, exist_ok=True)
-                logs.write_json_atomic(fdir / logs.FLIGHT_JSON, status.spec.as_dict())
+                _write_json_atomic(fdir / logs.FLIGHT_JSON, status.spec.as_dict())
                 in_flight[executor.submit(status.spec.as_dict(), fdir)] = status
 
         def wait_some() -> None:
