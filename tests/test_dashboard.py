@@ -269,3 +269,45 @@ def test_flowdrone_fly_shows_the_dashboard_on_a_terminal_tmux(tmp_path):
         assert "controller in charge: wind-aware" in screen, screen
         assert "toward E" in screen and "MAST hot-wires" in screen and "v5" in screen, screen
         assert "DAQ" in screen and "ok" in screen, screen
+
+
+def test_the_envelope_banner_says_what_happened(flight_snapshots):
+    from dataclasses import replace
+
+    s = flight_snapshots[600]
+    assert not s.envelope_state and "FLIGHT ENVELOPE" not in text_of(s, width=140)
+    out = text_of(replace(s, envelope_state="OUTSIDE: FDE_TILT: tilt 55 deg (limit 50 deg)"), width=140)
+    assert "FLIGHT ENVELOPE: OUTSIDE: FDE_TILT: tilt 55 deg (limit 50 deg)" in out
+    out = text_of(replace(s, envelope_state="ENDED: GF_MAX_HOR_DIST: 5.20 m from the hover point"), width=140)
+    assert "ENDED: GF_MAX_HOR_DIST" in out and "Hold, then Land" in out
+
+
+def test_the_snapshot_carries_the_envelope_state_from_the_flight(tmp_path, monkeypatch):
+    """A flight the envelope sees leave: the telemetry (what the dashboard and the page show) says so."""
+    import shutil
+
+    from flowdrone_app.app import FlightRequest, TelemetryOptions, fly_sync
+    from flowdrone_app.config import load_config
+    from flowdrone_app.models.policy import shipped_policy_dir
+    from flowdrone_app.runtime.telemetry import TelemetryHub
+
+    hostile = tmp_path / "hostile"
+    shutil.copytree(shipped_policy_dir("wind-unaware"), hostile)
+    z = dict(np.load(hostile / "policy.npz"))
+    last = max(int(k[1:]) for k in z if k.startswith("b"))
+    z[f"b{last}"] = z[f"b{last}"] + np.array([50.0, 0.0, 0.0, 0.0])
+    np.savez(hostile / "policy.npz", **z)
+    seen: list[str] = []
+    real_publish = TelemetryHub.publish
+
+    def publish(self, snap):
+        seen.append(snap.envelope_state)
+        return real_publish(self, snap)
+
+    monkeypatch.setattr(TelemetryHub, "publish", publish)  # every snapshot the observers are sent
+    cfg = load_config([], ["mission.calm_time_s=4", "mission.gust_time_s=0"])
+    req = FlightRequest(controller="wind-unaware", policy=hostile, log_dir=tmp_path, daq="none")
+    res = fly_sync(req, cfg, TelemetryOptions(serve=("127.0.0.1", 0)))
+    assert not res.success
+    assert seen[0] == "" and any(s.startswith("OUTSIDE: FDE_POS_ERR") for s in seen)
+    assert seen[-1].startswith("left at t = ")

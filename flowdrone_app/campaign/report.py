@@ -225,11 +225,15 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
 def _flight_dirs(out_dir: Path, campaign: dict[str, Any] | None) -> tuple[list[Path], list[Problem]]:
     root = out_dir / logs.FLIGHTS_DIR
     present = sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-    listed = [f.get("id") for f in (campaign or {}).get("flights", []) if isinstance(f, dict)]
+    specs = [f for f in (campaign or {}).get("flights", []) if isinstance(f, dict)]
+    listed = [f.get("id") for f in specs]
     if not listed:
         return present, []
+    # a fault campaign's table and figures are of its unfaulted flights; the faulted ones have the
+    # reliability table (campaign/reliability.py)
+    unfaulted = [f.get("id") for f in specs if f.get("fault_label") in (None, "", "fnone")]
     names = {p.name for p in present}
-    dirs = [root / i for i in listed if i in names]
+    dirs = [root / i for i in unfaulted if i in names]
     extra = [
         Problem(str(p.relative_to(out_dir)), "not in campaign.json: ignored")
         for p in present
@@ -690,7 +694,10 @@ def build_report(out_dir: str | Path) -> Report:
     groups = _group_order(report.flights, report.campaign)
     figures = _figures(report.flights, groups, rd)
     write_html(report, figures, rd / "report.html")
-    names = ["table.md", "table.csv", *figures, "report.html", "report.json"]
+    from flowdrone_app.campaign.reliability import write_reliability
+
+    reliability = write_reliability(report.out_dir, rd)
+    names = ["table.md", "table.csv", *figures, *reliability, "report.html", "report.json"]
     report.files = {n: str(rd / n) for n in names}
     (rd / "report.json").write_text(json.dumps(report.as_dict(), indent=2) + "\n", encoding="utf-8")
     return report

@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError
 
 from flowdrone_app.config.loader import PROFILES, ConfigError, load_config, parse_override
+from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.config.models import FlowdroneConfig
 
 FORMAT_VERSION = 1
@@ -108,6 +109,9 @@ class CampaignSpec(_Strict):
     controllers: list[str] = Field(min_length=1)
     seeds: SeedsField
     directions_deg: list[float] | None = Field(None, min_length=1)
+    faults: list[str] | None = Field(
+        None, min_length=1, description='injected faults, each flown by every group: "none" or TARGET:TYPE@T:S'
+    )
     config: list[str] = Field(default_factory=list)
     overrides: list[str] = Field(default_factory=list)
     wind_source: Literal["sensor", "truth"] = "sensor"
@@ -139,11 +143,14 @@ class FlightSpec:
     wind_source: str
     sweep: dict[str, Any] = field(default_factory=dict)
     config_sha256: str = ""  # of the resolved configuration: a resumed flight must match it
+    faults: tuple[str, ...] = ()  # injected on purpose (``flowdrone fly --inject-fault``)
+    fault_label: str = ""  # "fnone", "fmast2-stuck": in the id when the campaign injects faults
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["config_files"] = list(self.config_files)
         out["overrides"] = list(self.overrides)
+        out["faults"] = list(self.faults)
         return out
 
     @classmethod
@@ -151,11 +158,15 @@ class FlightSpec:
         d = dict(data)
         d["config_files"] = tuple(d.get("config_files", ()))
         d["overrides"] = tuple(d.get("overrides", ()))
+        d["faults"] = tuple(d.get("faults", ()))
         names = set(cls.__dataclass_fields__)
         return cls(**{k: v for k, v in d.items() if k in names})
 
     def load_config(self) -> FlowdroneConfig:
         return load_config(self.config_files, self.overrides)
+
+    def parsed_faults(self) -> tuple[Fault, ...]:
+        return tuple(Fault.parse(f) for f in self.faults)
 
 
 @dataclass(frozen=True)
@@ -291,6 +302,15 @@ def _check_semantics(spec: CampaignSpec, source: str) -> None:
         if len(set(labels)) != len(labels):
             _fail(source, "directions_deg", spec.directions_deg, "two directions give the same id")
     _check_sweep(spec, source)
+    labels: dict[str, str] = {}
+    for i, text in enumerate(spec.faults or []):
+        try:
+            label = fault_label(text)
+        except FaultSpecError as exc:
+            _fail(source, f"faults.{i}", text, str(exc))
+        if label in labels:
+            _fail(source, f"faults.{i}", text, f"same target and type as {labels[label]!r}: one per campaign")
+        labels[label] = text
     overrides = [("overrides", spec.overrides)]
     overrides += [(f"groups.{n}.overrides", g.overrides) for n, g in spec.groups.items()]
     for where, items in overrides:
@@ -327,8 +347,16 @@ def direction_label(direction_deg: float) -> str:
     return "d" + f"{d:05.1f}".replace(".", "p").replace("-", "m")
 
 
-def flight_id(group: str, dir_label: str, seed: int) -> str:
-    return f"{group}_{dir_label}_s{seed:02d}"
+def flight_id(group: str, dir_label: str, seed: int, fault: str = "") -> str:
+    return f"{group}_{dir_label}_{fault}_s{seed:02d}" if fault else f"{group}_{dir_label}_s{seed:02d}"
+
+
+def fault_label(text: str) -> str:
+    """``none`` -> ``fnone``, ``mast2:stuck@14:5`` -> ``fmast2-stuck`` (FaultSpecError when not a fault)."""
+    if text == "none":
+        return "fnone"
+    f = Fault.parse(text)
+    return f"f{f.target}-{f.kind}"
 
 
 def _resolve_file(spec: str, base: Path) -> str:
@@ -379,7 +407,8 @@ def _group_settings(spec: CampaignSpec, group: str, base: Path) -> tuple[str, tu
 
 
 def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
-    """Every flight, in order: group, then direction, then seed. Each configuration is validated."""
+    """Every flight, in order: group, then direction, then fault, then seed. Each configuration is
+    validated."""
     base = source.parent
     directions: list[float | None] = list(spec.directions_deg) if spec.directions_deg is not None else [None]
     flights: list[FlightSpec] = []
@@ -390,36 +419,41 @@ def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
         policy = _resolve_file(g.policy, base) if g.policy else None
         if policy is not None and not Path(policy).is_dir():
             _fail(str(source), f"groups.{group}.policy", g.policy, f"no policy directory {policy}")
-        for direction in directions:
-            for seed in spec.seed_list:
-                swept = draw_sweep(spec, seed)
-                ov = list(overrides)
-                if direction is not None:
-                    ov.append(f"mission.direction_deg={direction!r}")
-                ov += [f"{k}={_toml_value(v)}" for k, v in swept.items()]
-                key = (files, tuple(ov))
-                if key not in configs:
-                    try:
-                        configs[key] = load_config(files, ov)
-                    except ConfigError as exc:
-                        raise ConfigError(f"{source}: group {group!r}, seed {seed}: {exc}") from None
-                cfg = configs[key]
-                label = "drnd" if SWEPT_DIRECTION_KEY in swept else direction_label(cfg.mission.direction_deg)
-                flights.append(
-                    FlightSpec(
-                        id=flight_id(group, label, seed),
-                        group=group,
-                        controller=controller,
-                        mission=spec.mission,
-                        seed=seed,
-                        direction_deg=float(cfg.mission.direction_deg),
-                        direction_label=label,
-                        config_files=files,
-                        overrides=tuple(ov),
-                        policy=policy,
-                        wind_source=g.wind_source or spec.wind_source,
-                        sweep=swept,
-                        config_sha256=config_sha256(cfg),
-                    )
+        fault_list: list[str | None] = list(spec.faults) if spec.faults is not None else [None]
+        for direction, fault, seed in (
+            (d, f, s) for d in directions for f in fault_list for s in spec.seed_list
+        ):
+            swept = draw_sweep(spec, seed)
+            ov = list(overrides)
+            if direction is not None:
+                ov.append(f"mission.direction_deg={direction!r}")
+            ov += [f"{k}={_toml_value(v)}" for k, v in swept.items()]
+            key = (files, tuple(ov))
+            if key not in configs:
+                try:
+                    configs[key] = load_config(files, ov)
+                except ConfigError as exc:
+                    raise ConfigError(f"{source}: group {group!r}, seed {seed}: {exc}") from None
+            cfg = configs[key]
+            label = "drnd" if SWEPT_DIRECTION_KEY in swept else direction_label(cfg.mission.direction_deg)
+            flabel = fault_label(fault) if fault is not None else ""
+            flights.append(
+                FlightSpec(
+                    id=flight_id(group, label, seed, flabel),
+                    group=group,
+                    controller=controller,
+                    mission=spec.mission,
+                    seed=seed,
+                    direction_deg=float(cfg.mission.direction_deg),
+                    direction_label=label,
+                    config_files=files,
+                    overrides=tuple(ov),
+                    policy=policy,
+                    wind_source=g.wind_source or spec.wind_source,
+                    sweep=swept,
+                    config_sha256=config_sha256(cfg),
+                    faults=() if fault in (None, "none") else (str(fault),),
+                    fault_label=flabel,
                 )
+            )
     return tuple(flights)

@@ -95,6 +95,7 @@ class LoopStats:
     limited_ticks: int = 0
     compute_us: list[float] = field(default_factory=list)
     late_us: list[float] = field(default_factory=list)  # wake-up after each tick's deadline (wall clock)
+    envelope_state: str = ""  # what the operator is shown of the flight envelope (telemetry)
 
     def summary(self) -> dict[str, Any]:
         c = np.array(self.compute_us) if self.compute_us else np.zeros(1)
@@ -233,6 +234,14 @@ async def _control_loop(
         verdict = envelope.check(t_s, state, setpoint) if envelope is not None else INSIDE
         if verdict.outside:
             controller.hand_back(verdict.outside)
+        if envelope is not None and envelope.left:
+            stats.envelope_state = (
+                f"ENDED: {verdict.terminate}" if verdict.terminate
+                else f"OUTSIDE: {verdict.outside}" if verdict.outside
+                else f"left at t = {envelope.first_left_t_s:.2f} s ({envelope.first_left}); inside now"
+            )
+        elif verdict.terminate:
+            stats.envelope_state = f"ENDED: {verdict.terminate}"
         out = controller.step(state, setpoint, wind, dt_s)
         command, limit_reason = limit_command(out.command, limits)
         if not verdict.terminate:

@@ -33,7 +33,7 @@ from flowdrone_app.core.controllers import ControlOutput
 from flowdrone_app.core.frames import quat_to_euler
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: envelope_state
 """Version of :class:`TelemetrySnapshot`'s fields; bump it when a field is renamed or removed."""
 
 NAN = math.nan
@@ -81,6 +81,7 @@ class TelemetrySnapshot:
     controller_requested: str
     controller_in_charge: str
     fallback_reason: str  # "" when the requested controller is in charge
+    envelope_state: str  # "" inside (never left); "OUTSIDE: ...", "ENDED: ...", "left at t = ... s: ..."
     backend: str
     # --- the vehicle ------------------------------------------------------------------------------
     pos_enu_m: Vec3
@@ -167,6 +168,7 @@ class LoopStatsLike(Protocol):
 
     overruns: int
     compute_us: Sequence[float]
+    envelope_state: str
 
 
 class DaqStatsLike(Protocol):
@@ -407,6 +409,7 @@ class SnapshotBuilder:
             controller_requested=self.controller,
             controller_in_charge=out.in_charge,
             fallback_reason=out.fallback_reason,
+            envelope_state=str(getattr(loop_stats, "envelope_state", "")),
             backend=self.backend,
             pos_enu_m=pos,
             setpoint_enu_m=sp,

@@ -220,6 +220,17 @@ def _fallback_banner(s: TelemetrySnapshot) -> Box | None:
     return Box(text, style="bold white on red", border_style="red")
 
 
+def _envelope_banner(s: TelemetrySnapshot) -> Box | None:
+    if not s.envelope_state:
+        return None
+    ended = s.envelope_state.startswith("ENDED")
+    text = Text(f"FLIGHT ENVELOPE: {s.envelope_state}")
+    if ended:
+        text.append("\nthe app stopped commanding: Hold, then Land")
+    return Box(text, style="bold white on red" if ended or "OUTSIDE" in s.envelope_state else "bold yellow",
+               border_style="red")
+
+
 def _position(s: TelemetrySnapshot) -> Box:
     t = Text()
     t.append(f"{'ENU m':<9}{'x':>8}{'y':>8}{'z':>8}\n", style="dim")
@@ -348,9 +359,9 @@ def render(snapshot: TelemetrySnapshot | None) -> RenderableType:
         )
     s = snapshot
     parts: list[RenderableType] = [_header(s)]
-    banner = _fallback_banner(s)
-    if banner is not None:
-        parts.append(banner)
+    for banner in (_envelope_banner(s), _fallback_banner(s)):
+        if banner is not None:
+            parts.append(banner)
     parts.append(_Row(_position(s), _wind(s)))
     parts.append(_Row(_hotwires(s), _health(s), _metrics(s), ratios=(3, 4, 3)))
     return Group(*parts)

@@ -253,7 +253,7 @@ INDEX_HTML = r"""<!doctype html>
   header h1 { font-size: 1.1em; margin: 0; }
   .phase { padding: .1em .6em; border-radius: .3em; font-weight: bold; background: #2a6f97; color: #fff; }
   .phase.gust { background: #c9a227; color: #111; }
-  #fallback { display: none; margin: .6em 1em; padding: .5em 1em; background: #a4161a; color: #fff;
+  #envelope, #fallback { display: none; margin: .6em 1em; padding: .5em 1em; background: #a4161a; color: #fff;
               font-weight: bold; border-radius: .3em; }
   #conn.ok { color: #70e000; } #conn.bad { color: #ff595e; }
   main { display: grid; grid-template-columns: minmax(0, 3fr) minmax(16em, 1fr); gap: 1em; padding: 1em; }
@@ -275,6 +275,7 @@ INDEX_HTML = r"""<!doctype html>
   <span>in charge: <b id="in-charge">—</b> <small>(requested <span id="requested">—</span>)</small></span>
   <span>stream: <b id="conn" class="bad">connecting</b>, <span id="msg-count">0</span> msgs</span>
 </header>
+<div id="envelope"></div>
 <div id="fallback"></div>
 <main>
   <section>
@@ -342,6 +343,11 @@ function show(s) {
   setText("remaining", num(s.remaining_s, 1));
   setText("in-charge", s.controller_in_charge, s.fallback_reason ? "bad" : "ok");
   setText("requested", s.controller_requested);
+  const env = $("envelope");
+  if (s.envelope_state) {
+    env.textContent = "FLIGHT ENVELOPE: " + s.envelope_state;
+    env.style.display = "block";
+  } else env.style.display = "none";
   const fb = $("fallback");
   if (s.fallback_reason) {
     fb.textContent = "FALLBACK: " + s.controller_in_charge + " in charge instead of " +
