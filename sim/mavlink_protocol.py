@@ -15,6 +15,8 @@ is shared across threads). What PX4 answers, as far as a companion computer or g
   AttitudeRate sends with type_mask 128; or an attitude quaternion NED/FRD + thrust) and
   SET_POSITION_TARGET_LOCAL_NED (position, position + velocity, or velocity, in MAV_FRAME_LOCAL_NED):
   each one's arrival (``time.monotonic()``) is recorded in :attr:`Px4Protocol.setpoint_arrivals`.
+  Link faults (``--inject-fault link:TYPE@T:S``, :class:`LinkFaults`) act on these setpoints only: they
+  are dropped or delayed before the commander sees them; heartbeats, commands and telemetry are not.
 * PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET (:mod:`sim.mavlink_params`), PING, TIMESYNC,
   and MISSION_REQUEST_LIST (answered with an empty plan: this vehicle flies no missions).
 
@@ -26,12 +28,13 @@ from __future__ import annotations
 import collections
 import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from flowdrone_app.core.faults import Fault
 from sim.mavlink_commander import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -40,6 +43,7 @@ from sim.mavlink_commander import (
     MAV_RESULT_UNSUPPORTED,
     SEVERITY_CRITICAL,
     SEVERITY_INFO,
+    SEVERITY_WARNING,
     AttitudeSetpoint,
     CommandResult,
     Event,
@@ -70,6 +74,119 @@ class ProtocolStats:
     handler_errors: int = 0
 
 
+LINK_DELAY_S = 0.3  # link:delayed: how late each setpoint reaches the rate loop
+_LINK_EFFECT = {
+    "off": "every setpoint dropped",
+    "delayed": f"setpoints reach the rate loop {LINK_DELAY_S:g} s late",
+    "intermittent": "every other setpoint dropped",
+}
+
+
+@dataclass
+class LinkFaultRecord:
+    """One link fault and what it did: setpoints that arrived while it was active, dropped, delayed."""
+
+    fault: Fault
+    seen: int = 0
+    dropped: int = 0
+    delayed: int = 0
+    started: bool = False
+    ended: bool = False
+    _parity: int = field(default=0, repr=False)  # intermittent: drops the 1st, 3rd, ... of its window
+
+    def summary(self) -> str:
+        if self.fault.kind == "delayed":
+            return f"{self.delayed} setpoints delayed {LINK_DELAY_S:g} s"
+        return f"{self.dropped} of {self.seen} setpoints dropped"
+
+
+class LinkFaults:
+    """``link:off`` / ``link:delayed`` / ``link:intermittent`` on the incoming setpoints.
+
+    Times are s since boot; a fault's T counts from :attr:`t0_s`, the first OFFBOARD entry (the app's
+    mission time 0, also wind time 0); before it no fault is active. While faults overlap, off drops
+    everything, intermittent drops every other setpoint, delayed delays what is not dropped.
+
+    A delayed setpoint is queued with its release time (arrival + :data:`LINK_DELAY_S`) and handed on
+    in order when it is due (:meth:`due`, every physics step): the commander, so its offboard-loss
+    timer, sees it then, as PX4 would. After the fault, setpoints still wait behind the queued ones
+    (a link's latency drains; nothing overtakes), then flow at once again. ``emit(t_s, text)`` hears of
+    each fault's start and end.
+    """
+
+    def __init__(self, faults: Sequence[Fault], emit: Callable[[float, str], None]) -> None:
+        self.records = [LinkFaultRecord(f) for f in faults]
+        self.emit = emit
+        self.t0_s: float | None = None
+        self.dropped = 0
+        self.delayed = 0
+        self._queue: collections.deque[tuple[float, OffboardSetpoint, float]] = collections.deque()
+        self._last_release_s = -math.inf
+
+    @property
+    def queued(self) -> int:
+        return len(self._queue)
+
+    def phase(self, t_s: float) -> None:
+        """Announce the faults that started or ended by ``t_s`` (once each, stamped with their own time)."""
+        if self.t0_s is None:
+            return
+        mission_t = t_s - self.t0_s
+        for r in self.records:
+            f = r.fault
+            if not r.started and mission_t >= f.at_s:
+                r.started = True
+                self.emit(
+                    self.t0_s + f.at_s,
+                    f"Fault injection: {f.text} started ({_LINK_EFFECT[f.kind]} for {f.for_s:g} s)",
+                )
+            if r.started and not r.ended and mission_t >= f.at_s + f.for_s:
+                r.ended = True
+                self.emit(self.t0_s + f.at_s + f.for_s, f"Fault injection: {f.text} over: {r.summary()}")
+
+    def admit(self, t_s: float) -> float | None:
+        """A setpoint arrived at ``t_s``: None if the link loses it, else when it reaches the rate loop."""
+        self.phase(t_s)
+        release_s = t_s
+        if self.t0_s is not None:
+            mission_t = t_s - self.t0_s
+            active = [r for r in self.records if r.fault.active(mission_t)]
+            for r in active:
+                r.seen += 1
+            lost = next((r for r in active if r.fault.kind == "off"), None)
+            if lost is None:
+                for r in active:
+                    if r.fault.kind == "intermittent":
+                        r._parity ^= 1
+                        if r._parity and lost is None:
+                            lost = r
+            if lost is not None:
+                lost.dropped += 1
+                self.dropped += 1
+                return None
+            late = next((r for r in active if r.fault.kind == "delayed"), None)
+            if late is not None:
+                late.delayed += 1
+                self.delayed += 1
+                release_s = t_s + LINK_DELAY_S
+        if self._queue:  # nothing overtakes what is still on its way
+            release_s = max(release_s, self._last_release_s)
+        return release_s
+
+    def hold(self, release_s: float, setpoint: OffboardSetpoint, thrust: float) -> None:
+        self._queue.append((release_s, setpoint, thrust))
+        self._last_release_s = release_s
+
+    def due(self, t_s: float) -> list[tuple[float, OffboardSetpoint, float]]:
+        """The queued setpoints due by ``t_s``, in order: (release time, setpoint, thrust as sent)."""
+        self.phase(t_s)
+        out = []
+        q = self._queue
+        while q and q[0][0] <= t_s:
+            out.append(q.popleft())
+        return out
+
+
 class Px4Protocol:
     """Answers what arrives on the vehicle's links, acting through its commander and telemetry."""
 
@@ -84,7 +201,9 @@ class Px4Protocol:
         # 20 Hz repeats of the last one, for the call-to-arrival benchmark
         self.setpoint_thrusts: collections.deque[float] = collections.deque(maxlen=1_000_000)
         self.setpoint_count = 0
-        self.setpoints_dropped = 0
+        self.setpoints_dropped = 0  # by --ignore-setpoints or a link fault
+        faults = vehicle.options.faults
+        self.link_faults: LinkFaults | None = LinkFaults(faults, self._fault_event) if faults else None
 
     # --- dispatch ------------------------------------------------------------------------------
     def on_message(self, msg: Any, arrival_s: float) -> None:
@@ -107,6 +226,9 @@ class Px4Protocol:
     def _event(self, severity: int, text: str) -> None:
         self.vehicle.commander.events.append(Event(self.vehicle.now_s(), severity, text))
 
+    def _fault_event(self, t_s: float, text: str) -> None:
+        self.vehicle.commander.events.append(Event(t_s, SEVERITY_WARNING, text))
+
     def _refuse(self, result: int, text: str) -> CommandResult:
         self._event(SEVERITY_CRITICAL, text)
         return CommandResult(result, text)
@@ -121,14 +243,39 @@ class Px4Protocol:
         if self.ignore_setpoints:
             self.setpoints_dropped += 1  # the fault injection: as if it never arrived
             return
+        t_s = arrival_s - self.vehicle.boot_monotonic_s
+        faults = self.link_faults
+        release_s = t_s
+        if faults is not None:
+            admitted = faults.admit(t_s)
+            if admitted is None:
+                self.setpoints_dropped += 1  # a link fault lost it
+                return
+            release_s = admitted
         sp = decode_setpoint(msg)
         if sp is None:
             self.stats.invalid_setpoints += 1
             return
+        thrust = float(getattr(msg, "thrust", math.nan))
+        if faults is not None and release_s > t_s:
+            faults.hold(release_s, sp, thrust)  # released by release_setpoints(), every physics step
+            return
+        self._deliver(t_s, arrival_s, sp, thrust)
+
+    def release_setpoints(self, t_s: float) -> None:
+        """Hand the delayed setpoints due by ``t_s`` (s since boot) on to the commander; announce the
+        link faults that start or end. The vehicle calls it before each physics step."""
+        if self.link_faults is not None:
+            for release_s, sp, thrust in self.link_faults.due(t_s):
+                self._deliver(release_s, self.vehicle.boot_monotonic_s + release_s, sp, thrust)
+
+    def _deliver(self, t_s: float, arrival_s: float, sp: OffboardSetpoint, thrust: float) -> None:
+        """A setpoint reaches the rate loop at ``t_s`` (s since boot; ``time.monotonic()`` ``arrival_s``):
+        recorded (a delayed one when it is released), counted, flown."""
         self.setpoint_arrivals.append(arrival_s)
-        self.setpoint_thrusts.append(float(getattr(msg, "thrust", math.nan)))
+        self.setpoint_thrusts.append(thrust)
         self.setpoint_count += 1
-        self.vehicle.commander.on_setpoint(arrival_s - self.vehicle.boot_monotonic_s, sp)
+        self.vehicle.commander.on_setpoint(t_s, sp)
 
     # --- commands ------------------------------------------------------------------------------
     def _on_command_long(self, msg: Any, arrival_s: float) -> None:
@@ -180,6 +327,8 @@ class Px4Protocol:
         result = v.commander.set_mode(now, v.state, mode)
         if result.accepted and mode is FlightMode.OFFBOARD and v.wind.key(now):
             self._event(SEVERITY_INFO, f"Wind time 0: offboard start, {now:.3f} s after boot")
+            if self.link_faults is not None:
+                self.link_faults.t0_s = now  # the faults' mission time 0 too
         return result, None
 
     def _cmd_takeoff(self, p: tuple[float, ...]) -> CommandReply:

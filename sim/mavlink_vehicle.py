@@ -32,6 +32,14 @@ start. There is no wind before.
 
 Every setpoint that arrives is stamped (``time.monotonic()``, in ``setpoint_arrivals``) and counted
 (``setpoint_count``), for latency and gap benchmarks.
+
+Link faults, as PX4's MAV_CMD_INJECT_FAILURE names them (``--inject-fault link:TYPE@T:S``, repeatable;
+:mod:`flowdrone_app.core.faults`): from mission time T (s since the first OFFBOARD entry, the app's
+mission time 0) for S s, the incoming setpoints are ``off`` (all dropped: PX4's offboard-loss failsafe
+fires after COM_OF_LOSS_T, as for a real loss), ``delayed`` (each reaches the rate loop 0.3 s after it
+arrived, in order; the loss timer counts it then) or ``intermittent`` (every other one dropped).
+Heartbeats, commands and telemetry are not touched. A line says when each starts and ends; the counts
+are ``setpoints_dropped``, ``setpoints_delayed`` and ``link_faults`` (per fault).
 """
 
 from __future__ import annotations
@@ -57,12 +65,13 @@ from flowdrone_app.backends.mast_link import DEFAULT_URL as DEFAULT_MAST_URL
 from flowdrone_app.backends.mast_link import SEND_PERIOD_S, MastLinkError, parse_mast_url
 from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_config
 from flowdrone_app.config.models import FlowdroneConfig
+from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.core.frames import quat_from_euler, quat_to_euler
 from flowdrone_app.core.types import VehicleState
 from sim.mavlink_commander import SEVERITY_WARNING, Commander, Event, LandedState
 from sim.mavlink_link import DEFAULT_URL, Fanout, LinkUrl, MavlinkLink, parse_link_url
 from sim.mavlink_params import OBL_ACT_HOLD, OBL_ACT_LAND, OBL_ACT_RETURN, ParamError, ParamTable
-from sim.mavlink_protocol import AUTOPILOT_COMPONENT, Px4Protocol
+from sim.mavlink_protocol import AUTOPILOT_COMPONENT, LinkFaultRecord, Px4Protocol
 from sim.mavlink_px4 import FlightMode
 from sim.mavlink_telemetry import PX4_SITL_ORIGIN, Snapshot, Telemetry
 from sim.mavlink_wind import KeyedWind
@@ -109,6 +118,7 @@ class SimVehicleOptions:
     disarm_preflight_s: float = 10.0  # COM_DISARM_PRFLT
     ready_after_s: float = 1.0  # preflight checks pass this long after boot (the estimator converging)
     ignore_setpoints: bool = False  # fault injection: drop every incoming setpoint, as a broken link would
+    faults: tuple[Fault, ...] = ()  # --inject-fault: link faults only (link:off / delayed / intermittent)
     sysid: int = 1
     origin: tuple[float, float, float] = PX4_SITL_ORIGIN  # lat deg, lon deg, alt m AMSL of ENU (0, 0, 0)
     start_enu_m: tuple[float, float, float] | None = None  # None: under the mission's setpoint, on z = 0
@@ -134,6 +144,12 @@ class SimVehicleOptions:
             raise ConfigError(f"--sysid {self.sysid}: must be 1..254")
         if not (math.isfinite(self.ready_after_s) and self.ready_after_s >= 0):
             raise ConfigError(f"--ready-after-s {self.ready_after_s}: must be >= 0")
+        for fault in self.faults:
+            if fault.target != "link":
+                raise ConfigError(
+                    f"--inject-fault {fault.text!r}: the sim vehicle injects link faults only "
+                    f"(link:off, link:delayed, link:intermittent), not {fault.target} faults"
+                )
         try:
             self.param_table()
         except ParamError as exc:
@@ -310,12 +326,26 @@ class MavlinkSimVehicle:
 
     @property
     def setpoint_count(self) -> int:
-        """Setpoints received and flown (not those dropped by ``ignore_setpoints``)."""
+        """Setpoints received and flown (not those dropped by ``ignore_setpoints`` or a link fault; a
+        delayed one counts when it reaches the rate loop)."""
         return self._protocol.setpoint_count if self._protocol is not None else 0
 
     @property
     def setpoints_dropped(self) -> int:
+        """Setpoints lost on purpose: by ``ignore_setpoints`` or a link fault (off, intermittent)."""
         return self._protocol.setpoints_dropped if self._protocol is not None else 0
+
+    @property
+    def setpoints_delayed(self) -> int:
+        """Setpoints a ``link:delayed`` fault held back (each reached the rate loop 0.3 s late)."""
+        faults = self._protocol.link_faults if self._protocol is not None else None
+        return faults.delayed if faults is not None else 0
+
+    @property
+    def link_faults(self) -> list[LinkFaultRecord]:
+        """Each ``--inject-fault`` and what it did (``seen``, ``dropped``, ``delayed``, started, ended)."""
+        faults = self._protocol.link_faults if self._protocol is not None else None
+        return faults.records if faults is not None else []
 
     @property
     def local_ports(self) -> list[int]:
@@ -368,6 +398,8 @@ class MavlinkSimVehicle:
     def _physics_step(self, t_s: float, dt_s: float) -> None:
         sim, commander = self._sim, self._commander
         assert sim is not None and commander is not None and self._state is not None
+        if self._protocol is not None and self._protocol.link_faults is not None:
+            self._protocol.release_setpoints(t_s)  # a delayed setpoint reaches the rate loop now
         cmd = commander.update(t_s, self._state, self._on_ground)
         self._command_thrust = cmd.thrust_norm
         if self._on_ground:
@@ -503,6 +535,16 @@ def add_sim_vehicle_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="fault injection: drop every incoming setpoint (a broken link)",
     )
+    p.add_argument(
+        "--inject-fault",
+        action="append",
+        default=None,
+        metavar="link:TYPE@T:S",
+        help="fault injection on the MAVLink link, from mission time T s (the first OFFBOARD entry) for "
+        "S s, on the setpoints only: link:off (all dropped; the offboard-loss failsafe fires after "
+        "COM_OF_LOSS_T), link:delayed (each reaches the rate loop 0.3 s late), link:intermittent "
+        "(every other one dropped); repeatable, e.g. --inject-fault link:off@10:2",
+    )
     p.add_argument("--no-mast-truth", action="store_true", help="send the voltages only, not the true wind")
     p.set_defaults(func=run_sim_vehicle)
     return p
@@ -513,6 +555,10 @@ def options_from_args(args: argparse.Namespace, cfg: FlowdroneConfig) -> SimVehi
     seed = cfg.sim.seed if args.seed is None else args.seed
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
         raise ConfigError(f"--duration-s {args.duration_s}: must be positive")
+    try:
+        faults = tuple(Fault.parse(text) for text in args.inject_fault or ())
+    except FaultSpecError as exc:
+        raise ConfigError(str(exc)) from None
     return SimVehicleOptions(
         urls=tuple(args.url or (DEFAULT_URL,)),
         mast_url=mast_url,
@@ -524,6 +570,7 @@ def options_from_args(args: argparse.Namespace, cfg: FlowdroneConfig) -> SimVehi
         disarm_land_s=args.disarm_land_s,
         ready_after_s=args.ready_after_s,
         ignore_setpoints=args.ignore_setpoints,
+        faults=faults,
         sysid=args.sysid,
     ).validated()
 
@@ -565,6 +612,11 @@ async def serve(
                 f"seed {options.seed}; takeoff {p['MIS_TAKEOFF_ALT']:g} m; offboard loss "
                 f"{p['COM_OF_LOSS_T']:g} s -> {options.of_loss_action}"
                 + ("; IGNORING SETPOINTS (fault injection)" if options.ignore_setpoints else "")
+                + (
+                    f"; fault injection {', '.join(f.text for f in options.faults)} (mission time)"
+                    if options.faults
+                    else ""
+                )
             )
             waiters = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(vehicle.wait())]
             timeout = duration_s if duration_s is not None else None
@@ -573,7 +625,14 @@ async def serve(
                 task.cancel()
             for task in done:
                 task.result()  # the vehicle's loop failing raises here
-            say(f"stopped after {vehicle.now_s():.1f} s ({vehicle.setpoint_count} setpoints received)")
+            faults = (
+                f"; link faults: {vehicle.setpoints_dropped} dropped, {vehicle.setpoints_delayed} delayed"
+                if options.faults
+                else ""
+            )
+            say(
+                f"stopped after {vehicle.now_s():.1f} s ({vehicle.setpoint_count} setpoints received{faults})"
+            )
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
