@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from flowdrone_app.backends.daq import DaqRecorder, DaqSource
+from flowdrone_app.backends.daq import DaqRecorder, DaqSource, load_recording
 from flowdrone_app.backends.factory import make_daq, make_vehicle
 from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.config.loader import ConfigError
@@ -290,18 +290,29 @@ def _telemetry_hook(
     return on_tick
 
 
-async def fly(
-    req: FlightRequest, cfg: FlowdroneConfig, telemetry: TelemetryOptions | None = None
-) -> FlightResult:
-    """Fly one mission and return its result; the flight log is written as it goes. ``telemetry``:
-    the live dashboard and web server, fed one snapshot per control tick."""
-    t0 = time.perf_counter()
+@dataclass
+class _Prepared:
+    """What a flight needs, loaded and checked before anything is flown or written."""
+
+    mission: HoverGustMission
+    controller: FlightController
+    models: tuple[SpeedAngleModel, SpeedAngleModel | None] | None
+    clock: Clock
+    loop_fault: LoopFault | None
+    injector: FaultInjector | None
+
+
+def _prepare(req: FlightRequest, cfg: FlowdroneConfig) -> _Prepared:
+    """Every input checked (faults, policy, sensor model, replay file): bad input raises here, with
+    nothing written yet."""
     mission = build_mission(req.mission, cfg)
     loop_fault = check_faults(req)
     controller = build_controller(req.controller, cfg, req.policy)
-    # load and check the sensor model before anything is flown or written
     needs_model = req.wind_source == "sensor" and daq_spec(req) != "none"
     models = load_sensor_models(req.sensor_model, req.sensor_kernel) if needs_model else None
+    spec = daq_spec(req)
+    if spec.startswith("replay:") and spec[len("replay:") :]:
+        load_recording(Path(spec[len("replay:") :]))  # a bad recording: DaqError, exit 2
     clock: Clock = WallClock() if (req.realtime or req.backend != "sim") else VirtualClock()
     if isinstance(controller, ResidualController):
         # a policy's answer later than its budget is not used: wall time where the clock is the wall's;
@@ -312,6 +323,22 @@ async def fly(
         controller.policy = FaultyPolicy(controller.policy, injector)
         if controller.fallback is not None:
             controller.fallback.policy = FaultyPolicy(controller.fallback.policy, injector)
+    return _Prepared(mission, controller, models, clock, loop_fault, injector)
+
+
+def _storage(log: FlightLog, sensing: SensingPipeline | None) -> dict[str, object]:
+    recorder = sensing.recorder if sensing is not None else None
+    return {"flight_log": log.storage, "daq_recording": recorder.storage if recorder is not None else None}
+
+
+async def fly(
+    req: FlightRequest, cfg: FlowdroneConfig, telemetry: TelemetryOptions | None = None
+) -> FlightResult:
+    """Fly one mission and return its result; the flight log is written as it goes. ``telemetry``:
+    the live dashboard and web server, fed one snapshot per control tick."""
+    t0 = time.perf_counter()
+    prep = _prepare(req, cfg)
+    mission, clock = prep.mission, prep.clock
     rng = np.random.default_rng(np.random.SeedSequence(req.seed))
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     stem = f"{stamp}_{req.mission}_{req.controller}_{req.backend}_s{req.seed}"
@@ -326,6 +353,7 @@ async def fly(
             "wind_source": req.wind_source,
             "daq": daq_spec(req),
             "url": (req.url or cfg.link.url) if req.backend == "mavsdk" else None,
+            "faults": [f.text for f in req.faults],
             "started_utc": stamp,
             "config": cfg.model_dump(mode="json"),
         },
@@ -336,7 +364,14 @@ async def fly(
     vehicle: VehicleBackend | None = None
 
     def aborted(error: str) -> dict[str, object]:
-        return {"aborted": True, "error": error, "vehicle_events": list(getattr(vehicle, "events", []))}
+        if sensing is not None:
+            sensing.close()
+        return {
+            "aborted": True,
+            "error": error,
+            "vehicle_events": list(getattr(vehicle, "events", [])),
+            "storage": _storage(log, sensing),
+        }
 
     telemetry = telemetry or TelemetryOptions()
     hub = TelemetryHub() if telemetry.any else None
@@ -351,7 +386,7 @@ async def fly(
                     faults=faults_for(req.faults, "link"),
                 )
             )
-            built = build_sensing(req, cfg, models, vehicle, clock, daq_rng, log, injector)
+            built = build_sensing(req, cfg, prep.models, vehicle, clock, daq_rng, log, prep.injector)
             if built is not None:
                 daq, sensing = built
                 await stack.enter_async_context(daq)
@@ -361,7 +396,7 @@ async def fly(
                 dashboard = _start_dashboard(hub, telemetry)
             result = await run_flight(
                 vehicle=vehicle,
-                controller=controller,
+                controller=prep.controller,
                 mission=mission,
                 clock=clock,
                 log=log,
@@ -370,32 +405,30 @@ async def fly(
                 seed=req.seed,
                 sensing=sensing,
                 stall_margin_s=cfg.link.stall_margin_s,
-                fault=loop_fault,
+                fault=prep.loop_fault,
                 on_tick=on_tick,
                 envelope=build_envelope(cfg),
-                injector=injector,
+                injector=prep.injector,
             )
         result.wall_time_s = time.perf_counter() - t0
         result.vehicle_events = list(getattr(vehicle, "events", []))  # with what leaving the vehicle did
         await _end_telemetry(hub, dashboard)
     except (KeyboardInterrupt, asyncio.CancelledError):
         await _end_telemetry(hub, dashboard)
-        if sensing is not None:
-            sensing.close()
         log.close(aborted("interrupted (Ctrl-C)"))
         raise
     except Exception as exc:
         await _end_telemetry(hub, dashboard)
         cause = _root_cause(exc)
-        if sensing is not None:
-            sensing.close()
         log.close(aborted(f"{type(cause).__name__}: {cause}"))
         if isinstance(cause, ConfigError):  # bad usage found on the way (a port in use): exit 2, not 1
             raise cause from exc
         raise FlightError(f"flight aborted: {type(cause).__name__}: {cause}", log.csv_path) from exc
     if sensing is not None:
         sensing.close()
+    result.storage = _storage(log, sensing)
     log.close(result.as_dict())
+    result.storage["flight_log"] = log.storage  # after the last rows and the sidecar
     return result
 
 

@@ -251,6 +251,12 @@ def _metrics_table(result: dict, console: Console) -> None:
     for f in result.get("faults") or []:
         when = "never active" if f["first_active_t_s"] is None else f"from t = {f['first_active_t_s']:.2f} s"
         console.print(f"[yellow]injected fault {f['fault']}: {when}, {f['effects']} effects[/]")
+    for name, st in (result.get("storage") or {}).items():
+        if st and st.get("ok") is False:
+            console.print(
+                f"[bold red]{name.replace('_', ' ')} lost from t = {st.get('logging_stopped_at_t_s')} s: "
+                f"{st.get('reason')}; {st.get('rows_written')} rows kept, {st.get('rows_lost')} lost[/]"
+            )
     console.print(f"flight log: {result['log_path']}")
     if not result.get("success", True):
         console.print(f"[bold red]FLIGHT NOT A SUCCESS: {result['outcome']}[/]")

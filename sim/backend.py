@@ -22,7 +22,7 @@ import numpy as np
 
 from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.backends.vehicle import VehicleError
-from flowdrone_app.core.faults import Fault
+from flowdrone_app.core.faults import LINK_DELAY_S, Fault
 from flowdrone_app.core.frames import world_to_body
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 from flowdrone_app.runtime.clock import Clock
@@ -33,7 +33,6 @@ from sim.wind import WindProfile
 
 
 COM_OF_LOSS_T_S = 1.0  # PX4's default offboard-loss timeout
-LINK_DELAY_S = 0.3
 
 
 class SimVehicle:

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from flowdrone_app.core.faults import Fault
+from flowdrone_app.core.faults import LINK_DELAY_S, Fault
 from sim.mavlink_commander import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -74,7 +74,6 @@ class ProtocolStats:
     handler_errors: int = 0
 
 
-LINK_DELAY_S = 0.3  # link:delayed: how late each setpoint reaches the rate loop
 _LINK_EFFECT = {
     "off": "every setpoint dropped",
     "delayed": f"setpoints reach the rate loop {LINK_DELAY_S:g} s late",

@@ -29,7 +29,7 @@ from flowdrone_app.backends.daq import (
     ReplayDaq,
     load_recording,
 )
-from flowdrone_app.campaign import runner
+from flowdrone_app.campaign import logs, runner
 from flowdrone_app.cli import main
 from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.runtime import flight_log
@@ -471,10 +471,10 @@ overrides = ["mission.calm_time_s=1", "mission.gust_time_s=2"]
 def test_a_failed_json_write_leaves_no_temp_file_and_the_old_file_whole(tmpfs):
     disk = tmpfs("1m")
     target = disk / "campaign.json"
-    runner._write_json_atomic(target, {"v": 1})
+    logs.write_json_atomic(target, {"v": 1})
     _fill(disk)
     with pytest.raises(OSError) as info:
-        runner._write_json_atomic(target, {"v": 2, "pad": "x" * 100_000})
+        logs.write_json_atomic(target, {"v": 2, "pad": "x" * 100_000})
     assert info.value.errno == errno.ENOSPC
     assert json.loads(target.read_text()) == {"v": 1}
     _no_temp_files(disk)

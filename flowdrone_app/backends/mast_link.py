@@ -173,7 +173,9 @@ def decode_packet(data: bytes) -> MastPacket:
         raise MastLinkError(f"MAST packet {seq}: mission time without the boot time of wind time 0")
     body = np.frombuffer(data, dtype=_F32, offset=HEADER_SIZE).astype(float)
     k = n * N_CHANNELS
+    # no ADC gives an infinity: a sample that says so is not known (NaN, which the estimator flags)
     volts = body[:k].reshape(n, N_CHANNELS)
+    volts[np.isinf(volts)] = np.nan
     wind = air = None
     if has_wind:
         wind = body[k : k + 3 * n].reshape(n, 3)

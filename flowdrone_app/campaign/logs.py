@@ -13,6 +13,7 @@ failed) or *corrupt* (the sidecar is not readable JSON).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -130,9 +131,17 @@ def set_aside(flight_dir: Path, paths: list[Path]) -> list[Path]:
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
+    """A temp file renamed over ``path``; a failed write (a full disk) raises, leaves no temp file behind
+    and the old ``path`` as it was."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    try:
+        with tmp.open("w", encoding="utf-8") as fh:
+            fh.write(json.dumps(data, indent=2, default=str) + "\n")
+        tmp.replace(path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def read_json(path: Path) -> Any | None:

@@ -44,20 +44,6 @@ from flowdrone_app.config.loader import ConfigError
 STATUS_WRITE_PERIOD_S = 1.0
 
 
-def _write_json_atomic(path: Path, data: Any) -> None:
-    """``logs.write_json_atomic`` (a temp file renamed over ``path``) that leaves no temp file behind when
-    the write fails (a full disk): the error is raised, the old ``path`` kept as it was."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with tmp.open("w", encoding="utf-8") as fh:
-            fh.write(json.dumps(data, indent=2, default=str) + "\n")
-        tmp.replace(path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-
-
 # --- the worker side --------------------------------------------------------------------------------
 
 
@@ -83,6 +69,7 @@ def fly_flight(flight: dict[str, Any], flight_dir: str) -> dict[str, Any]:
             log_dir=out,
             wind_source=spec.wind_source,
             policy=Path(spec.policy) if spec.policy else None,
+            faults=spec.parsed_faults(),
         )
         result = fly_sync(req, cfg)
     except Exception as exc:
@@ -98,6 +85,8 @@ def fly_flight(flight: dict[str, Any], flight_dir: str) -> dict[str, Any]:
             log=result.log_path.name,
             metrics=result.metrics.as_dict(),
             sim_time_s=result.sim_time_s,
+            success=result.success,  # False: it left the flight envelope (the log and sidecar say how)
+            outcome=result.outcome,
         )
     record["wall_time_s"] = time.perf_counter() - t0
     return record
@@ -302,7 +291,7 @@ class _StatusFile:
         data.update(
             status=self.run.summary(), runs=self.history, flights=[f.as_dict() for f in self.run.flights]
         )
-        _write_json_atomic(self.path, data)
+        logs.write_json_atomic(self.path, data)
 
 
 def _previous_runs(out_dir: Path) -> list[dict[str, Any]]:
@@ -378,7 +367,7 @@ def _fly(
                 status = queue.popleft()
                 fdir = out_dir / logs.FLIGHTS_DIR / status.spec.id
                 fdir.mkdir(parents=True, exist_ok=True)
-                _write_json_atomic(fdir / logs.FLIGHT_JSON, status.spec.as_dict())
+                logs.write_json_atomic(fdir / logs.FLIGHT_JSON, status.spec.as_dict())
                 in_flight[executor.submit(status.spec.as_dict(), fdir)] = status
 
         def wait_some() -> None:

@@ -43,6 +43,7 @@ TARGET_TYPES: dict[str, tuple[str, ...]] = {
 }
 
 MAX_FAULT_S = 600.0  # a mission's length at most
+LINK_DELAY_S = 0.3  # link:delayed: how late each setpoint reaches the rate loop (both simulated vehicles)
 
 
 class FaultSpecError(ValueError):

@@ -129,6 +129,7 @@ class FlightResult:
     vehicle_events: list[dict[str, Any]] = field(default_factory=list)
     envelope: dict[str, Any] | None = None
     faults: list[dict[str, Any]] | None = None  # what the injected faults did (drills)
+    storage: dict[str, Any] | None = None  # what reached the disk: flight log and DAQ recording
 
     @property
     def outcome(self) -> str:
@@ -165,6 +166,7 @@ class FlightResult:
             "vehicle_events": self.vehicle_events,
             "envelope": self.envelope,
             "faults": self.faults,
+            "storage": self.storage,
         }
 
 
