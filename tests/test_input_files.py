@@ -609,3 +609,15 @@ def test_bad_sensor_weights_are_refused_naming_the_array(tmp_path, edit, field, 
     msg = _sensor_error(d)
     assert str(d / MODEL_FILE) in msg
     assert field in msg and why in msg, msg
+
+
+def test_a_bad_replay_file_is_refused_before_anything_is_written(tmp_path, capsys):
+    from flowdrone_app.cli import main
+
+    bad = tmp_path / "five_columns.daq.npy"
+    np.save(bad, np.zeros((100, 5)))
+    logs = tmp_path / "logs"
+    rc = main(["fly", "--no-dashboard", "--log-dir", str(logs), "--daq", f"replay:{bad}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and str(bad) in err.replace("\n", "") and "Traceback" not in err
+    assert not logs.exists() or not list(logs.iterdir())
