@@ -93,21 +93,20 @@ def _from_log(csv_path: Path, result: dict[str, Any], controller: str, fault: Fa
 
 
 def _flight(out_dir: Path, spec: dict[str, Any]) -> FaultFlight:
-    fdir = out_dir / logs.FLIGHTS_DIR / str(spec["id"])
-    rec = logs.read_json(fdir / logs.FLIGHT_JSON) or {}
-    log_name = rec.get("log")
-    meta = logs.read_json((fdir / log_name).with_suffix(".json")) if log_name else None
+    """One flight of campaign.json (its entry holds the status and the log's path in the folder)."""
+    log_path = out_dir / str(spec["log"]) if spec.get("log") else None
+    meta = logs.read_json(log_path.with_suffix(".json")) if log_path is not None else None
     result = (meta or {}).get("result") or {}
-    outcome, crashed = _outcome(rec, result)
+    outcome, crashed = _outcome(spec, result)
     fault = Fault.parse(spec["faults"][0]) if spec.get("faults") else None
     a = math.radians(float(spec.get("direction_deg", 0.0)))
     mission = ((meta or {}).get("config") or {}).get("mission") or {}
     setpoint = np.asarray(mission.get("setpoint_enu_m", [0.0, 0.0, 1.0]), dtype=float)
     data: dict[str, Any] = {"rows": 0, "max_error_m": float("nan"), "ticks_to_fallback": None,
                             "fallback_on_detection": None, "flyaway": False}
-    if log_name and (fdir / log_name).is_file():
+    if log_path is not None and log_path.is_file():
         try:
-            data = _from_log(fdir / log_name, result, spec["controller"], fault,
+            data = _from_log(log_path, result, spec["controller"], fault,
                              np.array([math.cos(a), math.sin(a), 0.0]), setpoint)
         except (OSError, ValueError, KeyError) as exc:
             outcome, crashed = f"log unreadable: {exc}", True
