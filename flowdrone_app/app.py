@@ -382,7 +382,12 @@ async def fly(
                 await _start_server(stack, hub, telemetry, {"log_path": str(log.csv_path), "seed": req.seed})
             vehicle = await stack.enter_async_context(
                 make_vehicle(
-                    req.backend, cfg, mission, clock, vehicle_rng, url=req.url,
+                    req.backend,
+                    cfg,
+                    mission,
+                    clock,
+                    vehicle_rng,
+                    url=req.url,
                     faults=faults_for(req.faults, "link"),
                 )
             )

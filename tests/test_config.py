@@ -75,7 +75,7 @@ def _numeric_fields(model: type, prefix: str = "") -> list[tuple[str, bool]]:
         dotted = f"{prefix}{name}"
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             out.extend(_numeric_fields(ann, dotted + "."))
-        elif ann in (float, int) or "float" in str(ann) and "list" not in str(ann):
+        elif ann in (float, int) or ("float" in str(ann) and "list" not in str(ann)):
             out.append((dotted, False))
         elif "list[" in str(ann) and ("float" in str(ann) or "int" in str(ann)):
             out.append((dotted, True))

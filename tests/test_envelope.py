@@ -30,7 +30,9 @@ LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def state(pos=(0.0, 0.0, 1.0), vel=(0.0, 0.0, 0.0), quat=LEVEL, rate=(0.0, 0.0, 0.0), t=0.0) -> VehicleState:
-    return VehicleState(t, np.array(pos, float), np.array(vel, float), np.array(quat, float), np.array(rate, float))
+    return VehicleState(
+        t, np.array(pos, float), np.array(vel, float), np.array(quat, float), np.array(rate, float)
+    )
 
 
 @pytest.fixture
@@ -55,7 +57,9 @@ def test_position_error_and_its_growth(env):
     assert v.outside.startswith("FDE_POS_ERR") and not v.terminate
     env.reset()
     # 1.5 m off, flying away at 3 m/s: 1.5 + 3 * 0.5 = 3.0 m predicted: outside before it gets there
-    assert env.check(0.0, state(pos=(1.5, 0.0, 1.0), vel=(3.0, 0.0, 0.0)), SP).outside.startswith("FDE_POS_ERR")
+    assert env.check(0.0, state(pos=(1.5, 0.0, 1.0), vel=(3.0, 0.0, 0.0)), SP).outside.startswith(
+        "FDE_POS_ERR"
+    )
     env.reset()
     # the same error coming back: inside
     assert env.check(0.0, state(pos=(1.5, 0.0, 1.0), vel=(-3.0, 0.0, 0.0)), SP).outside == ""
@@ -156,7 +160,9 @@ def test_a_hostile_policy_is_handed_back_on_the_tick_it_leaves(tmp_path, capsys,
 
 def test_a_mis_set_baseline_that_cannot_recover_ends_the_flight(tmp_path, capsys):
     # PX4's own range allows MPC_XY_VEL_I_ACC up to 60: here it makes the loop oscillate (321 deg/s)
-    rc, res = _fly(tmp_path, capsys, "--set", "controller.MPC_XY_VEL_I_ACC=60", "--set", "mission.calm_time_s=12")
+    rc, res = _fly(
+        tmp_path, capsys, "--set", "controller.MPC_XY_VEL_I_ACC=60", "--set", "mission.calm_time_s=12"
+    )
     assert rc == 1 and res["success"] is False and res["outcome"].startswith("ended by the flight envelope")
     assert res["envelope"]["terminated"].startswith("FDE_RECOVER_T")
     stops = [e for e in res["vehicle_events"] if e["kind"] == "emergency-stop"]
@@ -175,7 +181,16 @@ def test_normal_flights_stay_inside_and_succeed(tmp_path, capsys, controller):
 
 def test_the_table_says_when_a_flight_is_not_a_success(tmp_path, capsys, hostile_policy):
     rc = main(
-        ["fly", "--no-dashboard", "--log-dir", str(tmp_path), *SHORT, "--controller", "wind-aware",
-         "--policy", str(hostile_policy)]
+        [
+            "fly",
+            "--no-dashboard",
+            "--log-dir",
+            str(tmp_path),
+            *SHORT,
+            "--controller",
+            "wind-aware",
+            "--policy",
+            str(hostile_policy),
+        ]
     )
     assert rc == 1 and "FLIGHT NOT A SUCCESS: left the flight envelope" in capsys.readouterr().out

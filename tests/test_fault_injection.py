@@ -86,7 +86,9 @@ class _Daq:
 
 
 def _run_daq(faults: list[str], ticks: int = 80) -> list[DaqBlock]:
-    inj = FaultInjector(tuple(Fault.parse(f) for f in faults), np.random.default_rng(0), np.array([1.0, 0, 0]))
+    inj = FaultInjector(
+        tuple(Fault.parse(f) for f in faults), np.random.default_rng(0), np.array([1.0, 0, 0])
+    )
     daq = FaultyDaq(_Daq(), inj)
     out = []
 
@@ -157,10 +159,16 @@ def test_policy_and_estimator_faults():
     assert np.all(pol.act(np.zeros(3)) == 0)
     inj.t_s = 1.5
     assert not np.isfinite(pol.act(np.zeros(3))).any()
-    est = WindEstimate(3.5, np.array([5.0, 0, 0]), np.zeros(3), True, "sensor", history_enu_m_s=np.ones((5, 3)))
+    est = WindEstimate(
+        3.5, np.array([5.0, 0, 0]), np.zeros(3), True, "sensor", history_enu_m_s=np.ones((5, 3))
+    )
     inj.t_s = 3.5
     wrong = inj.wind(est)
-    assert wrong.valid and np.allclose(wrong.wind_enu_m_s, [2.0, 0, 0]) and np.allclose(wrong.history_enu_m_s[:, 0], -2.0)
+    assert (
+        wrong.valid
+        and np.allclose(wrong.wind_enu_m_s, [2.0, 0, 0])
+        and np.allclose(wrong.history_enu_m_s[:, 0], -2.0)
+    )
     assert [s["effects"] for s in inj.summary()] == [1, 1]
 
 

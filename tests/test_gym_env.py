@@ -65,7 +65,9 @@ def test_batched_env_auto_resets_and_bootstraps():
         if k == 19:
             assert trunc.all() and np.all(env.k == 0)
             assert not np.allclose(final, obs)  # final observation of the old episode, obs of the new one
-    baseline = BatchedHoverEnv("wind-aware", 16, 5, residual=ResidualSpec(px4_rate_clip_rad_s=MAX_PX4_RATE_CLIP_RAD_S))
+    baseline = BatchedHoverEnv(
+        "wind-aware", 16, 5, residual=ResidualSpec(px4_rate_clip_rad_s=MAX_PX4_RATE_CLIP_RAD_S)
+    )
     clip_only = BatchedHoverEnv("wind-aware", 16, 5)
     zero = lambda o: np.zeros((len(o), 4))  # noqa: E731
     # the rate clip alone, with no residual, is worse than PX4: what the residual has to make up for

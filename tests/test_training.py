@@ -109,9 +109,18 @@ def test_a_nan_policy_is_refused_and_one_that_answers_nan_flies_on_the_baseline(
     # a policy that answers NaN in flight (an injected fault for the whole flight): the baseline flies
     rc = main(
         [
-            "fly", "--controller", "wind-unaware", "--json", "--log-dir", str(tmp_path / "logs"),
-            "--set", "mission.calm_time_s=1", "--set", "mission.gust_time_s=1",
-            "--inject-fault", "policy:garbage@0:2",
+            "fly",
+            "--controller",
+            "wind-unaware",
+            "--json",
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--set",
+            "mission.calm_time_s=1",
+            "--set",
+            "mission.gust_time_s=1",
+            "--inject-fault",
+            "policy:garbage@0:2",
         ]
     )
     assert rc == 0

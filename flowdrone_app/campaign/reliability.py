@@ -64,16 +64,27 @@ def _outcome(rec: dict[str, Any], result: dict[str, Any]) -> tuple[str, bool]:
     return "ok", False
 
 
-def _from_log(csv_path: Path, result: dict[str, Any], controller: str, fault: Fault | None, axis: np.ndarray,
-              setpoint: np.ndarray) -> dict[str, Any]:
+def _from_log(
+    csv_path: Path,
+    result: dict[str, Any],
+    controller: str,
+    fault: Fault | None,
+    axis: np.ndarray,
+    setpoint: np.ndarray,
+) -> dict[str, Any]:
     cols = read_log(csv_path)
     t = np.asarray(cols["t_s"], dtype=float)
     pos = np.column_stack([cols[f"pos_enu_{a}_m"] for a in "xyz"])
     fallback = np.asarray(cols["fallback"], dtype=float) == 1
     valid = np.asarray(cols["wind_est_valid"], dtype=float) == 1
     in_charge = np.asarray(cols["in_charge"], dtype=float)
-    out: dict[str, Any] = {"rows": len(t), "max_error_m": float("nan"), "ticks_to_fallback": None,
-                           "fallback_on_detection": None, "flyaway": False}
+    out: dict[str, Any] = {
+        "rows": len(t),
+        "max_error_m": float("nan"),
+        "ticks_to_fallback": None,
+        "fallback_on_detection": None,
+        "flyaway": False,
+    }
     if len(t) == 0:
         return out
     out["max_error_m"] = axis_metrics(pos, setpoint, axis).max_error_m
@@ -102,12 +113,23 @@ def _flight(out_dir: Path, spec: dict[str, Any]) -> FaultFlight:
     a = math.radians(float(spec.get("direction_deg", 0.0)))
     mission = ((meta or {}).get("config") or {}).get("mission") or {}
     setpoint = np.asarray(mission.get("setpoint_enu_m", [0.0, 0.0, 1.0]), dtype=float)
-    data: dict[str, Any] = {"rows": 0, "max_error_m": float("nan"), "ticks_to_fallback": None,
-                            "fallback_on_detection": None, "flyaway": False}
+    data: dict[str, Any] = {
+        "rows": 0,
+        "max_error_m": float("nan"),
+        "ticks_to_fallback": None,
+        "fallback_on_detection": None,
+        "flyaway": False,
+    }
     if log_path is not None and log_path.is_file():
         try:
-            data = _from_log(log_path, result, spec["controller"], fault,
-                             np.array([math.cos(a), math.sin(a), 0.0]), setpoint)
+            data = _from_log(
+                log_path,
+                result,
+                spec["controller"],
+                fault,
+                np.array([math.cos(a), math.sin(a), 0.0]),
+                setpoint,
+            )
         except (OSError, ValueError, KeyError) as exc:
             outcome, crashed = f"log unreadable: {exc}", True
     storage = result.get("storage") or (meta or {}).get("storage") or {}
@@ -148,10 +170,25 @@ def _cell(values: list[float]) -> str:
 def reliability_table(flights: list[FaultFlight]) -> tuple[list[str], list[list[str]]]:
     """One row per (fault, group): the columns of docs/RELIABILITY.md."""
     unfaulted = {(f.group, f.direction, f.seed): f.max_error_m for f in flights if f.fault_label == "fnone"}
-    base = {(f.direction, f.seed): f.max_error_m for f in flights
-            if f.fault_label == "fnone" and f.controller == "baseline" and f.group == "baseline"}
-    header = ["fault", "controller", "flights", "outcomes", "crashed", "flyaway", "ticks to fallback",
-              "fallback on detection", "max error (m)", "vs unfaulted (m)", "rows kept", "goal"]
+    base = {
+        (f.direction, f.seed): f.max_error_m
+        for f in flights
+        if f.fault_label == "fnone" and f.controller == "baseline" and f.group == "baseline"
+    }
+    header = [
+        "fault",
+        "controller",
+        "flights",
+        "outcomes",
+        "crashed",
+        "flyaway",
+        "ticks to fallback",
+        "fallback on detection",
+        "max error (m)",
+        "vs unfaulted (m)",
+        "rows kept",
+        "goal",
+    ]
     rows = []
     cells: dict[tuple[str, str], list[FaultFlight]] = {}
     for f in flights:
@@ -162,13 +199,17 @@ def reliability_table(flights: list[FaultFlight]) -> tuple[list[str], list[list[
             outcomes[m.outcome] = outcomes.get(m.outcome, 0) + 1
         ttf = [m.ticks_to_fallback for m in members if m.ticks_to_fallback is not None]
         fod = [m.fallback_on_detection for m in members if m.fallback_on_detection is not None]
-        deltas = [m.max_error_m - unfaulted.get((m.group, m.direction, m.seed), float("nan")) for m in members]
+        deltas = [
+            m.max_error_m - unfaulted.get((m.group, m.direction, m.seed), float("nan")) for m in members
+        ]
         kept = sum(m.rows for m in members)
         ticks = sum(m.ticks or m.rows for m in members)
         lost = any(m.logging_lost for m in members)
         bounds = [base.get((m.direction, m.seed), float("nan")) + GOAL_MARGIN_M for m in members]
         met = all(
-            not m.crashed and not m.flyaway and m.fallback_on_detection is not False
+            not m.crashed
+            and not m.flyaway
+            and m.fallback_on_detection is not False
             and (not math.isfinite(b) or (math.isfinite(m.max_error_m) and m.max_error_m <= b))
             for m, b in zip(members, bounds, strict=True)
         )
@@ -178,20 +219,22 @@ def reliability_table(flights: list[FaultFlight]) -> tuple[list[str], list[list[
             ttf_text = "n/a"
         else:
             ttf_text = (f"{min(ttf)}-{max(ttf)}" if min(ttf) != max(ttf) else str(ttf[0])) if ttf else "none"
-        rows.append([
-            fault,
-            group,
-            str(len(members)),
-            ", ".join(f"{k} x{v}" for k, v in outcomes.items()),
-            str(sum(m.crashed for m in members)),
-            str(sum(m.flyaway for m in members)),
-            ttf_text,
-            ("yes" if all(fod) else f"no ({fod.count(False)})") if fod else "-",
-            _cell([m.max_error_m for m in members]),
-            "-" if fault == "none" else _cell(deltas),
-            f"{kept}/{ticks}" + (" (logging lost)" if lost else ""),
-            "met" if met else "MISSED",
-        ])
+        rows.append(
+            [
+                fault,
+                group,
+                str(len(members)),
+                ", ".join(f"{k} x{v}" for k, v in outcomes.items()),
+                str(sum(m.crashed for m in members)),
+                str(sum(m.flyaway for m in members)),
+                ttf_text,
+                ("yes" if all(fod) else f"no ({fod.count(False)})") if fod else "-",
+                _cell([m.max_error_m for m in members]),
+                "-" if fault == "none" else _cell(deltas),
+                f"{kept}/{ticks}" + (" (logging lost)" if lost else ""),
+                "met" if met else "MISSED",
+            ]
+        )
     return header, rows
 
 

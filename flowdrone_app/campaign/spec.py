@@ -110,7 +110,9 @@ class CampaignSpec(_Strict):
     seeds: SeedsField
     directions_deg: list[float] | None = Field(None, min_length=1)
     faults: list[str] | None = Field(
-        None, min_length=1, description='injected faults, each flown by every group: "none" or TARGET:TYPE@T:S'
+        None,
+        min_length=1,
+        description='injected faults, each flown by every group: "none" or TARGET:TYPE@T:S',
     )
     config: list[str] = Field(default_factory=list)
     overrides: list[str] = Field(default_factory=list)

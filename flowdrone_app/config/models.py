@@ -25,7 +25,9 @@ Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 def In(lo: float, hi: float, *, open_lo: bool = False, open_hi: bool = False) -> Any:
     """A float in [lo, hi] (or open at either end): ``Annotated[float, In(0, 2)]``."""
     return Field(
-        gt=lo if open_lo else None, ge=None if open_lo else lo, lt=hi if open_hi else None,
+        gt=lo if open_lo else None,
+        ge=None if open_lo else lo,
+        lt=hi if open_hi else None,
         le=None if open_hi else hi,
     )
 
@@ -65,9 +67,9 @@ class VehicleConfig(_Strict):
     mass_kg: Annotated[float, In(0.1, 30.0)] = Field(
         1.8, description="authors' controller config (their URDF says 1.21 kg)"
     )
-    inertia_kg_m2: Annotated[list[Annotated[float, In(0.0, 10.0, open_lo=True)]], Field(
-        min_length=3, max_length=3
-    )] = Field(default_factory=lambda: [0.020, 0.020, 0.038])
+    inertia_kg_m2: Annotated[
+        list[Annotated[float, In(0.0, 10.0, open_lo=True)]], Field(min_length=3, max_length=3)
+    ] = Field(default_factory=lambda: [0.020, 0.020, 0.038])
     arm_length_m: Annotated[float, In(0.02, 2.0)] = Field(
         0.25, description="centre to motor, 500 mm wheelbase / 2"
     )
@@ -258,9 +260,9 @@ class MissionConfig(_Strict):
     """The paper's 30 s hover-gust protocol."""
 
     name: Literal["hover-gust"] = "hover-gust"
-    setpoint_enu_m: Annotated[list[Annotated[float, In(-1000.0, 1000.0)]], Field(
-        min_length=3, max_length=3
-    )] = Field(default_factory=lambda: [0.0, 0.0, 1.0], description="m ENU from home; z above home")
+    setpoint_enu_m: Annotated[
+        list[Annotated[float, In(-1000.0, 1000.0)]], Field(min_length=3, max_length=3)
+    ] = Field(default_factory=lambda: [0.0, 0.0, 1.0], description="m ENU from home; z above home")
     setpoint_yaw_rad: Annotated[float, In(-2 * math.pi, 2 * math.pi)] = 0.0
     calm_time_s: Annotated[float, In(0.0, 600.0)] = 12.0
     gust_time_s: Annotated[float, In(0.0, 600.0)] = 18.0

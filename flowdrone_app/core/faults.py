@@ -86,8 +86,7 @@ class Fault:
             raise FaultSpecError(usage)
         if kind not in TARGET_TYPES[target]:
             raise FaultSpecError(
-                f"--inject-fault {text!r}: {target} fails as {', '.join(TARGET_TYPES[target])}; "
-                f"not {kind!r}"
+                f"--inject-fault {text!r}: {target} fails as {', '.join(TARGET_TYPES[target])}; not {kind!r}"
             )
         at_text, colon, for_text = when.partition(":")
         try:
@@ -98,12 +97,16 @@ class Fault:
             raise FaultSpecError(usage)
         if not 0.0 <= at_s <= MAX_FAULT_S or not 0.0 < for_s <= MAX_FAULT_S:
             raise FaultSpecError(
-                f"--inject-fault {text!r}: T must be in [0, {MAX_FAULT_S:g}] s and S in (0, {MAX_FAULT_S:g}] s"
+                f"--inject-fault {text!r}: T must be in [0, {MAX_FAULT_S:g}] s "
+                f"and S in (0, {MAX_FAULT_S:g}] s"
             )
         return cls(target, kind, at_s, for_s)
 
 
 def faults_for(faults: tuple[Fault, ...] | list[Fault], *targets: str) -> tuple[Fault, ...]:
     """The faults aimed at any of ``targets`` (a prefix ``mast`` matches every channel)."""
-    return tuple(f for f in faults if any(f.target == t or (t == "mast" and f.target.startswith("mast"))
-                                          for t in targets))
+    return tuple(
+        f
+        for f in faults
+        if any(f.target == t or (t == "mast" and f.target.startswith("mast")) for t in targets)
+    )

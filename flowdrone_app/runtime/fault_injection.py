@@ -25,6 +25,7 @@ from flowdrone_app.core.types import WindEstimate
 
 WRONG_OFFSET_V = 0.3
 SLOW_TIME_CONSTANT_S = 0.2
+SLOW_ALPHA = 1.0 - math.exp(-1.0 / (SAMPLE_RATE_HZ * SLOW_TIME_CONSTANT_S))  # per-sample low-pass step
 DELAY_S = 0.1
 INTERMITTENT_BURST_S = 0.05
 GARBAGE_RANGE_V = (0.0, 5.0)
@@ -36,7 +37,9 @@ ESTIMATOR_WRONG_M_S = 3.0
 class FaultInjector:
     """The faults of one flight and the mission time they are measured against."""
 
-    def __init__(self, faults: tuple[Fault, ...], rng: np.random.Generator, gust_axis_enu: np.ndarray) -> None:
+    def __init__(
+        self, faults: tuple[Fault, ...], rng: np.random.Generator, gust_axis_enu: np.ndarray
+    ) -> None:
         self.faults = faults
         self.rng = rng
         self.gust_axis_enu = np.asarray(gust_axis_enu, dtype=float)
@@ -134,42 +137,39 @@ class FaultyDaq:
     def _channels(self, block: DaqBlock) -> np.ndarray:
         raw = np.array(block.volts, dtype=float)
         out = raw.copy()
-        dt = 1.0 / SAMPLE_RATE_HZ
-        alpha = 1.0 - math.exp(-dt / SLOW_TIME_CONSTANT_S)
         for i in range(block.n):
             t = float(block.t_s[i])
             self._history.append(raw[i])
-            for f in self._channel_faults:
-                if not f.active(t):
-                    continue
+            faulted = [f for f in self._channel_faults if f.active(t)]
+            for f in faulted:
                 self.injector.first_active_t_s.setdefault(f.text, round(t, 3))
                 self.injector.note(f)
-                chans = range(N_CHANNELS) if f.channel is None else (f.channel,)
-                for c in chans:
-                    if f.kind == "off":
-                        out[i, c] = 0.0
-                    elif f.kind == "stuck":
-                        out[i, c] = self._held[c] if np.isfinite(self._held[c]) else raw[i, c]
-                    elif f.kind == "garbage":
-                        out[i, c] = self.injector.rng.uniform(*GARBAGE_RANGE_V)
-                    elif f.kind == "wrong":
-                        out[i, c] = raw[i, c] + WRONG_OFFSET_V
-                    elif f.kind == "slow":
-                        prev = self._slow[c] if np.isfinite(self._slow[c]) else raw[i, c]
-                        out[i, c] = prev + alpha * (raw[i, c] - prev)
-                    elif f.kind == "delayed":
-                        out[i, c] = self._history[0][c]
-                    elif f.kind == "intermittent":
-                        if int((t - f.at_s) / INTERMITTENT_BURST_S) % 2 == 0:
-                            out[i, c] = np.nan
-            faulted = [f for f in self._channel_faults if f.active(t)]
-            for c in range(N_CHANNELS):
+                for c in range(N_CHANNELS) if f.channel is None else (f.channel,):
+                    out[i, c] = self._sample(f, t, c, float(raw[i, c]))
+            for c in range(N_CHANNELS):  # what stuck and slow hold on to
                 if not any(f.channel in (None, c) for f in faulted):
-                    self._held[c] = raw[i, c]
-                    self._slow[c] = raw[i, c]
+                    self._held[c] = self._slow[c] = raw[i, c]
                 elif any(f.kind == "slow" and f.channel in (None, c) for f in faulted):
                     self._slow[c] = out[i, c]
         return out
+
+    def _sample(self, f: Fault, t: float, c: int, raw: float) -> float:
+        """Channel ``c``'s sample at ``t`` under fault ``f`` (``raw``: what the sensor gave)."""
+        if f.kind == "off":
+            return 0.0
+        if f.kind == "stuck":
+            return float(self._held[c]) if np.isfinite(self._held[c]) else raw
+        if f.kind == "garbage":
+            return float(self.injector.rng.uniform(*GARBAGE_RANGE_V))
+        if f.kind == "wrong":
+            return raw + WRONG_OFFSET_V
+        if f.kind == "slow":
+            prev = float(self._slow[c]) if np.isfinite(self._slow[c]) else raw
+            return prev + SLOW_ALPHA * (raw - prev)
+        if f.kind == "delayed":
+            return float(self._history[0][c])
+        # intermittent: NaN in alternate bursts
+        return math.nan if int((t - f.at_s) / INTERMITTENT_BURST_S) % 2 == 0 else raw
 
     def _blocks(self, block: DaqBlock) -> DaqBlock:
         self._ticks += 1

@@ -19,7 +19,7 @@ import numpy as np
 
 from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.core.controllers import ControlOutput, FlightController
-from flowdrone_app.core.envelope import INSIDE, FlightEnvelope
+from flowdrone_app.core.envelope import INSIDE, EnvelopeVerdict, FlightEnvelope
 from flowdrone_app.core.metrics import AxisMetrics, axis_metrics
 from flowdrone_app.core.safety import CommandLimits, limit_command
 from flowdrone_app.core.types import (
@@ -133,10 +133,11 @@ class FlightResult:
 
     @property
     def outcome(self) -> str:
-        """"ok", or why the flight is not a success (it left the flight envelope, or was ended)."""
+        """ "ok", or why the flight is not a success (it left the flight envelope, or was ended)."""
         env = self.envelope or {}
         if env.get("terminated"):
-            return f"ended by the flight envelope at t = {env['events'][-1]['t_s']:.2f} s: {env['terminated']}"
+            t_end = env["events"][-1]["t_s"]
+            return f"ended by the flight envelope at t = {t_end:.2f} s: {env['terminated']}"
         if env.get("left"):
             return (
                 f"left the flight envelope at t = {env['first_left_at_s']:.2f} s ({env['first_reason']}); "
@@ -175,6 +176,71 @@ def axis_label(axis_enu: np.ndarray) -> str:
     return "x" if abs(deg) < 1e-9 else f"gust axis ({deg:.0f} deg from +X)"
 
 
+def _check_envelope(
+    envelope: FlightEnvelope | None,
+    controller: FlightController,
+    stats: LoopStats,
+    t_s: float,
+    state: VehicleState,
+    setpoint: PositionSetpoint,
+) -> EnvelopeVerdict:
+    """The envelope first: a controller that left it has handed back before it computes this tick."""
+    if envelope is None:
+        return INSIDE
+    verdict = envelope.check(t_s, state, setpoint)
+    if verdict.outside:
+        controller.hand_back(verdict.outside)
+    if verdict.terminate:
+        stats.envelope_state = f"ENDED: {verdict.terminate}"
+    elif verdict.outside:
+        stats.envelope_state = f"OUTSIDE: {verdict.outside}"
+    elif envelope.left:
+        stats.envelope_state = (
+            f"left at t = {envelope.first_left_t_s:.2f} s ({envelope.first_left}); inside now"
+        )
+    return verdict
+
+
+async def _sense(
+    vehicle: VehicleBackend,
+    sensing: SensingPipeline | None,
+    injector: FaultInjector | None,
+    state: VehicleState,
+) -> tuple[WindEstimate, WindEstimate | None]:
+    """(the controllers' wind, the simulator's true wind or None)."""
+    wind_true = vehicle.true_wind()
+    if sensing is not None:
+        wind = await sensing.tick(state)
+    else:
+        wind = wind_true if wind_true is not None else NO_WIND_ESTIMATE
+    if injector is not None:
+        wind = injector.wind(wind)
+    return wind, wind_true
+
+
+def _on_time(
+    clock: Clock, deadline_s: float, stats: LoopStats, overrun_margin_s: float, watchdog: LoopWatchdog | None
+) -> None:
+    """The tick has woken: kick the watchdog (or stop, if it tripped meanwhile) and note how late."""
+    if watchdog is not None:
+        if watchdog.tripped:
+            raise LoopStalled(f"{watchdog.tripped}; offboard stopped (Hold) and landing")
+        watchdog.kick()
+    if not clock.virtual:
+        late_s = clock.now() - deadline_s
+        stats.late_us.append(late_s * 1e6)
+        stats.overruns += late_s > overrun_margin_s
+
+
+async def _end_by_envelope(vehicle: VehicleBackend, watchdog: LoopWatchdog | None, reason: str) -> None:
+    """Hold, then Land (a real vehicle); the app commands nothing more."""
+    if watchdog is not None:
+        watchdog.stop()
+    await asyncio.get_running_loop().run_in_executor(
+        None, vehicle.emergency_stop, f"flight envelope: {reason}"
+    )
+
+
 async def _control_loop(
     *,
     vehicle: VehicleBackend,
@@ -209,14 +275,7 @@ async def _control_loop(
     for k in range(n_ticks):
         t_s = k * dt_s
         await clock.sleep_until(t0 + t_s)
-        if watchdog is not None:
-            if watchdog.tripped:
-                raise LoopStalled(f"{watchdog.tripped}; offboard stopped (Hold) and landing")
-            watchdog.kick()
-        if not clock.virtual:
-            late_s = clock.now() - (t0 + t_s)
-            stats.late_us.append(late_s * 1e6)
-            stats.overruns += late_s > overrun_margin_s
+        _on_time(clock, t0 + t_s, stats, overrun_margin_s, watchdog)
         if fault is not None and t_s >= fault.at_s:
             time.sleep(fault.for_s)  # the injected hang: blocks the event loop, as a real one would
             fault = None
@@ -225,25 +284,8 @@ async def _control_loop(
             injector.t_s = t_s
         state = await vehicle.read_state()
         setpoint = mission.setpoint(t_s)
-        wind_true = vehicle.true_wind()
-        if sensing is not None:
-            wind = await sensing.tick(state)
-        else:
-            wind = wind_true if wind_true is not None else NO_WIND_ESTIMATE
-        if injector is not None:
-            wind = injector.wind(wind)
-        # the envelope first: a controller that left it has handed back before it computes this tick
-        verdict = envelope.check(t_s, state, setpoint) if envelope is not None else INSIDE
-        if verdict.outside:
-            controller.hand_back(verdict.outside)
-        if envelope is not None and envelope.left:
-            stats.envelope_state = (
-                f"ENDED: {verdict.terminate}" if verdict.terminate
-                else f"OUTSIDE: {verdict.outside}" if verdict.outside
-                else f"left at t = {envelope.first_left_t_s:.2f} s ({envelope.first_left}); inside now"
-            )
-        elif verdict.terminate:
-            stats.envelope_state = f"ENDED: {verdict.terminate}"
+        wind, wind_true = await _sense(vehicle, sensing, injector, state)
+        verdict = _check_envelope(envelope, controller, stats, t_s, state, setpoint)
         out = controller.step(state, setpoint, wind, dt_s)
         command, limit_reason = limit_command(out.command, limits)
         if not verdict.terminate:
@@ -271,12 +313,8 @@ async def _control_loop(
         )
         if on_tick is not None:
             on_tick(t_s, state, setpoint, out, command, wind, wind_true, stats)
-        if verdict.terminate:  # Hold, then Land (a real vehicle); the app commands nothing more
-            if watchdog is not None:
-                watchdog.stop()
-            await asyncio.get_running_loop().run_in_executor(
-                None, vehicle.emergency_stop, f"flight envelope: {verdict.terminate}"
-            )
+        if verdict.terminate:
+            await _end_by_envelope(vehicle, watchdog, verdict.terminate)
             return t_s + dt_s
     if watchdog is not None:
         watchdog.stop()

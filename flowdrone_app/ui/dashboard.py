@@ -227,8 +227,11 @@ def _envelope_banner(s: TelemetrySnapshot) -> Box | None:
     text = Text(f"FLIGHT ENVELOPE: {s.envelope_state}")
     if ended:
         text.append("\nthe app stopped commanding: Hold, then Land")
-    return Box(text, style="bold white on red" if ended or "OUTSIDE" in s.envelope_state else "bold yellow",
-               border_style="red")
+    return Box(
+        text,
+        style="bold white on red" if ended or "OUTSIDE" in s.envelope_state else "bold yellow",
+        border_style="red",
+    )
 
 
 def _position(s: TelemetrySnapshot) -> Box:
