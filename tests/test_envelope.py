@@ -194,3 +194,17 @@ def test_the_table_says_when_a_flight_is_not_a_success(tmp_path, capsys, hostile
         ]
     )
     assert rc == 1 and "FLIGHT NOT A SUCCESS: left the flight envelope" in capsys.readouterr().out
+
+
+def test_a_flight_in_and_out_many_times_still_says_when_it_ended(env):
+    out = state(pos=(3.0, 0.0, 1.0))
+    t = 0.0
+    for _ in range(40):  # 80 events: more than the sidecar keeps
+        env.check(t, out, SP)
+        env.check(t + 0.025, state(), SP)
+        t += 0.05
+    env.check(t, out, SP)
+    assert env.check(t + 5.0, out, SP).terminate
+    s = env.summary()
+    assert len(s["events"]) == FlightEnvelope.MAX_EVENTS
+    assert s["terminated_at_s"] == pytest.approx(t + 5.0) and s["terminated"].startswith("FDE_RECOVER_T")

@@ -99,6 +99,7 @@ class FlightEnvelope:
     first_left_t_s: float | None = None
     ticks_outside: int = 0
     terminated: str = ""
+    terminated_t_s: float | None = None
     _outside_since: float | None = None
     _roll_since: float | None = None
     _pitch_since: float | None = None
@@ -108,6 +109,7 @@ class FlightEnvelope:
     def reset(self) -> None:
         self.events.clear()
         self.first_left, self.first_left_t_s, self.ticks_outside, self.terminated = "", None, 0, ""
+        self.terminated_t_s = None
         self._outside_since = self._roll_since = self._pitch_since = None
 
     @property
@@ -119,7 +121,7 @@ class FlightEnvelope:
             self.events.append({"t_s": round(t_s, 3), "kind": kind, "text": text})
 
     def _terminate(self, t_s: float, reason: str) -> EnvelopeVerdict:
-        self.terminated = reason
+        self.terminated, self.terminated_t_s = reason, t_s
         self._event(t_s, "envelope-terminate", reason)
         return EnvelopeVerdict(outside=reason, terminate=reason)
 
@@ -223,6 +225,7 @@ class FlightEnvelope:
             "first_reason": self.first_left or None,
             "ticks_outside": self.ticks_outside,
             "terminated": self.terminated or None,
+            "terminated_at_s": self.terminated_t_s,
             "events": list(self.events),
         }
 

@@ -136,8 +136,7 @@ class FlightResult:
         """ "ok", or why the flight is not a success (it left the flight envelope, or was ended)."""
         env = self.envelope or {}
         if env.get("terminated"):
-            t_end = env["events"][-1]["t_s"]
-            return f"ended by the flight envelope at t = {t_end:.2f} s: {env['terminated']}"
+            return f"ended by the flight envelope at t = {env['terminated_at_s']:.2f} s: {env['terminated']}"
         if env.get("left"):
             return (
                 f"left the flight envelope at t = {env['first_left_at_s']:.2f} s ({env['first_reason']}); "
