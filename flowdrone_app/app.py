@@ -417,6 +417,12 @@ async def fly(
             )
         result.wall_time_s = time.perf_counter() - t0
         result.vehicle_events = list(getattr(vehicle, "events", []))  # with what leaving the vehicle did
+        for f in result.faults or []:  # the link's faults act in the vehicle, which counts them
+            if f["target"] == "link":
+                f["effects"] = getattr(vehicle, "setpoints_dropped", 0) + getattr(
+                    vehicle, "setpoints_delayed", 0
+                )
+                f["first_active_t_s"] = f["at_s"] if result.sim_time_s > f["at_s"] else None
         await _end_telemetry(hub, dashboard)
     except (KeyboardInterrupt, asyncio.CancelledError):
         await _end_telemetry(hub, dashboard)

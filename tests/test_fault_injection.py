@@ -234,7 +234,7 @@ def test_the_wind_aware_controller_survives_each_fault(tmp_path, capsys, fault):
     if fault.startswith("policy") and not fault.startswith("policy:slow"):
         k = int(np.searchsorted(t, 4.0))
         assert in_charge[k + 1] != 2  # a broken policy flies one tick at most
-    assert res["faults"][0]["effects"] > 0 or fault.startswith("link")
+    assert res["faults"][0]["effects"] > 0
 
 
 def test_a_long_link_loss_hands_the_vehicle_to_px4s_failsafe(tmp_path, capsys):
