@@ -45,3 +45,18 @@ def fly_closed_loop(cfg, *, pos, quat=None, seconds=5.0, wind=None, controller=N
             tilts.append(tilt_rad(st.quat_enu_flu))
         final = sim.state()
     return np.array(ts), np.array(ps), np.array(tilts), final
+
+
+def write_hostile_policy(out_dir, controller: str = "wind-aware"):
+    """The shipped ``controller`` policy with its roll output biased to saturation: finite weights that
+    load, flying away at the residual's full 0.3 rad/s, which the clipped PX4 (0.1 rad/s) cannot counter."""
+    import shutil
+
+    from flowdrone_app.models.policy import shipped_policy_dir
+
+    shutil.copytree(shipped_policy_dir(controller), out_dir)
+    z = dict(np.load(out_dir / "policy.npz"))
+    last = max(int(k[1:]) for k in z if k.startswith("b"))
+    z[f"b{last}"] = z[f"b{last}"] + np.array([50.0, 0.0, 0.0, 0.0])
+    np.savez(out_dir / "policy.npz", **z)
+    return out_dir

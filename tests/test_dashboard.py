@@ -284,19 +284,13 @@ def test_the_envelope_banner_says_what_happened(flight_snapshots):
 
 def test_the_snapshot_carries_the_envelope_state_from_the_flight(tmp_path, monkeypatch):
     """A flight the envelope sees leave: the telemetry (what the dashboard and the page show) says so."""
-    import shutil
+    from conftest import write_hostile_policy
 
     from flowdrone_app.app import FlightRequest, TelemetryOptions, fly_sync
     from flowdrone_app.config import load_config
-    from flowdrone_app.models.policy import shipped_policy_dir
     from flowdrone_app.runtime.telemetry import TelemetryHub
 
-    hostile = tmp_path / "hostile"
-    shutil.copytree(shipped_policy_dir("wind-unaware"), hostile)
-    z = dict(np.load(hostile / "policy.npz"))
-    last = max(int(k[1:]) for k in z if k.startswith("b"))
-    z[f"b{last}"] = z[f"b{last}"] + np.array([50.0, 0.0, 0.0, 0.0])
-    np.savez(hostile / "policy.npz", **z)
+    hostile = write_hostile_policy(tmp_path / "hostile", "wind-unaware")
     seen: list[str] = []
     real_publish = TelemetryHub.publish
 

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import write_hostile_policy
 
 from flowdrone_app.app import build_envelope
 from flowdrone_app.cli import main
@@ -22,7 +22,6 @@ from flowdrone_app.config import load_config
 from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope, roll_pitch_tilt
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
-from flowdrone_app.models.policy import shipped_policy_dir
 from flowdrone_app.runtime.flight_log import read_log
 
 SP = PositionSetpoint(np.array([0.0, 0.0, 1.0]))
@@ -130,15 +129,7 @@ def _fly(tmp_path: Path, capsys, *args: str) -> tuple[int, dict]:
 
 @pytest.fixture
 def hostile_policy(tmp_path) -> Path:
-    """The shipped wind-aware policy with its roll output biased to saturation: finite, loadable, and
-    flying away at the residual's full 0.3 rad/s, which the clipped PX4 (0.1 rad/s) cannot counter."""
-    out = tmp_path / "hostile"
-    shutil.copytree(shipped_policy_dir("wind-aware"), out)
-    z = dict(np.load(out / "policy.npz"))
-    last = max(int(k[1:]) for k in z if k.startswith("b"))
-    z[f"b{last}"] = z[f"b{last}"] + np.array([50.0, 0.0, 0.0, 0.0])
-    np.savez(out / "policy.npz", **z)
-    return out
+    return write_hostile_policy(tmp_path / "hostile", "wind-aware")
 
 
 def test_a_hostile_policy_is_handed_back_on_the_tick_it_leaves(tmp_path, capsys, hostile_policy):

@@ -364,16 +364,9 @@ def test_a_flight_the_envelope_ends_is_held_then_landed(tmp_path):
     handed back to the baseline, which here gets only FDE_RECOVER_T = 0.5 s to be back inside: too
     little, so the app puts the vehicle in Hold, then Land, waits for the ground, and reports the flight
     as not a success."""
-    import shutil
+    from conftest import write_hostile_policy
 
-    from flowdrone_app.models.policy import shipped_policy_dir
-
-    hostile = tmp_path / "hostile"
-    shutil.copytree(shipped_policy_dir("wind-unaware"), hostile)
-    z = dict(np.load(hostile / "policy.npz"))
-    last = max(int(k[1:]) for k in z if k.startswith("b"))
-    z[f"b{last}"] = z[f"b{last}"] + np.array([50.0, 0.0, 0.0, 0.0])
-    np.savez(hostile / "policy.npz", **z)
+    hostile = write_hostile_policy(tmp_path / "hostile", "wind-unaware")
     mission = ["mission.calm_time_s=12", "mission.gust_time_s=0"]
     app_cfg = load_config([], [*mission, "envelope.FDE_RECOVER_T=0.5"])
     with vehicle_process(overrides=mission) as v:
