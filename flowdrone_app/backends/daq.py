@@ -31,6 +31,7 @@ from typing import Any, BinaryIO, Protocol, Self
 import numpy as np
 from numpy.lib import format as npformat
 
+from flowdrone_app.core.storage import DiskRecord
 from flowdrone_app.runtime.clock import Clock
 
 N_CHANNELS = 5
@@ -100,11 +101,7 @@ class DaqRecorder:
         self._buf: list[np.ndarray] = []
         self._buf_rows = 0
         self._lock = threading.Lock()  # append and flush may run in different threads
-        self._last_t: float | None = None
-        self._stopped = False
-        self._stop_reason: str | None = None
-        self._stop_errno: str | None = None
-        self._stop_t: float | None = None
+        self._disk = DiskRecord("DAQ recording", str(path))
         try:
             self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
             self._write_header()
@@ -134,7 +131,7 @@ class DaqRecorder:
     def append(self, block: DaqBlock) -> None:
         if block.n == 0:
             return
-        if self._stopped:
+        if self._disk.stopped:
             self._lost_in_append += block.n
             return
         rows = np.empty((block.n, len(RECORD_COLUMNS)), dtype="<f8")
@@ -155,7 +152,7 @@ class DaqRecorder:
                 return
             rows = np.concatenate(self._buf) if len(self._buf) > 1 else self._buf[0]
             self._buf, self._buf_rows = [], 0
-            if self._stopped or self._fd is None:
+            if self._disk.stopped or self._fd is None:
                 self._lost_in_flush += len(rows)
                 return
             data = rows.tobytes()
@@ -173,17 +170,17 @@ class DaqRecorder:
                 self.rows += complete
                 self._lost_in_flush += len(rows) - complete
                 if complete:
-                    self._last_t = float(rows[complete - 1, 0])
-                self._stop_t = float(rows[complete, 0])
+                    self._disk.last_t = float(rows[complete - 1, 0])
+                self._disk.stop_t = float(rows[complete, 0])
                 self._stop(exc, suffix=extra)
                 self._header_best_effort()
                 return
             self.rows += len(rows)
-            self._last_t = float(rows[-1, 0])
+            self._disk.last_t = float(rows[-1, 0])
             try:
                 self._write_header()
             except OSError as exc:
-                self._stop_t = float(rows[-1, 0])
+                self._disk.stop_t = float(rows[-1, 0])
                 self._stop(exc, "cannot update the header: ")
 
     def _header_best_effort(self) -> None:
@@ -192,20 +189,10 @@ class DaqRecorder:
         try:
             self._write_header()
         except OSError as exc:
-            self._stop_reason = f"{self._stop_reason}; the header could not be updated: {exc.strerror}"
+            self._disk.reason = f"{self._disk.reason}; the header could not be updated: {exc.strerror}"
 
     def _stop(self, exc: OSError, prefix: str = "", suffix: str = "") -> None:
-        self._stopped = True
-        self._stop_reason = prefix + (exc.strerror or str(exc)) + suffix
-        self._stop_errno = errno.errorcode.get(exc.errno or 0)
-        at = self._stop_t if self._stop_t is not None else self._last_t
-        log.error(
-            "DAQ recording %s: recording stopped at t = %s s: %s; the flight goes on, %d samples in the file",
-            self.path,
-            "?" if at is None else f"{at:.2f}",
-            self._stop_reason,
-            self.rows,
-        )
+        log.error("%s, %d samples in the file", self._disk.stop(exc, prefix, suffix), self.rows)
 
     @property
     def rows_lost(self) -> int:
@@ -217,18 +204,7 @@ class DaqRecorder:
         """What reached the disk, with the keys of ``FlightLog.storage`` (rows are samples): ``ok``,
         ``reason``, ``errno``, ``logging_stopped_at_t_s`` (mission time of the first sample lost),
         ``last_logged_t_s``, ``rows_written`` (in the file, and in its header), ``rows_lost``."""
-        at = None
-        if self._stopped:
-            at = self._stop_t if self._stop_t is not None else self._last_t
-        return {
-            "ok": not self._stopped,
-            "reason": self._stop_reason,
-            "errno": self._stop_errno,
-            "logging_stopped_at_t_s": at,
-            "last_logged_t_s": self._last_t,
-            "rows_written": self.rows,
-            "rows_lost": self.rows_lost,
-        }
+        return self._disk.status(self.rows, self.rows_lost)
 
     def close(self) -> None:
         """Write what is buffered and close; never raises for the disk."""
@@ -240,7 +216,7 @@ class DaqRecorder:
         try:
             os.close(fd)
         except OSError as exc:
-            if not self._stopped:
+            if not self._disk.stopped:
                 self._stop(exc, "closing: ")
 
 

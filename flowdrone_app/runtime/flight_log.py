@@ -30,6 +30,7 @@ from typing import Any
 
 from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.core.controllers import ControlOutput
+from flowdrone_app.core.storage import DiskRecord
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
 
 FORMAT_VERSION = 1
@@ -232,15 +233,14 @@ class FlightLog:
     rows_written: int = 0
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _offset: int = 0  # the end of the last complete row in the CSV
-    _last_t: float | None = None  # mission time of the last row in the CSV
-    _stopped: bool = False  # set once by the writer: from then on rows are only counted
-    _stop_reason: str | None = None
-    _stop_errno: str | None = None
-    _stop_t: float | None = None  # mission time of the first row that did not reach the file
+    _disk: DiskRecord = field(init=False)  # what reached the disk (set once by the writer when it stops)
     _lost_in_write: int = 0  # rows lost by the writer (under the lock; maybe in the worker thread)
     _lost_in_append: int = 0  # rows lost after the stop (the event loop's thread only)
     _sidecar_state: str = "reserved"
     _closed: bool = False
+
+    def __post_init__(self) -> None:
+        self._disk = DiskRecord("flight log", str(self.csv_path))
 
     @classmethod
     def create(cls, log_dir: Path, stem: str, meta: dict[str, Any]) -> FlightLog:
@@ -295,7 +295,7 @@ class FlightLog:
         the row is only counted."""
         if len(row) != _N_COLUMNS:
             raise ValueError(f"log row has {len(row)} values, the layout has {len(COLUMN_NAMES)}")
-        if self._stopped:
+        if self._disk.stopped:
             self._lost_in_append += 1
             return
         assert self._pending is not None, "FlightLog used before create() or after close()"
@@ -316,7 +316,7 @@ class FlightLog:
         if self._fd is None or not self._pending:
             return []
         rows, self._pending = self._pending, []
-        if self._stopped:
+        if self._disk.stopped:
             self._lost_in_append += len(rows)
             return []
         return rows
@@ -325,10 +325,10 @@ class FlightLog:
         if not rows:
             return
         with self._lock:  # rows reach the file in the order they were taken
-            if self._stopped or self._fd is None:
+            if self._disk.stopped or self._fd is None:
                 self._lost_in_write += len(rows)
-                if self._stop_t is None:
-                    self._stop_t = float(rows[0][0])
+                if self._disk.stop_t is None:
+                    self._disk.stop_t = float(rows[0][0])
                 return
             data = "".join(_ROW_FORMAT % tuple(row) for row in rows).encode()
             written = 0
@@ -349,28 +349,18 @@ class FlightLog:
                 self._offset += keep
                 self.rows_written += complete
                 if complete:
-                    self._last_t = float(rows[complete - 1][0])
+                    self._disk.last_t = float(rows[complete - 1][0])
                 self._lost_in_write += len(rows) - complete
                 if complete < len(rows):
-                    self._stop_t = float(rows[complete][0])
+                    self._disk.stop_t = float(rows[complete][0])
                 self._stop(exc, cut)
                 return
             self._offset += len(data)
             self.rows_written += len(rows)
-            self._last_t = float(rows[-1][0])
+            self._disk.last_t = float(rows[-1][0])
 
     def _stop(self, exc: OSError, extra: str = "") -> None:
-        self._stop_reason = (exc.strerror or str(exc)) + extra
-        self._stop_errno = errno.errorcode.get(exc.errno or 0)
-        self._stopped = True
-        at = self._stop_t if self._stop_t is not None else self._last_t
-        _logger.error(
-            "flight log %s: logging stopped at t = %s s: %s; the flight goes on, %d rows are in the file",
-            self.csv_path,
-            "?" if at is None else f"{at:.2f}",
-            self._stop_reason,
-            self.rows_written,
-        )
+        _logger.error("%s, %d rows are in the file", self._disk.stop(exc, suffix=extra), self.rows_written)
 
     @property
     def rows_lost(self) -> int:
@@ -384,20 +374,10 @@ class FlightLog:
         logged when no row was lost yet), ``last_logged_t_s``, ``rows_written``, ``rows_lost`` and
         ``sidecar``: "reserved" (flight not ended), "written", "rewritten in place" (the disk was full) or
         "not written: ..."."""
-        stopped = self._stop_reason is not None
-        at = None
-        if stopped:
-            at = self._stop_t if self._stop_t is not None else self._last_t
-        return {
-            "ok": not stopped and not self._sidecar_state.startswith("not written"),
-            "reason": self._stop_reason,
-            "errno": self._stop_errno,
-            "logging_stopped_at_t_s": at,
-            "last_logged_t_s": self._last_t,
-            "rows_written": self.rows_written,
-            "rows_lost": self.rows_lost,
-            "sidecar": self._sidecar_state,
-        }
+        status = self._disk.status(self.rows_written, self.rows_lost)
+        status["ok"] = status["ok"] and not self._sidecar_state.startswith("not written")
+        status["sidecar"] = self._sidecar_state
+        return status
 
     def close(self, result: dict[str, Any] | None = None) -> None:
         """Write what is pending, close the CSV and write the sidecar with ``result`` and :attr:`storage`.
@@ -410,7 +390,7 @@ class FlightLog:
             try:
                 os.close(self._fd)
             except OSError as exc:  # e.g. a delayed write error reported at close (NFS)
-                if not self._stopped:
+                if not self._disk.stopped:
                     self._stop(exc)
             self._fd = None
         if result is not None:
