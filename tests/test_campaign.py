@@ -390,6 +390,36 @@ def test_a_failing_flight_is_recorded_and_the_campaign_goes_on(tmp_path: Path) -
     assert "broken_d000_s01" in (report.report_dir / "report.html").read_text()
 
 
+def test_a_fault_campaign_flies_each_fault_and_writes_the_reliability_table(tmp_path: Path) -> None:
+    spec = SHORT.replace("seeds = [1, 2]", "seeds = [1]") + (
+        'faults = ["none", "policy:off@1.5:1", "mast2:stuck@1.2:1"]\n'
+    )
+    path = _write(tmp_path / "faults.toml", spec)
+    campaign = load_campaign(path)
+    ids = [f.id for f in campaign.flights]
+    assert ids[:3] == [
+        "wind-aware_d000_fnone_s01",
+        "wind-aware_d000_fpolicy-off_s01",
+        "wind-aware_d000_fmast2-stuck_s01",
+    ]
+    assert campaign.flights[1].faults == ("policy:off@1.5:1",) and campaign.flights[0].faults == ()
+    out = tmp_path / "run"
+    assert cmd_campaign(_parse(["campaign", str(path), "--out", str(out), "--json"])) == 0
+    report = build_report(out)
+    # the table and figures are of the unfaulted flights
+    assert sorted(f.id for f in report.flights) == ["baseline_d000_fnone_s01", "wind-aware_d000_fnone_s01"]
+    table = (report.report_dir / "reliability.md").read_text()
+    rows = {tuple(c.strip() for c in line.split("|")[1:3]): line for line in table.splitlines()[2:]}
+    assert set(rows) == {
+        (fault, group)
+        for fault in ("none", "policy:off@1.5:1", "mast2:stuck@1.2:1")
+        for group in ("wind-aware", "baseline")
+    }
+    policy_off = rows[("policy:off@1.5:1", "wind-aware")]
+    assert "| 0 |" in policy_off and policy_off.rstrip().endswith("| met |")  # fell back on the tick
+    assert "fallback on detection" in table and "| yes |" in rows[("mast2:stuck@1.2:1", "wind-aware")]
+
+
 # --- the report -------------------------------------------------------------------------------------
 
 
