@@ -37,7 +37,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowdrone_app.config.models import FlowdroneConfig, MissionConfig
-from flowdrone_app.core.px4_control import GRAVITY_M_S2, Px4Gains
+from flowdrone_app.core.px4_control import (
+    FLT_EPSILON,
+    GRAVITY_M_S2,
+    QUAT_TWO_VECTORS_EPS,
+    Px4Gains,
+    yaw_weight_and_gain,
+)
 from sim.aero import DragModel
 from sim.px4_onboard import _I_FACTOR_SCALE, MOTOR_POSITIONS_FRD_UNIT, MOTOR_SPIN_CCW, RateGains
 from sim.quadrotor import QuadrotorParams
@@ -109,24 +115,71 @@ def _qz_axis(q):  # type: ignore[no-untyped-def]
     return (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
 
 
-def _q_from_two_unit_vectors(a, b):  # type: ignore[no-untyped-def]
-    dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-    c = _cross(a, b)
-    w = 1.0 + dot
-    n = np.sqrt(w * w + c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
-    opposite = dot < -1.0 + 1e-9
-    if not opposite.any():
-        return (w / n, c[0] / n, c[1] / n, c[2] / n)
-    # opposite: half turn about an axis perpendicular to a
-    axis = _select(
-        np.sqrt(a[2] ** 2 + a[1] ** 2) < 1e-6,  # |a x (1, 0, 0)|
-        _cross(a, (0.0, 1.0, 0.0)),
-        _cross(a, (1.0, 0.0, 0.0)),
+def _qcanon_body(q):  # type: ignore[no-untyped-def]
+    """PX4's canonical sign of a body-frame rotation, FLU in and out (``px4_control._qcanon_body``)."""
+    w, x, y, z = q
+    neg = np.where(
+        np.abs(w) > FLT_EPSILON,
+        w < 0.0,
+        np.where(
+            np.abs(x) > FLT_EPSILON,
+            x < 0.0,
+            np.where(np.abs(y) > FLT_EPSILON, y > 0.0, (np.abs(z) > FLT_EPSILON) & (z > 0.0)),
+        ),
     )
-    an = np.maximum(np.sqrt(axis[0] ** 2 + axis[1] ** 2 + axis[2] ** 2), 1e-300)
-    n = np.where(opposite, 1.0, n)
-    half_turn = (np.zeros_like(dot), axis[0] / an, axis[1] / an, axis[2] / an)
-    return _select(opposite, half_turn, (w / n, c[0] / n, c[1] / n, c[2] / n))
+    if not neg.any():
+        return q
+    sign = np.where(neg, -1.0, 1.0)
+    return tuple(c * sign for c in q)
+
+
+def _q_from_two_vectors(a, b):  # type: ignore[no-untyped-def]
+    """PX4 ``matrix::Quaternion(src, dst)`` on body z axes, vectorized
+    (``px4_control._q_from_two_vectors``)."""
+    c = _cross(a, b)
+    dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    w = dot + np.sqrt((a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) * (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]))
+    opposite = (np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]) < QUAT_TWO_VECTORS_EPS) & (dot < 0.0)
+    if opposite.any():
+        # half turn about M e x a, e along the smallest |component| of PX4's src
+        # (in NED, |src| = |a_y|, |a_x|, |a_z|)
+        n_abs, e_abs, d_abs = np.abs(a[1]), np.abs(a[0]), np.abs(a[2])
+        north = (n_abs < e_abs) & (n_abs < d_abs)
+        east = ~(n_abs < e_abs) & (e_abs < d_abs)
+        down = ~north & ~east
+        ex = np.where(east, 1.0, 0.0)
+        ey = np.where(north, 1.0, 0.0)
+        ez = np.where(down, -1.0, 0.0)
+        c = _select(opposite, _cross((ex, ey, ez), a), c)
+        w = np.where(opposite, 0.0, w)
+    n = np.sqrt(w * w + c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+    return (w / n, c[0] / n, c[1] / n, c[2] / n)
+
+
+def _constrain_xy(v0x, v0y, v1x, v1y, max_norm: float):  # type: ignore[no-untyped-def]
+    """PX4 ControlMath::constrainXY, vectorized (``px4_control.constrain_xy``): ``v0 + v1`` limited to
+    ``max_norm``, ``v0`` (the position P part) first. Branches as PX4's, in its order."""
+    sx, sy = v0x + v1x, v0y + v1y
+    over = np.hypot(sx, sy) > max_norm
+    if not over.any():
+        return sx, sy
+    n0 = np.hypot(v0x, v0y)
+    n1 = np.hypot(v1x, v1y)
+    along_v0 = over & ((n0 >= max_norm) | (np.hypot(v1x - v0x, v1y - v0y) < 0.001))
+    along_v1 = over & ~along_v0 & (n0 < 0.001)
+    solve = over & ~along_v0 & ~along_v1
+    n0s = np.where(along_v0, n0, 1.0)
+    n1s = np.where(along_v1 | solve, n1, 1.0)
+    ox, oy = _select(along_v0, (v0x / n0s * max_norm, v0y / n0s * max_norm), (sx, sy))
+    if along_v1.any():
+        ox, oy = _select(along_v1, (v1x / n1s * max_norm, v1y / n1s * max_norm), (ox, oy))
+    if solve.any():
+        ux, uy = v1x / n1s, v1y / n1s
+        m = ux * v0x + uy * v0y
+        c = v0x * v0x + v0y * v0y - max_norm * max_norm
+        s = -m + np.sqrt(np.maximum(m * m - c, 0.0))
+        ox, oy = _select(solve, (v0x + ux * s, v0y + uy * s), (ox, oy))
+    return ox, oy
 
 
 def _q_from_rotmat_columns(x, y, z):  # type: ignore[no-untyped-def]
@@ -174,15 +227,15 @@ def _body_z_to_quat(body_z, yaw_rad: np.ndarray):  # type: ignore[no-untyped-def
 
 def _attitude_rate_setpoint(q, q_sp, gain, yaw_weight: float):  # type: ignore[no-untyped-def]
     """PX4 AttitudeControl, vectorized (``px4_control.attitude_rate_setpoint``): body rates FLU, rad/s."""
-    qd_red = _q_from_two_unit_vectors(_qz_axis(q), _qz_axis(q_sp))
+    w_yaw, k_yaw = yaw_weight_and_gain(gain[2], yaw_weight)
+    qd_red = _q_from_two_vectors(_qz_axis(q), _qz_axis(q_sp))
     degenerate = (np.abs(qd_red[1]) > 1.0 - 1e-5) | (np.abs(qd_red[2]) > 1.0 - 1e-5)
     qd_red = _select(degenerate, q_sp, _qmul(qd_red, q))
-    q_mix = _qcanon(_qmul(_qconj(qd_red), q_sp))
+    q_mix = _qcanon_body(_qmul(_qconj(qd_red), q_sp))
     w = np.minimum(np.maximum(q_mix[0], -1.0), 1.0)
     z = np.minimum(np.maximum(q_mix[3], -1.0), 1.0)
-    qd = _qmul(qd_red, (np.cos(yaw_weight * np.arccos(w)), 0.0, 0.0, np.sin(yaw_weight * np.arcsin(z))))
-    qe = _qcanon(_qmul(_qconj(q), qd))
-    k_yaw = gain[2] / yaw_weight if yaw_weight > 1e-4 else gain[2]
+    qd = _qmul(qd_red, (np.cos(w_yaw * np.arccos(w)), 0.0, 0.0, np.sin(w_yaw * np.arcsin(z))))
+    qe = _qcanon_body(_qmul(_qconj(q), qd))
     return (2.0 * qe[1] * gain[0], 2.0 * qe[2] * gain[1], 2.0 * qe[3] * k_yaw)
 
 
@@ -209,6 +262,10 @@ class BatchedPx4Controller:
     The state (velocity integrator, low-passed velocity derivative and the previous velocity) is per
     vehicle. The gains, mass and hover thrust are shared: the controller is the same firmware on every
     vehicle, whatever the vehicle's true mass.
+
+    Finite inputs only: training never sends NaN, so the twin has none of the scalar port's NaN
+    semantics (a NaN setpoint component as "not controlled", a NaN yaw holding the heading) nor its
+    refusal of invalid inputs; a NaN here propagates into the outputs and the integrator.
     """
 
     def __init__(self, n: int, gains: Px4Gains, mass_kg: float, hover_thrust_norm: float) -> None:
@@ -297,17 +354,12 @@ class BatchedPx4Controller:
         pos, vel, quat = _rows(pos_enu_m, 3), _rows(vel_enu_m_s, 3), _rows(quat_enu_flu, 4)
         if pos.shape != (3, n) or vel.shape != (3, n) or quat.shape != (4, n):
             raise ValueError(f"states must be (N, 3), (N, 3), (N, 4) with N = {n}")
-        # position P -> velocity setpoint, limited
-        vel_sp = self._pos_p * (_rows(pos_sp_enu_m, 3) - pos)
-        if vel_ff_enu_m_s is not None:
-            vel_sp += _rows(vel_ff_enu_m_s, 3)
-        vsx, vsy, vsz = vel_sp
-        xy = np.hypot(vsx, vsy)
-        over = xy > g.MPC_XY_VEL_MAX
-        if over.any():
-            ratio = g.MPC_XY_VEL_MAX / np.where(over, xy, 1.0)
-            vsx, vsy = _select(over, (vsx * ratio, vsy * ratio), (vsx, vsy))
-        vsz = np.minimum(np.maximum(vsz, -g.MPC_Z_VEL_MAX_DN), g.MPC_Z_VEL_MAX_UP)
+        # position P -> velocity setpoint, limited (ControlMath::constrainXY: the P part first)
+        vel_sp_pos = self._pos_p * (_rows(pos_sp_enu_m, 3) - pos)
+        vel_sp = vel_sp_pos if vel_ff_enu_m_s is None else _rows(vel_ff_enu_m_s, 3) + vel_sp_pos
+        p0x, p0y = vel_sp_pos[0], vel_sp_pos[1]
+        vsx, vsy = _constrain_xy(p0x, p0y, vel_sp[0] - p0x, vel_sp[1] - p0y, g.MPC_XY_VEL_MAX)
+        vsz = np.minimum(np.maximum(vel_sp[2], -g.MPC_Z_VEL_MAX_DN), g.MPC_Z_VEL_MAX_UP)
         vel_sp = np.stack((vsx, vsy, vsz))
         # velocity derivative, low-passed (not on the first step after a reset)
         vd = self._vel_dot
@@ -319,16 +371,17 @@ class BatchedPx4Controller:
         # velocity PID -> acceleration setpoint -> thrust vector
         vel_err = vel_sp - vel
         vi = self._vel_int
-        acc_sp = self._vel_p * vel_err
+        np.minimum(np.maximum(vi[2], -GRAVITY_M_S2), GRAVITY_M_S2, out=vi[2])  # PX4: before use
+        acc_sp = self._vel_p * vel_err + vi - self._vel_d * vd
         if acc_ff_enu_m_s2 is not None:
             acc_sp = _rows(acc_ff_enu_m_s2, 3) + acc_sp
-        acc_sp = acc_sp + vi - self._vel_d * vd
         ax, ay, az = acc_sp
-        tx, ty, tz = self._saturate(*self._thrust_vector(ax, ay, az))
-        # anti-windup, vertical: stop integrating into a saturated thrust
+        tx, ty, tz = self._thrust_vector(ax, ay, az)
+        # anti-windup, vertical: on the unsaturated vertical thrust, before the saturation (as PX4)
         ez = vel_err[2]
         stop_z = ((tz >= self.thr_max_n - 1e-9) & (ez >= 0.0)) | ((tz <= self.thr_min_n + 1e-9) & (ez <= 0.0))
         vel_err[2] = np.where(stop_z, 0.0, ez)
+        tx, ty, tz = self._saturate(tx, ty, tz)
         # anti-windup, horizontal (tracking): unwind what the saturated thrust cannot produce
         k = GRAVITY_M_S2 / self.hover_thrust_n
         ax_p, ay_p = tx * k, ty * k
@@ -340,7 +393,6 @@ class BatchedPx4Controller:
             unwound = (ex - arw * (ax - ax_p), ey - arw * (ay - ay_p))
             vel_err[0], vel_err[1] = _select(unwind, unwound, (ex, ey))
         vi += vel_err * self._vel_i * dt_s
-        np.minimum(np.maximum(vi[2], -GRAVITY_M_S2), GRAVITY_M_S2, out=vi[2])
         # attitude setpoint from the thrust direction and yaw; attitude P -> body rates
         thrust_n = np.sqrt(tx**2 + ty**2 + tz**2)
         no_thrust = thrust_n <= 1e-6

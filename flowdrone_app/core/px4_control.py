@@ -10,7 +10,19 @@ Differences from PX4, all deliberate:
 * thrust is in newtons (hover thrust = weight) instead of normalized units; the backend maps it to
   PX4's 0..1 with the hover-thrust calibration, which is linear, so the control law is unchanged;
 * the velocity derivative (D term) is a low-passed finite difference of the velocity estimate
-  (PX4 takes it from its estimator).
+  (PX4 takes it from its estimator);
+* an input PX4's ``PositionControl::_inputValid`` rejects, or any non-finite value in the vehicle state
+  (stricter than PX4, which only needs the states of the controlled axes), is refused: the output is
+  flagged ``valid=False`` with the reason and carries NaN setpoints (a non-finite command, which every
+  consumer replaces: ``core.safety.limit_command``), and the controller's state is left untouched.
+  PX4's module-level failsafe setpoint (MulticopterPositionControl::generateFailsafeSetpoint) is not
+  part of PositionControl and is not ported.
+
+NaN (any non-finite value) in a setpoint component means "not controlled", as in PX4
+(PositionControl.cpp, v1.15): a NaN position axis is velocity-controlled (velocity feed-forward as the
+velocity setpoint), a NaN velocity too gives an acceleration-only axis (acceleration feed-forward), a NaN
+acceleration feed-forward is no feed-forward; x and y come in pairs; a NaN yaw holds the current heading
+(PositionControl::update: ``_yaw_sp = isfinite(_yaw_sp) ? _yaw_sp : _yaw``).
 
 Pure: values in, values out, state only in the explicit integrator and filter (``reset()``).
 The arithmetic is on plain floats (3-tuples): it runs every control tick and numpy's per-call
@@ -28,6 +40,8 @@ import numpy as np
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
 
 GRAVITY_M_S2 = 9.80665
+FLT_EPSILON = 1.1920929e-07  # float32 epsilon: PX4's matrix::Quaternion::canonical threshold
+QUAT_TWO_VECTORS_EPS = 1e-5  # matrix::Quaternion(src, dst)'s default eps for the anti-parallel case
 
 V3 = tuple[float, float, float]
 Q4 = tuple[float, float, float, float]
@@ -73,8 +87,10 @@ class Px4Output:
     rate_sp_flu_rad_s: np.ndarray
     thrust_n: float
     acc_sp_enu_m_s2: np.ndarray
-    vel_sp_enu_m_s: np.ndarray
+    vel_sp_enu_m_s: np.ndarray  # NaN on an acceleration-only axis (PX4's velocity setpoint there)
     quat_sp_enu_flu: np.ndarray
+    valid: bool = True  # False: the input was refused, every setpoint above is NaN
+    reason: str = ""  # why the input was refused ("" when valid)
 
 
 # --- small float vector / quaternion algebra (w, x, y, z) -----------------------------------------
@@ -101,22 +117,55 @@ def _qcanon(q: Q4) -> Q4:
     return (-q[0], -q[1], -q[2], -q[3]) if q[0] < 0.0 else q
 
 
+def _qcanon_body(q: Q4) -> Q4:
+    """PX4's ``Quaternion::canonical`` of a body-frame rotation, given and returned in FLU.
+
+    PX4 takes the sign of the first component of (w, x, y, z) whose magnitude exceeds FLT_EPSILON, in
+    FRD, which is (w, x, -y, -z) of the FLU quaternion: a half turn (w ~ 0) then turns the way PX4 turns.
+    """
+    w, x, y, z = q
+    if abs(w) > FLT_EPSILON:
+        neg = w < 0.0
+    elif abs(x) > FLT_EPSILON:
+        neg = x < 0.0
+    elif abs(y) > FLT_EPSILON:
+        neg = y > 0.0  # FRD y = -y
+    elif abs(z) > FLT_EPSILON:
+        neg = z > 0.0  # FRD z = -z
+    else:
+        return q
+    return (-w, -x, -y, -z) if neg else q
+
+
 def _qz_axis(q: Q4) -> V3:
     """Third column of the rotation matrix: the body z axis in the world frame."""
     w, x, y, z = q
     return (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
 
 
-def _q_from_two_unit_vectors(a: V3, b: V3) -> Q4:
-    dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-    if dot < -1.0 + 1e-9:  # opposite: half turn about an axis perpendicular to a
-        axis = _cross(a, (1.0, 0.0, 0.0))
-        if math.hypot(*axis) < 1e-6:
-            axis = _cross(a, (0.0, 1.0, 0.0))
-        n = math.hypot(*axis)
-        return (0.0, axis[0] / n, axis[1] / n, axis[2] / n)
+def _q_from_two_vectors(a: V3, b: V3) -> Q4:
+    """PX4's ``matrix::Quaternion(src, dst)`` (the world-frame rotation taking ``a`` to ``b``) for body z
+    axes: ``a`` and ``b`` are body up (FLU z) in ENU, PX4's ``src``/``dst`` body down (FRD z) in NED.
+
+    Anti-parallel (|a x b| < 1e-5 and a . b < 0): a half turn about ``src x e``, ``e`` the NED basis
+    vector along the smallest |component| of ``src`` (PX4's comparisons, ties included). With ``M`` the
+    NED -> ENU rotation, ``M(src x e) = (-a) x M e = M e x a``; ``M e`` is North (0, 1, 0), East (1, 0, 0)
+    or Down (0, 0, -1) in ENU, and |src| is (|a_y|, |a_x|, |a_z|).
+    """
     c = _cross(a, b)
-    w = 1.0 + dot
+    dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    if math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]) < QUAT_TWO_VECTORS_EPS and dot < 0.0:
+        n_abs, e_abs, d_abs = abs(a[1]), abs(a[0]), abs(a[2])
+        if n_abs < e_abs:
+            e = (0.0, 1.0, 0.0) if n_abs < d_abs else (0.0, 0.0, -1.0)
+        else:
+            e = (1.0, 0.0, 0.0) if e_abs < d_abs else (0.0, 0.0, -1.0)
+        c = _cross(e, a)
+        w = 0.0
+    else:
+        w = dot + math.sqrt(
+            (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]) * (b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+        )
     n = math.sqrt(w * w + c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
     return (w / n, c[0] / n, c[1] / n, c[2] / n)
 
@@ -163,24 +212,99 @@ def body_z_to_quat(body_z: V3, yaw_rad: float) -> Q4:
     return _q_from_rotmat_columns(bx, by, body_z)
 
 
-def attitude_rate_setpoint(q: Q4, q_sp: Q4, gain: V3, yaw_weight: float) -> V3:
-    """PX4 AttitudeControl: body-rate setpoint (FLU, rad/s) from the current and desired attitude.
+def yaw_weight_and_gain(gain_yaw: float, yaw_weight: float) -> tuple[float, float]:
+    """PX4 AttitudeControl::setProportionalGain: the yaw weight constrained to [0, 1] and the yaw gain
+    divided by it (when above 1e-4), so that the small-error yaw gain is still ``gain_yaw``."""
+    w = min(max(yaw_weight, 0.0), 1.0)
+    return w, (gain_yaw / w if w > 1e-4 else gain_yaw)
 
-    The tilt error is corrected first; yaw is weighted by ``yaw_weight`` (MC_YAW_WEIGHT) and its gain
-    rescaled so that the small-error yaw gain is still ``gain[2]``.
+
+def attitude_rate_setpoint(q: Q4, q_sp: Q4, gain: V3, yaw_weight: float) -> V3:
+    """PX4 AttitudeControl::update: body-rate setpoint (FLU, rad/s) from the current and desired attitude.
+
+    The tilt error is corrected first (the reduced attitude); yaw is weighted by ``yaw_weight``
+    (MC_YAW_WEIGHT) and its gain rescaled so that the small-error yaw gain is still ``gain[2]``. The
+    quaternions are ENU/FLU; the two quaternions PX4 canonicalizes (``q_mix``, ``qe``) are body-frame
+    rotations and get PX4's canonical sign as taken in FRD (``_qcanon_body``). No rate limit here.
     """
-    qd_red = _q_from_two_unit_vectors(_qz_axis(q), _qz_axis(q_sp))
+    w_yaw, k_yaw = yaw_weight_and_gain(gain[2], yaw_weight)
+    qd_red = _q_from_two_vectors(_qz_axis(q), _qz_axis(q_sp))
+    # |x| or |y| near 1 (PX4's components 1 and 2 are y and x here: the same test)
     if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
-        qd_red = q_sp  # upside down: the reduced rotation is ill-defined, use the full setpoint
+        qd_red = q_sp  # exactly opposite thrust directions: full attitude control, as PX4
     else:
         qd_red = _qmul(qd_red, q)
-    q_mix = _qcanon(_qmul(_qconj(qd_red), q_sp))
+    q_mix = _qcanon_body(_qmul(_qconj(qd_red), q_sp))
     w = max(-1.0, min(1.0, q_mix[0]))
-    z = max(-1.0, min(1.0, q_mix[3]))
-    qd = _qmul(qd_red, (math.cos(yaw_weight * math.acos(w)), 0.0, 0.0, math.sin(yaw_weight * math.asin(z))))
-    qe = _qcanon(_qmul(_qconj(q), qd))
-    k_yaw = gain[2] / yaw_weight if yaw_weight > 1e-4 else gain[2]
+    z = max(-1.0, min(1.0, q_mix[3]))  # FRD z is -z: asin and sin are odd, the yaw quaternion maps back
+    qd = _qmul(qd_red, (math.cos(w_yaw * math.acos(w)), 0.0, 0.0, math.sin(w_yaw * math.asin(z))))
+    qe = _qcanon_body(_qmul(_qconj(q), qd))
     return (2.0 * qe[1] * gain[0], 2.0 * qe[2] * gain[1], 2.0 * qe[3] * k_yaw)
+
+
+def constrain_xy(v0: tuple[float, float], v1: tuple[float, float], max_norm: float) -> tuple[float, float]:
+    """PX4 ControlMath::constrainXY: ``v0 + v1`` limited to ``max_norm``, ``v0`` (the position P part)
+    having priority over ``v1`` (the feed-forward): v1 is shortened first, along its own direction."""
+    sx, sy = v0[0] + v1[0], v0[1] + v1[1]
+    if math.hypot(sx, sy) <= max_norm:
+        return (sx, sy)
+    n0 = math.hypot(v0[0], v0[1])
+    if n0 >= max_norm:
+        return (v0[0] / n0 * max_norm, v0[1] / n0 * max_norm)
+    if math.hypot(v1[0] - v0[0], v1[1] - v0[1]) < 0.001:
+        return (v0[0] / n0 * max_norm, v0[1] / n0 * max_norm)
+    n1 = math.hypot(v1[0], v1[1])
+    if n0 < 0.001:
+        return (v1[0] / n1 * max_norm, v1[1] / n1 * max_norm)
+    ux, uy = v1[0] / n1, v1[1] / n1
+    m = ux * v0[0] + uy * v0[1]
+    c = v0[0] * v0[0] + v0[1] * v0[1] - max_norm * max_norm
+    s = -m + math.sqrt(m * m - c)
+    return (v0[0] + ux * s, v0[1] + uy * s)
+
+
+def _add_if_not_nan(setpoint: float, addition: float) -> float:
+    """PX4 ControlMath::addIfNotNan: the sum; the addition where the setpoint is NaN; else unchanged."""
+    if math.isfinite(setpoint):
+        return setpoint + addition if math.isfinite(addition) else setpoint
+    return addition
+
+
+def _yaw_of(q: Q4) -> float:
+    """Heading (ENU, from East, CCW) of an attitude: the Z-Y-X Euler yaw (PX4's ``heading`` in NED is
+    pi/2 minus it)."""
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+_SETPOINT_FIELDS = ("pos_enu_m", "vel_ff_enu_m_s", "acc_ff_enu_m_s2")
+_STATE_FIELDS = ("pos_enu_m", "vel_enu_m_s", "quat_enu_flu", "rate_flu_rad_s")
+
+
+def input_refusal(state: VehicleState, sp: PositionSetpoint, dt_s: float) -> str:
+    """Why the controller refuses this input ("" when it takes it): PX4's PositionControl::_inputValid
+    (every axis needs a position, velocity or acceleration setpoint; x and y come in pairs), any
+    non-finite value in the vehicle state (stricter than PX4: the whole state estimate must be finite) or
+    a non-finite or negative ``dt_s``."""
+    for name in _STATE_FIELDS:
+        v = getattr(state, name).tolist()
+        if not all(math.isfinite(c) for c in v):
+            return f"VehicleState.{name} not finite: {v}"
+    if not math.isfinite(state.t_s):
+        return f"VehicleState.t_s not finite: {state.t_s}"
+    if not (math.isfinite(dt_s) and dt_s >= 0.0):
+        return f"dt_s must be finite and >= 0, got {dt_s}"
+    fin = [[math.isfinite(c) for c in getattr(sp, name).tolist()] for name in _SETPOINT_FIELDS]
+    for i, axis in enumerate("xyz"):
+        if not (fin[0][i] or fin[1][i] or fin[2][i]):
+            return (
+                f"PositionSetpoint: no setpoint on the {axis} axis (pos_enu_m[{i}], vel_ff_enu_m_s[{i}] "
+                f"and acc_ff_enu_m_s2[{i}] all NaN)"
+            )
+    for name, f in zip(_SETPOINT_FIELDS, fin, strict=True):
+        if f[0] != f[1]:
+            return f"PositionSetpoint.{name}: x and y must both be set or both NaN, got {getattr(sp, name)}"
+    return ""
 
 
 class Px4Controller:
@@ -213,8 +337,9 @@ class Px4Controller:
         self._vel_dot = [0.0, 0.0, 0.0]
 
     def thrust_vector(self, acc_sp: V3) -> V3:
-        """Acceleration setpoint (ENU) -> tilt-limited thrust vector (N, ENU), before saturation."""
-        n = math.sqrt(acc_sp[0] ** 2 + acc_sp[1] ** 2 + GRAVITY_M_S2**2)
+        """Acceleration setpoint (ENU) -> tilt-limited thrust vector (N, ENU), before saturation
+        (PositionControl::_accelerationControl, horizontal and vertical acceleration decoupled)."""
+        n = math.hypot(acc_sp[0], acc_sp[1], GRAVITY_M_S2)  # no overflow: a huge demand keeps its direction
         bz = limit_tilt((acc_sp[0] / n, acc_sp[1] / n, GRAVITY_M_S2 / n), self._tilt_max_rad)
         collective = max(self.hover_thrust_n * (1.0 + acc_sp[2] / GRAVITY_M_S2) / bz[2], self.thr_min_n)
         return (bz[0] * collective, bz[1] * collective, bz[2] * collective)
@@ -230,57 +355,86 @@ class Px4Controller:
             return (thr[0] * xy_max / xy, thr[1] * xy_max / xy, tz)
         return (thr[0], thr[1], tz)
 
+    def _refuse(self, reason: str) -> Px4Output:
+        # the state is untouched; the derivative filter restarts (holding its value) at the next valid step
+        self._vel_prev = None
+        nan3 = np.full(3, math.nan)
+        return Px4Output(nan3, math.nan, nan3.copy(), nan3.copy(), np.full(4, math.nan), False, reason)
+
     def step(self, state: VehicleState, sp: PositionSetpoint, dt_s: float) -> Px4Output:
+        """One tick of PositionControl::update and AttitudeControl::update (v1.15), or a refusal
+        (``valid=False``, NaN setpoints, state untouched) of an input PX4 would not fly."""
         g = self.gains
         pos = state.pos_enu_m.tolist()
         vel = state.vel_enu_m_s.tolist()
+        qv = state.quat_enu_flu.tolist()
         pos_sp = sp.pos_enu_m.tolist()
         vff = sp.vel_ff_enu_m_s.tolist()
         aff = sp.acc_ff_enu_m_s2.tolist()
-        # position P -> velocity setpoint, limited
-        vel_sp = [self._pos_p[i] * (pos_sp[i] - pos[i]) + vff[i] for i in range(3)]
-        xy = math.hypot(vel_sp[0], vel_sp[1])
-        if xy > g.MPC_XY_VEL_MAX:
-            vel_sp[0] *= g.MPC_XY_VEL_MAX / xy
-            vel_sp[1] *= g.MPC_XY_VEL_MAX / xy
-        vel_sp[2] = min(max(vel_sp[2], -g.MPC_Z_VEL_MAX_DN), g.MPC_Z_VEL_MAX_UP)
-        # velocity derivative, low-passed
+        # fast path: a finite sum means every value is finite; else (a NaN, an inf, an overflow) look closer
+        checked = (*pos, *vel, *qv, *state.rate_flu_rad_s.tolist(), *pos_sp, *vff, *aff, state.t_s, dt_s)
+        if not (math.isfinite(sum(checked)) and dt_s >= 0.0):
+            refusal = input_refusal(state, sp, dt_s)
+            if refusal:
+                return self._refuse(refusal)
+        # _positionControl: position P; a NaN position or feed-forward has no influence
+        vel_sp_pos = [self._pos_p[i] * (pos_sp[i] - pos[i]) for i in range(3)]
+        vel_sp = [_add_if_not_nan(vff[i], vel_sp_pos[i]) for i in range(3)]  # NaN: acceleration only
+        p0 = [c if math.isfinite(c) else 0.0 for c in vel_sp_pos]
+        if math.isfinite(vel_sp[0]):  # x and y come in pairs
+            vel_sp[0], vel_sp[1] = constrain_xy(
+                (p0[0], p0[1]), (vel_sp[0] - p0[0], vel_sp[1] - p0[1]), g.MPC_XY_VEL_MAX
+            )
+        if math.isfinite(vel_sp[2]):
+            vel_sp[2] = min(max(vel_sp[2], -g.MPC_Z_VEL_MAX_DN), g.MPC_Z_VEL_MAX_UP)
+        # velocity derivative, low-passed (this port's stand-in for PX4's acceleration estimate)
+        vel_dot = list(self._vel_dot)
         if self._vel_prev is not None and dt_s > 0.0:
             alpha = dt_s / (dt_s + 1.0 / (2 * math.pi * g.MPC_VELD_LP))
             for i in range(3):
-                self._vel_dot[i] += alpha * ((vel[i] - self._vel_prev[i]) / dt_s - self._vel_dot[i])
-        self._vel_prev = (vel[0], vel[1], vel[2])
-        # velocity PID -> acceleration setpoint -> thrust vector
+                vel_dot[i] += alpha * ((vel[i] - self._vel_prev[i]) / dt_s - vel_dot[i])
+        # _velocityControl: vertical integral constrained before use; PID -> acceleration setpoint
+        vel_int = list(self.vel_int)
+        vel_int[2] = max(-GRAVITY_M_S2, min(GRAVITY_M_S2, vel_int[2]))
         vel_err = [vel_sp[i] - vel[i] for i in range(3)]
         acc_sp = tuple(
-            aff[i] + self._vel_p[i] * vel_err[i] + self.vel_int[i] - self._vel_d[i] * self._vel_dot[i]
+            _add_if_not_nan(aff[i], self._vel_p[i] * vel_err[i] + vel_int[i] - self._vel_d[i] * vel_dot[i])
             for i in range(3)
         )
-        thr = self.saturate(self.thrust_vector(acc_sp))  # type: ignore[arg-type]
-        # anti-windup, vertical: stop integrating into a saturated thrust
-        if (thr[2] >= self.thr_max_n - 1e-9 and vel_err[2] >= 0.0) or (
-            thr[2] <= self.thr_min_n + 1e-9 and vel_err[2] <= 0.0
+        thr_unsat = self.thrust_vector(acc_sp)  # type: ignore[arg-type]
+        # anti-windup, vertical: on the unsaturated vertical thrust (before the saturation below); the
+        # 1e-9 N is rounding (at the minimum, collective * cos(tilt) is the minimum for a vertical thrust)
+        if (thr_unsat[2] >= self.thr_max_n - 1e-9 and vel_err[2] >= 0.0) or (
+            thr_unsat[2] <= self.thr_min_n + 1e-9 and vel_err[2] <= 0.0
         ):
             vel_err[2] = 0.0
+        thr = self.saturate(thr_unsat)
         # anti-windup, horizontal (tracking): unwind what the saturated thrust cannot produce
         k = GRAVITY_M_S2 / self.hover_thrust_n
         ax_p, ay_p = thr[0] * k, thr[1] * k
-        if acc_sp[0] ** 2 + acc_sp[1] ** 2 > ax_p**2 + ay_p**2 and self._vel_p[0] > 0.0:
+        if acc_sp[0] * acc_sp[0] + acc_sp[1] * acc_sp[1] > ax_p * ax_p + ay_p * ay_p and self._vel_p[0] > 0.0:
             arw = 2.0 / self._vel_p[0]
             vel_err[0] -= arw * (acc_sp[0] - ax_p)
             vel_err[1] -= arw * (acc_sp[1] - ay_p)
         for i in range(3):
-            self.vel_int[i] += vel_err[i] * self._vel_i[i] * dt_s
-        self.vel_int[2] = max(-GRAVITY_M_S2, min(GRAVITY_M_S2, self.vel_int[2]))
-        # attitude setpoint from the thrust direction and yaw; attitude P -> body rates
-        thrust_n = math.sqrt(thr[0] ** 2 + thr[1] ** 2 + thr[2] ** 2)
+            if math.isfinite(vel_err[i]):  # PX4: setZeroIfNanVector3f(vel_error)
+                vel_int[i] += vel_err[i] * self._vel_i[i] * dt_s
+        # attitude setpoint from the thrust direction and yaw (NaN yaw: hold the heading); attitude P
+        thrust_n = math.sqrt(thr[0] * thr[0] + thr[1] * thr[1] + thr[2] * thr[2])  # x * x: no OverflowError
         body_z = (
             (thr[0] / thrust_n, thr[1] / thrust_n, thr[2] / thrust_n) if thrust_n > 1e-6 else (0.0, 0.0, 1.0)
         )
-        q_sp = body_z_to_quat(body_z, sp.yaw_rad)
-        q = state.quat_enu_flu.tolist()
-        rate = attitude_rate_setpoint((q[0], q[1], q[2], q[3]), q_sp, self._att_p, g.MC_YAW_WEIGHT)
+        q = (qv[0], qv[1], qv[2], qv[3])
+        yaw_sp = sp.yaw_rad if math.isfinite(sp.yaw_rad) else _yaw_of(q)
+        q_sp = body_z_to_quat(body_z, yaw_sp)
+        rate = attitude_rate_setpoint(q, q_sp, self._att_p, g.MC_YAW_WEIGHT)
+        # checked before the limit: min/max would turn a NaN rate into a finite limit
+        if not math.isfinite(sum((*rate, *q_sp, thrust_n, *acc_sp, *vel_int, *vel_dot))):
+            return self._refuse("non-finite result (overflow) from a finite input")  # as PX4 update()
         rate_sp = [max(-m, min(m, r)) for r, m in zip(rate, self._rate_max, strict=True)]
+        self.vel_int = vel_int
+        self._vel_dot = vel_dot
+        self._vel_prev = (vel[0], vel[1], vel[2])
         return Px4Output(
             rate_sp_flu_rad_s=np.array(rate_sp),
             thrust_n=thrust_n,
