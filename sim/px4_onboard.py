@@ -95,7 +95,9 @@ class RateController:
             for a, err in ((0, e0), (1, e1), (2, e2)):
                 i_factor = max(0.0, 1.0 - (err / _I_FACTOR_SCALE) ** 2)
                 lim = g.int_lim[a]
-                integ[a] = _clamp(integ[a] + i_factor * g.i[a] * err * dt_s, -lim, lim)
+                updated = integ[a] + i_factor * g.i[a] * err * dt_s
+                if math.isfinite(updated):  # PX4 (rate_control.cpp): a NaN never reaches the integrator
+                    integ[a] = _clamp(updated, -lim, lim)
         return torque
 
 

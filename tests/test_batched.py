@@ -1,7 +1,7 @@
 """The batched twin (``sim.batched``) against the single-vehicle code it mirrors: controller, physics, wind.
 
 Measured agreement (pybullet 3.2.7, numpy 2.4, float64, this machine):
-* controller vs ``Px4Controller``: 7e-15 worst over 300 random states x 6 steps (asserted at 1e-9);
+* controller vs ``Px4Controller``: 6e-14 worst over 300 random states x 6 steps (asserted at 1e-9);
 * mixer vs ``px4_onboard.mix``: bit for bit;
 * open-loop physics vs ``QuadrotorSim`` over 48 steps: <= 2e-15 in position, velocity, attitude and body
   rates, 1e-13 rad/s in the rotor speeds (~900 rad/s) (asserted at 1e-9 and 1e-7);

@@ -148,3 +148,19 @@ def test_feedforward_pushes_into_the_wind(cfg):
     assert out.px4.acc_sp_enu_m_s2[0] < -1.0  # leans into the wind before any position error
     off = ff.step(hover, SP, WindEstimate(0.0, np.zeros(3), np.zeros(3), False, "sensor", "stale"), 0.025)
     assert off.in_charge == "baseline" and "no feedforward" in off.fallback_reason
+
+
+def test_every_controller_says_when_px4_refused_the_input(cfg):
+    """A NaN in the state: PX4's port refuses it (NaN command -> the safety limits' level hover thrust),
+    and each controller says so instead of a misleading policy error."""
+    from flowdrone_app.app import build_controller, command_limits
+    from flowdrone_app.core.safety import limit_command
+
+    bad = VehicleState(0.0, np.array([np.nan, 0.0, 1.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
+    sp = PositionSetpoint(np.array([0.0, 0.0, 1.0]))
+    wind = WindEstimate(0.0, np.zeros(3), np.zeros(3), True, "truth", history_enu_m_s=np.zeros((5, 3)))
+    for name in ("baseline", "wind-unaware", "wind-aware", "wind-feedforward"):
+        out = build_controller(name, cfg).step(bad, sp, wind, 0.025)
+        assert out.fallback_reason.startswith("PX4 refused the input"), (name, out.fallback_reason)
+        cmd, why = limit_command(out.command, command_limits(cfg))
+        assert why == "non-finite command replaced" and np.all(cmd.rate_flu_rad_s == 0.0)

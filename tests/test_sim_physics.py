@@ -118,3 +118,14 @@ def test_rate_loop_tracks_a_body_rate_setpoint(cfg, axis):
 def test_non_finite_command_is_refused(cfg):
     with build_quadrotor(cfg) as sim, pytest.raises(ValueError, match="non-finite"):
         sim.set_command(OnboardCommand((math.nan, 0.0, 0.0), 0.5))
+
+
+def test_a_nan_rate_setpoint_never_reaches_the_rate_integrator(cfg):
+    """PX4 rate_control.cpp: the integrator is written only when its new value is finite."""
+    from sim.px4_onboard import RateController, RateGains
+
+    rc = RateController(RateGains.from_params(cfg.sim.rate_loop.model_dump()))
+    rc.step((0.1, 0.0, 0.0), (0.0, 0.0, 0.0), 1 / 240, saturated=False)
+    before = list(rc.integral)
+    rc.step((float("nan"), 0.0, 0.0), (0.0, 0.0, 0.0), 1 / 240, saturated=False)
+    assert rc.integral[0] == before[0] and all(math.isfinite(v) for v in rc.integral)

@@ -70,6 +70,7 @@ class BaselineController:
             residual_rate_flu_rad_s=np.zeros(3),
             residual_thrust_n=0.0,
             in_charge=self.name,
+            fallback_reason="" if out.valid else f"PX4 refused the input: {out.reason}",
         )
 
 
@@ -192,6 +193,8 @@ class ResidualController:
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
     ) -> ControlOutput:
         out = self.px4.step(state, setpoint, dt_s)
+        if not out.valid:  # its NaN command becomes level hover thrust in the safety limits
+            return self._baseline(out, f"PX4 refused the input: {out.reason}")
         if self.handed_back:
             return self._baseline(out, self.handed_back)
         policy, name, reason = self.policy, self.name, ""
@@ -257,6 +260,8 @@ class WindFeedforwardController:
         else:
             sp, reason = setpoint, f"{unusable}: no feedforward"
         out = self.px4.step(state, sp, dt_s)
+        if not out.valid:
+            reason = f"PX4 refused the input: {out.reason}"
         return ControlOutput(
             RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),
             out,
