@@ -97,7 +97,8 @@ def test_mixer_signs_and_desaturation():
     u, _ = mix((0.0, 0.0, 0.2), 0.5)  # yaw right: CCW motors (1, 2) up
     assert u[0] > 0.5 and u[1] > 0.5
     u, sat = mix((0.0, 0.5, 0.0), 0.95)  # thrust gives way to keep the pitch authority
-    assert sat and max(u) <= 1.0 and u[0] - u[1] == pytest.approx(0.5)
+    # PX4's normalized mix moves each motor 0.5 / sqrt(2) per 0.5 of pitch (ControlAllocationPseudoInverse)
+    assert sat and max(u) <= 1.0 and u[0] - u[1] == pytest.approx(math.sqrt(0.5))
     u, sat = mix((1.0, 1.0, 1.0), 0.5)
     assert sat and all(0.0 <= x <= 1.0 for x in u)
 
