@@ -98,7 +98,10 @@ class FlightRequest:
 
 def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
     return Px4Controller(
-        Px4Gains.from_params(cfg.controller.model_dump()), cfg.vehicle.mass_kg, cfg.vehicle.hover_thrust
+        Px4Gains.from_params(cfg.controller.model_dump()),
+        cfg.vehicle.mass_kg,
+        cfg.vehicle.hover_thrust,
+        cfg.controller.profile,
     )
 
 

@@ -42,6 +42,7 @@ from flowdrone_app.core.px4_control import (
     GRAVITY_M_S2,
     QUAT_TWO_VECTORS_EPS,
     Px4Gains,
+    velocity_gain_scale,
     yaw_weight_and_gain,
 )
 from sim.aero import DragModel
@@ -278,10 +279,13 @@ class BatchedPx4Controller:
     refusal of invalid inputs; a NaN here propagates into the outputs and the integrator.
     """
 
-    def __init__(self, n: int, gains: Px4Gains, mass_kg: float, hover_thrust_norm: float) -> None:
+    def __init__(
+        self, n: int, gains: Px4Gains, mass_kg: float, hover_thrust_norm: float, profile: str = "px4"
+    ) -> None:
         if not 0.0 < hover_thrust_norm < 1.0:
             raise ValueError(f"hover_thrust_norm must be in (0, 1), got {hover_thrust_norm}")
         g = gains
+        vel_scale = velocity_gain_scale(profile, mass_kg)
         self.n = n
         self.gains = gains
         self.hover_thrust_n = mass_kg * GRAVITY_M_S2
@@ -290,9 +294,9 @@ class BatchedPx4Controller:
         self.thr_max_n = g.MPC_THR_MAX * self.max_thrust_n
         self.thr_xy_margin_n = g.MPC_THR_XY_MARG * self.max_thrust_n
         self._pos_p = _col((g.MPC_XY_P, g.MPC_XY_P, g.MPC_Z_P))
-        self._vel_p = _col((g.MPC_XY_VEL_P_ACC, g.MPC_XY_VEL_P_ACC, g.MPC_Z_VEL_P_ACC))
-        self._vel_i = _col((g.MPC_XY_VEL_I_ACC, g.MPC_XY_VEL_I_ACC, g.MPC_Z_VEL_I_ACC))
-        self._vel_d = _col((g.MPC_XY_VEL_D_ACC, g.MPC_XY_VEL_D_ACC, g.MPC_Z_VEL_D_ACC))
+        self._vel_p = vel_scale * _col((g.MPC_XY_VEL_P_ACC, g.MPC_XY_VEL_P_ACC, g.MPC_Z_VEL_P_ACC))
+        self._vel_i = vel_scale * _col((g.MPC_XY_VEL_I_ACC, g.MPC_XY_VEL_I_ACC, g.MPC_Z_VEL_I_ACC))
+        self._vel_d = vel_scale * _col((g.MPC_XY_VEL_D_ACC, g.MPC_XY_VEL_D_ACC, g.MPC_Z_VEL_D_ACC))
         self._att_p = (g.MC_ROLL_P, g.MC_PITCH_P, g.MC_YAW_P)
         rate_max = (g.MC_ROLLRATE_MAX, g.MC_PITCHRATE_MAX, g.MC_YAWRATE_MAX)
         self._rate_max = _col(tuple(math.radians(v) for v in rate_max))
@@ -998,5 +1002,9 @@ def build_batched_quadrotor(cfg: FlowdroneConfig, n: int) -> BatchedQuadSim:
 
 def build_batched_px4(cfg: FlowdroneConfig, n: int) -> BatchedPx4Controller:
     return BatchedPx4Controller(
-        n, Px4Gains.from_params(cfg.controller.model_dump()), cfg.vehicle.mass_kg, cfg.vehicle.hover_thrust
+        n,
+        Px4Gains.from_params(cfg.controller.model_dump()),
+        cfg.vehicle.mass_kg,
+        cfg.vehicle.hover_thrust,
+        cfg.controller.profile,
     )

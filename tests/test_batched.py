@@ -377,3 +377,24 @@ def test_gust_turbulence_scales_with_the_mean_speed(rng):
     assert high.std() == pytest.approx(0.25, rel=0.1)
     half = gusts.velocities_enu_m_s(np.full(n, 1.25))[:, 0]  # Slope at 2.5 m/s: half the turbulence
     assert half.std() == pytest.approx(0.125, rel=0.1)
+
+
+def test_the_paper_profile_twin_matches_too(rng):
+    cfg = load_config([], ["controller.profile=paper"])
+    n, dt = 50, 1.0 / cfg.sim.control_rate_hz
+    bc = build_batched_px4(cfg, n)
+    ctls = [build_px4(cfg) for _ in range(n)]
+    sp = np.array([0.0, 0.0, 1.0]) + rng.normal(size=(n, 3)) * 0.5
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    for _ in range(4):
+        pos, vel, q = _random_states(rng, n)
+        out = bc.step(pos, vel, q, sp, yaw, dt)
+        single = [
+            ctls[i].step(
+                VehicleState(0.0, pos[i], vel[i], q[i], np.zeros(3)),
+                PositionSetpoint(sp[i], float(yaw[i])),
+                dt,
+            )
+            for i in range(n)
+        ]
+        _assert_outputs_match(single, out, ctls, bc)

@@ -131,3 +131,10 @@ def test_safety_settings_cannot_switch_a_protection_off(override, expect):
 def test_a_mission_lasts_at_least_a_second():
     with pytest.raises(ConfigError, match="at least 1 s"):
         load_config(overrides=["mission.calm_time_s=0", "mission.gust_time_s=0.5"])
+
+
+def test_the_controller_profile_is_px4_or_paper():
+    assert load_config().controller.profile == "px4"
+    assert load_config(overrides=["controller.profile=paper"]).controller.profile == "paper"
+    with pytest.raises(ConfigError, match="controller.profile = 'bogus'"):
+        load_config(overrides=["controller.profile=bogus"])

@@ -104,3 +104,25 @@ def test_settles_within_5cm_in_5s_from_the_papers_random_initial_states(cfg):
 def test_tilt_limit_holds_in_closed_loop_from_far_away(cfg):
     _t, _p, tilts, _f = fly_closed_loop(cfg, pos=(-8.0, 6.0, 1.0), seconds=4.0)
     assert math.degrees(tilts.max()) <= cfg.controller.MPC_TILTMAX_AIR + 2.0  # +2 deg: rate-loop overshoot
+
+
+def test_the_paper_profile_applies_the_velocity_gains_as_newtons():
+    """The authors' port (bobzwik's Quadcopter_SimCon, ``xy_vel_control``): thrust_xy = P e - D v' + ... in
+    newtons, so the same gain values are 1/mass as stiff as PX4 v1.15's accelerations."""
+    import numpy as np
+
+    from flowdrone_app.app import build_px4
+    from flowdrone_app.config import load_config
+    from flowdrone_app.core.types import PositionSetpoint, VehicleState
+
+    state = VehicleState(
+        0.0, np.array([0.0, 0.0, 1.0]), np.array([0.4, -0.2, 0.0]), np.array([1.0, 0, 0, 0]), np.zeros(3)
+    )
+    sp = PositionSetpoint(np.array([0.0, 0.0, 1.0]))
+    acc = {}
+    for profile in ("px4", "paper"):
+        cfg = load_config([], [f"controller.profile={profile}"])
+        acc[profile] = build_px4(cfg).step(state, sp, 0.025).acc_sp_enu_m_s2
+    mass = load_config().vehicle.mass_kg
+    assert acc["px4"][:2] == pytest.approx(-1.8 * np.array([0.4, -0.2]))  # MPC_XY_VEL_P_ACC e, PX4's
+    assert acc["paper"][:2] == pytest.approx(acc["px4"][:2] / mass)

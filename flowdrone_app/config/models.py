@@ -130,6 +130,12 @@ class VehicleConfig(_Strict):
 class ControllerConfig(_Strict):
     """PX4 position and attitude controller (runs on the companion computer), PX4 parameter names."""
 
+    profile: Literal["px4", "paper"] = Field(
+        "px4",
+        description="px4: PX4 v1.15's semantics, MPC_*_VEL_*_ACC as accelerations (m/s^2 per m/s), what a "
+        "real PX4 beside the app does; paper: the authors' Python port (bobzwik's Quadcopter_SimCon), the "
+        "same gain values giving newtons, i.e. a velocity loop 1/mass as stiff",
+    )
     MPC_XY_P: Annotated[float, In(0.0, 2.0)] = 0.95
     MPC_Z_P: Annotated[float, In(0.0, 1.5)] = 1.0
     MPC_XY_VEL_P_ACC: Annotated[float, In(0.0, 5.0)] = Field(1.8, description="PX4 range 1.2-5")

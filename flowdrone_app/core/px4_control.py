@@ -307,23 +307,47 @@ def input_refusal(state: VehicleState, sp: PositionSetpoint, dt_s: float) -> str
     return ""
 
 
+PROFILES = ("px4", "paper")
+
+
+def velocity_gain_scale(profile: str, mass_kg: float) -> float:
+    """What the velocity loop's gains are multiplied by: 1 for PX4 v1.15 (MPC_*_VEL_*_ACC are
+    accelerations per m/s), 1/mass for the authors' port, whose same values give newtons
+    (bobzwik's Quadcopter_SimCon ``xy_vel_control``: thrust = P e - D v' + m a_ff + integral, in N)."""
+    if profile == "px4":
+        return 1.0
+    if profile == "paper":
+        return 1.0 / mass_kg
+    raise ValueError(f"controller profile {profile!r}: one of {', '.join(PROFILES)}")
+
+
 class Px4Controller:
     """PX4 position + attitude control: ``step(state, setpoint, dt_s) -> Px4Output``."""
 
-    def __init__(self, gains: Px4Gains, mass_kg: float, hover_thrust_norm: float) -> None:
+    def __init__(
+        self, gains: Px4Gains, mass_kg: float, hover_thrust_norm: float, profile: str = "px4"
+    ) -> None:
         if not 0.0 < hover_thrust_norm < 1.0:
             raise ValueError(f"hover_thrust_norm must be in (0, 1), got {hover_thrust_norm}")
         g = gains
         self.gains = gains
+        self.profile = profile
+        vel_scale = velocity_gain_scale(profile, mass_kg)
         self.hover_thrust_n = mass_kg * GRAVITY_M_S2
         self.max_thrust_n = self.hover_thrust_n / hover_thrust_norm
         self.thr_min_n = g.MPC_THR_MIN * self.max_thrust_n
         self.thr_max_n = g.MPC_THR_MAX * self.max_thrust_n
         self.thr_xy_margin_n = g.MPC_THR_XY_MARG * self.max_thrust_n
         self._pos_p = (g.MPC_XY_P, g.MPC_XY_P, g.MPC_Z_P)
-        self._vel_p = (g.MPC_XY_VEL_P_ACC, g.MPC_XY_VEL_P_ACC, g.MPC_Z_VEL_P_ACC)
-        self._vel_i = (g.MPC_XY_VEL_I_ACC, g.MPC_XY_VEL_I_ACC, g.MPC_Z_VEL_I_ACC)
-        self._vel_d = (g.MPC_XY_VEL_D_ACC, g.MPC_XY_VEL_D_ACC, g.MPC_Z_VEL_D_ACC)
+        self._vel_p = tuple(
+            vel_scale * k for k in (g.MPC_XY_VEL_P_ACC, g.MPC_XY_VEL_P_ACC, g.MPC_Z_VEL_P_ACC)
+        )
+        self._vel_i = tuple(
+            vel_scale * k for k in (g.MPC_XY_VEL_I_ACC, g.MPC_XY_VEL_I_ACC, g.MPC_Z_VEL_I_ACC)
+        )
+        self._vel_d = tuple(
+            vel_scale * k for k in (g.MPC_XY_VEL_D_ACC, g.MPC_XY_VEL_D_ACC, g.MPC_Z_VEL_D_ACC)
+        )
         self._att_p = (g.MC_ROLL_P, g.MC_PITCH_P, g.MC_YAW_P)
         self._rate_max = tuple(
             math.radians(v) for v in (g.MC_ROLLRATE_MAX, g.MC_PITCHRATE_MAX, g.MC_YAWRATE_MAX)
