@@ -2,7 +2,7 @@
 # FlowDrone's one entry point. On first use (or when pyproject.toml or the C kernel changes) it creates
 # .venv and installs the project into it; then it runs what you asked:
 #   ./run.sh fly [flowdrone fly options]   a simulated 30 s hover-gust flight (default controller)
-#   ./run.sh test [pytest options]         the test suite
+#   ./run.sh test [pytest options]         lint (ruff), types of the core (mypy), then the test suite
 #   ./run.sh <any flowdrone subcommand>    e.g. ./run.sh fly --help
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -35,6 +35,10 @@ case "${1:-}" in
     "$VENV/bin/python" -c "import ray" >/dev/null 2>&1 \
       || "$VENV/bin/pip" install --quiet --disable-pip-version-check -e '.[dev,ray]' \
       || echo "run.sh: could not install ray: the Ray executor test will be skipped" >&2
+    # the house rules first: lint, format and the pure core's types (pyproject.toml configures each)
+    "$VENV/bin/ruff" check --quiet .
+    "$VENV/bin/ruff" format --check --quiet .
+    "$VENV/bin/mypy" --no-error-summary
     exec "$VENV/bin/python" -m pytest "$@"
     ;;
   "")

@@ -104,7 +104,9 @@ def world_to_body(q: Array, v_world: Array) -> Array:
     )
 
 
-def quat_from_euler_batch(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+def quat_from_euler_batch(
+    roll: np.ndarray | np.float64, pitch: np.ndarray | np.float64, yaw: np.ndarray | np.float64
+) -> np.ndarray:
     """Quaternions (..., 4), scalar first, of intrinsic Z-Y-X Euler angles (arrays of any shape)."""
     cr, sr = np.cos(roll / 2), np.sin(roll / 2)
     cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
