@@ -136,5 +136,5 @@ def test_a_mission_lasts_at_least_a_second():
 def test_the_controller_profile_is_px4_or_paper():
     assert load_config().controller.profile == "px4"
     assert load_config(overrides=["controller.profile=paper"]).controller.profile == "paper"
-    with pytest.raises(ConfigError, match="controller.profile = 'bogus'"):
+    with pytest.raises(ConfigError, match=r"controller\.profile = 'bogus'"):
         load_config(overrides=["controller.profile=bogus"])
