@@ -65,7 +65,7 @@ def _fields(r: GustRanges) -> dict[str, object]:
 
 def pybullet_ticks_per_s(cfg: FlowdroneConfig, seconds: float) -> float:
     """The single-vehicle reference: pybullet QuadrotorSim + the float PX4 controller."""
-    from flowdrone_app.app import build_px4
+    from flowdrone_app.config.builders import build_px4
     from flowdrone_app.core.types import PositionSetpoint
     from sim.build import build_quadrotor
     from sim.px4_onboard import OnboardCommand

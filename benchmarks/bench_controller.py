@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from flowdrone_app.app import build_px4
+from flowdrone_app.config.builders import build_px4
 from flowdrone_app.config import load_config
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
 from flowdrone_app.runtime.flight_log import read_log

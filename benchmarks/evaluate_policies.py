@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.training.evaluate import METRICS, evaluate, table_markdown
+from flowdrone_app.campaign.evaluate import METRICS, evaluate, table_markdown
 
 
 def main() -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,8 +17,14 @@ from rich.console import Console
 from flowdrone_app.backends.daq import DaqRecorder, DaqSource, load_recording
 from flowdrone_app.backends.factory import make_daq, make_vehicle
 from flowdrone_app.backends.vehicle import VehicleBackend
+from flowdrone_app.config.builders import (  # re-exported: the application's builders, from below it
+    build_envelope,
+    build_px4,
+    command_limits,
+    hover_rotor_speed_sum_rad_s,
+)
 from flowdrone_app.config.loader import ConfigError
-from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
+from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.core.aero import DragModel
 from flowdrone_app.core.controllers import (
     BaselineController,
@@ -27,10 +32,7 @@ from flowdrone_app.core.controllers import (
     ResidualController,
     WindFeedforwardController,
 )
-from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
 from flowdrone_app.core.faults import Fault, faults_for
-from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
-from flowdrone_app.core.safety import CommandLimits
 from flowdrone_app.runtime.clock import Clock, VirtualClock, WallClock
 from flowdrone_app.runtime.fault_injection import FaultInjector, FaultyDaq, FaultyPolicy
 from flowdrone_app.runtime.flight import FlightResult, LoopFault, TickHook, run_flight
@@ -96,20 +98,6 @@ class FlightRequest:
     faults: tuple[Fault, ...] = ()  # faults injected on purpose (drills): --inject-fault TARGET:TYPE@T:S
 
 
-def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
-    return Px4Controller(
-        Px4Gains.from_params(cfg.controller.model_dump()),
-        cfg.vehicle.mass_kg,
-        cfg.vehicle.hover_thrust,
-        cfg.controller.profile,
-    )
-
-
-def hover_rotor_speed_sum_rad_s(cfg: FlowdroneConfig) -> float:
-    v = cfg.vehicle
-    return 4.0 * math.sqrt(v.mass_kg * GRAVITY_M_S2 / (4.0 * v.thrust_coeff_n_s2))
-
-
 def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = None) -> FlightController:
     """The named controller; residual ones load their policy (shipped, or ``policy_dir``)."""
     from flowdrone_app.models.policy import ResidualPolicy, shipped_policy_dir
@@ -141,20 +129,6 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
     raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
 
 
-def command_limits(cfg: FlowdroneConfig) -> CommandLimits:
-    c = cfg.controller
-    hover_n = cfg.vehicle.mass_kg * GRAVITY_M_S2
-    max_n = hover_n / cfg.vehicle.hover_thrust
-    return CommandLimits(
-        max_rate_flu_rad_s=tuple(
-            np.radians([c.MC_ROLLRATE_MAX, c.MC_PITCHRATE_MAX, c.MC_YAWRATE_MAX]).tolist()
-        ),  # type: ignore[arg-type]
-        min_thrust_n=c.MPC_THR_MIN * max_n,
-        max_thrust_n=c.MPC_THR_MAX * max_n,
-        hover_thrust_n=hover_n,
-    )
-
-
 def check_faults(req: FlightRequest) -> LoopFault | None:
     """The faults this flight can inject, or :class:`ConfigError` naming the one it cannot; returns the
     control loop's stall drill, if any."""
@@ -180,11 +154,6 @@ def fault_injector(req: FlightRequest, mission: HoverGustMission) -> FaultInject
         return None
     rng = np.random.default_rng(np.random.SeedSequence([req.seed, 0xFA17]))
     return FaultInjector(tuple(req.faults), rng, mission.gust_axis_enu)
-
-
-def build_envelope(cfg: FlowdroneConfig) -> FlightEnvelope:
-    """The flight envelope every controller flies inside; home is the ENU origin (z = 0 on the ground)."""
-    return FlightEnvelope(EnvelopeLimits.from_params(cfg.envelope.model_dump()), home_alt_m=0.0)
 
 
 def build_mission(name: str, cfg: FlowdroneConfig) -> HoverGustMission:

@@ -25,7 +25,7 @@ from flowdrone_app.backends.vehicle import VehicleError
 from flowdrone_app.core.faults import LINK_DELAY_S, Fault
 from flowdrone_app.core.frames import world_to_body
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
-from flowdrone_app.runtime.clock import Clock
+from flowdrone_app.core.clock import Clock
 from sim.build import build_quadrotor
 from sim.px4_onboard import OnboardCommand
 from sim.quadrotor import GRAVITY_M_S2, QuadrotorSim

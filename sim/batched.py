@@ -987,7 +987,7 @@ class BatchedGusts:
         return out
 
 
-# --- builders (as sim.build.build_quadrotor and flowdrone_app.app.build_px4) ------------------------
+# --- builders (as sim.build.build_quadrotor and flowdrone_app.config.builders.build_px4) ------
 def build_batched_quadrotor(cfg: FlowdroneConfig, n: int) -> BatchedQuadSim:
     from sim.build import drag_model, quadrotor_params
 

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from flowdrone_app.app import build_px4
+from flowdrone_app.config.builders import build_px4
 from flowdrone_app.config import FlowdroneConfig, load_config
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.observation import LAYOUTS, build_observation

@@ -15,7 +15,8 @@ Parts, each in its own module:
   and sits on a kinematic ground at the start height instead: held still while landed, let go when
   the commanded thrust exceeds its weight, caught again when it comes down;
 * :mod:`sim.mavlink_commander`: arming, modes (Hold, Takeoff, Land fly the PX4 position controller
-  port, ``flowdrone_app.app.build_px4``; Offboard flies the setpoints), the offboard rules and failsafe;
+  port, ``flowdrone_app.config.builders.build_px4``; Offboard flies the setpoints), the offboard rules
+  and failsafe;
 * :mod:`sim.mavlink_protocol`: the MAVLink conversation (commands and ACKs, setpoints, parameters);
 * :mod:`sim.mavlink_telemetry`: the streams; :mod:`sim.mavlink_params`: the parameters;
 * :mod:`sim.mavlink_link`: the UDP links; :mod:`sim.mavlink_mast`: the MAST side channel
@@ -222,7 +223,7 @@ class MavlinkSimVehicle:
         return self
 
     async def _open(self) -> None:
-        from flowdrone_app.app import build_px4
+        from flowdrone_app.config.builders import build_px4
         from sim.build import build_quadrotor
         from sim.mavlink_mast import MastStreamer
 

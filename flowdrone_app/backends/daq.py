@@ -23,7 +23,6 @@ import logging
 import math
 import os
 import threading
-from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Protocol, Self
@@ -32,10 +31,20 @@ import numpy as np
 from numpy.lib import format as npformat
 
 from flowdrone_app.core.storage import DiskRecord
-from flowdrone_app.runtime.clock import Clock
+from flowdrone_app.core.clock import Clock
+from flowdrone_app.core.types import N_CHANNELS, SAMPLE_RATE_HZ, DaqBlock
 
-N_CHANNELS = 5
-SAMPLE_RATE_HZ = 1000.0
+__all__ = [  # the DAQ vocabulary lives in the core (the estimator reads blocks too); re-exported here
+    "N_CHANNELS",
+    "SAMPLE_RATE_HZ",
+    "DaqBlock",
+    "DaqError",
+    "DaqRecorder",
+    "DaqSource",
+    "ReplayDaq",
+    "load_recording",
+    "samples_between",
+]
 RECORD_COLUMNS = ("t_s", "block", "v1", "v2", "v3", "v4", "v5", "flags")
 FLAG_OVERRUN = 1
 SAMPLE_RATE_TOLERANCE = 0.05  # a recording's rate (median sample spacing) may be off by this fraction
@@ -45,22 +54,6 @@ log = logging.getLogger(__name__)
 
 class DaqError(RuntimeError):
     """The DAQ cannot be used (library or board missing, bad recording); the message says why."""
-
-
-@dataclass(frozen=True, slots=True)
-class DaqBlock:
-    """Samples acquired since the previous block. ``volts`` is (n, 5); ``t_s`` (n,) mission time."""
-
-    seq: int
-    t_s: np.ndarray
-    volts: np.ndarray
-    overrun: bool = False
-    truth_air_rel_flu_m_s: np.ndarray | None = None  # simulator only: the true relative air per sample
-    truth_wind_enu_m_s: np.ndarray | None = None  # simulator only: the true wind per sample
-
-    @property
-    def n(self) -> int:
-        return len(self.t_s)
 
 
 class DaqSource(Protocol):

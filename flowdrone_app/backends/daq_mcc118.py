@@ -19,7 +19,7 @@ from typing import Any, Self
 import numpy as np
 
 from flowdrone_app.backends.daq import N_CHANNELS, SAMPLE_RATE_HZ, DaqBlock, DaqError
-from flowdrone_app.runtime.clock import Clock
+from flowdrone_app.core.clock import Clock
 
 READ_ALL_AVAILABLE = -1
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from flowdrone_app.config.models import FlowdroneConfig
-from flowdrone_app.runtime.clock import Clock
+from flowdrone_app.core.clock import Clock
 
 if TYPE_CHECKING:
     from flowdrone_app.backends.daq import DaqSource

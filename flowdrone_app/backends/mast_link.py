@@ -48,7 +48,7 @@ from typing import Self
 import numpy as np
 
 from flowdrone_app.backends.daq import N_CHANNELS, SAMPLE_RATE_HZ, DaqBlock, DaqError
-from flowdrone_app.runtime.clock import Clock
+from flowdrone_app.core.clock import Clock
 
 MAGIC = b"FDM1"
 VERSION = 1

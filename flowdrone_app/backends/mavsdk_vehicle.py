@@ -49,7 +49,7 @@ from flowdrone_app.backends.vehicle import VehicleError
 from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
 from flowdrone_app.core.frames import quat_ned_frd_to_enu_flu
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
-from flowdrone_app.runtime.clock import Clock
+from flowdrone_app.core.clock import Clock
 
 log = logging.getLogger(__name__)
 

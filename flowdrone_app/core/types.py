@@ -79,6 +79,26 @@ class WindEstimate:
     history_enu_m_s: np.ndarray | None = None  # (5, 3): filtered now and 4 earlier, 5 ticks apart
 
 
+N_CHANNELS = 5  # the MAST's hot-wire channels
+SAMPLE_RATE_HZ = 1000.0  # the DAQ's rate per channel
+
+
+@dataclass(frozen=True, slots=True)
+class DaqBlock:
+    """MAST samples acquired since the previous block. ``volts`` is (n, 5); ``t_s`` (n,) mission time."""
+
+    seq: int
+    t_s: np.ndarray
+    volts: np.ndarray
+    overrun: bool = False
+    truth_air_rel_flu_m_s: np.ndarray | None = None  # simulator only: the true relative air per sample
+    truth_wind_enu_m_s: np.ndarray | None = None  # simulator only: the true wind per sample
+
+    @property
+    def n(self) -> int:
+        return len(self.t_s)
+
+
 NO_WIND_ESTIMATE = WindEstimate(
     t_s=0.0,
     wind_enu_m_s=np.zeros(3),

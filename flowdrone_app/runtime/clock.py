@@ -9,15 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Protocol
 
+from flowdrone_app.core.clock import Clock
 
-class Clock(Protocol):
-    virtual: bool
-
-    def now(self) -> float: ...
-
-    async def sleep_until(self, t_s: float) -> None: ...
+__all__ = ["Clock", "VirtualClock", "WallClock"]
 
 
 class VirtualClock:

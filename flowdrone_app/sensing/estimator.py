@@ -24,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from flowdrone_app.backends.daq import N_CHANNELS, DaqBlock
+from flowdrone_app.core.types import N_CHANNELS, DaqBlock
 from flowdrone_app.core.frames import quat_to_rotmat_rows
 from flowdrone_app.core.types import VehicleState, WindEstimate
 from flowdrone_app.core.wind_filter import RollingWindFilter, WindHistory

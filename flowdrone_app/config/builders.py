@@ -1,0 +1,50 @@
+"""What the configuration builds that every layer above needs alike: the PX4 controller port, its command
+limits and the envelope, and the hover rotor speed the feedforward assumes.
+
+Here, low in the layers (configuration over the pure core), so that the simulator's Gymnasium env and
+MAVLink vehicle build the very controller the application flies without reaching up into it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
+from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
+from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
+from flowdrone_app.core.safety import CommandLimits
+
+
+def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
+    return Px4Controller(
+        Px4Gains.from_params(cfg.controller.model_dump()),
+        cfg.vehicle.mass_kg,
+        cfg.vehicle.hover_thrust,
+        cfg.controller.profile,
+    )
+
+
+def hover_rotor_speed_sum_rad_s(cfg: FlowdroneConfig) -> float:
+    v = cfg.vehicle
+    return 4.0 * math.sqrt(v.mass_kg * GRAVITY_M_S2 / (4.0 * v.thrust_coeff_n_s2))
+
+
+def command_limits(cfg: FlowdroneConfig) -> CommandLimits:
+    c = cfg.controller
+    hover_n = cfg.vehicle.mass_kg * GRAVITY_M_S2
+    max_n = hover_n / cfg.vehicle.hover_thrust
+    return CommandLimits(
+        max_rate_flu_rad_s=tuple(
+            np.radians([c.MC_ROLLRATE_MAX, c.MC_PITCHRATE_MAX, c.MC_YAWRATE_MAX]).tolist()
+        ),  # type: ignore[arg-type]
+        min_thrust_n=c.MPC_THR_MIN * max_n,
+        max_thrust_n=c.MPC_THR_MAX * max_n,
+        hover_thrust_n=hover_n,
+    )
+
+
+def build_envelope(cfg: FlowdroneConfig) -> FlightEnvelope:
+    """The flight envelope every controller flies inside; home is the ENU origin (z = 0 on the ground)."""
+    return FlightEnvelope(EnvelopeLimits.from_params(cfg.envelope.model_dump()), home_alt_m=0.0)
