@@ -30,11 +30,12 @@ import contextlib
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from flowdrone_app.core.faults import LINK_DELAY_S, Fault
+from flowdrone_app.core.types import VehicleState
 from sim.mavlink_commander import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -46,17 +47,49 @@ from sim.mavlink_commander import (
     SEVERITY_WARNING,
     AttitudeSetpoint,
     CommandResult,
+    Commander,
     Event,
     OffboardSetpoint,
     PositionTarget,
     RateSetpoint,
 )
-from sim.mavlink_params import ParamError
+from sim.mavlink_params import ParamError, ParamTable
 from sim.mavlink_px4 import FlightMode, flight_mode_of, px4_mode_name
-from sim.mavlink_telemetry import REQUESTABLE
+from sim.mavlink_telemetry import REQUESTABLE, Snapshot, Telemetry
+from sim.mavlink_wind import KeyedWind
 
-if TYPE_CHECKING:
-    from sim.mavlink_vehicle import MavlinkSimVehicle
+
+class VehicleOptions(Protocol):
+    """What the protocol reads of the vehicle's options (``sim.mavlink_vehicle.SimVehicleOptions``)."""
+
+    sysid: int
+    ignore_setpoints: bool
+    faults: tuple[Fault, ...]
+    origin: tuple[float, float, float]  # lat deg, lon deg, alt m AMSL of ENU (0, 0, 0)
+
+
+class ProtocolHost(Protocol):
+    """What the protocol needs of the vehicle it speaks for (``sim.mavlink_vehicle.MavlinkSimVehicle``):
+    typed here, so that the protocol does not import the vehicle that imports it."""
+
+    options: VehicleOptions
+    params: ParamTable
+    boot_monotonic_s: float
+    wind: KeyedWind
+
+    @property
+    def commander(self) -> Commander: ...
+
+    @property
+    def telemetry(self) -> Telemetry: ...
+
+    @property
+    def state(self) -> VehicleState: ...
+
+    def now_s(self) -> float: ...
+
+    def snapshot(self) -> Snapshot: ...
+
 
 _M = mavlink2
 AUTOPILOT_COMPONENT = _M.MAV_COMP_ID_AUTOPILOT1
@@ -189,7 +222,7 @@ class LinkFaults:
 class Px4Protocol:
     """Answers what arrives on the vehicle's links, acting through its commander and telemetry."""
 
-    def __init__(self, vehicle: MavlinkSimVehicle, mav: mavlink2.MAVLink) -> None:
+    def __init__(self, vehicle: ProtocolHost, mav: mavlink2.MAVLink) -> None:
         self.vehicle = vehicle
         self.mav = mav
         self.sysid = vehicle.options.sysid

@@ -104,3 +104,40 @@ def test_imports_run_down_the_layers(path):
 def test_the_listed_exceptions_are_still_needed():
     found = {(_module_name(p), t) for p in SOURCES for t, top in _imports(p) if not top}
     assert LAZY_UP <= found, f"no longer imported lazily: {LAZY_UP - found}"
+
+
+def _resolve(target: str, modules: set[str]) -> str | None:
+    """The project module an import names (``from pkg import mod`` imports ``pkg``: the longest match)."""
+    while target and target not in modules:
+        target = target.rpartition(".")[0]
+    return target or None
+
+
+def test_no_import_cycles():
+    """Top-level imports (``TYPE_CHECKING`` ones included) form no cycle: each module can be read, and
+    changed, without the ones that import it."""
+    modules = {_module_name(p): p for p in SOURCES}
+    graph = {
+        m: {r for t, top in _imports(p) if top and (r := _resolve(t, set(modules))) and r != m}
+        for m, p in modules.items()
+    }
+    # a package's __init__ importing its own modules is how packages work: not a cycle to report
+    graph = {m: {t for t in deps if not m.startswith(t + ".")} for m, deps in graph.items()}
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m: str) -> None:
+        state[m] = 1
+        stack.append(m)
+        for t in sorted(graph[m]):
+            if state.get(t) == 1:
+                cycle = [*stack[stack.index(t) :], t]
+                raise AssertionError("import cycle: " + " -> ".join(cycle))
+            if t not in state:
+                visit(t)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)

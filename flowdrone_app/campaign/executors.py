@@ -1,7 +1,7 @@
 """Where a campaign's flights run: local worker processes (the default) or Ray remote tasks.
 
 An executor is a context manager with ``submit(flight, flight_dir) -> concurrent.futures.Future`` whose
-result is the worker's record of the flight (a dict, see ``runner.fly_flight``), ``cancel_pending()``
+result is the worker's record of the flight (a dict, see ``worker.fly_flight``), ``cancel_pending()``
 (drop the flights not started yet) and ``abort()`` (stop the running ones too).
 
 - ``local``: a ``ProcessPoolExecutor`` of ``jobs`` reused workers (forkserver start with the flight code
@@ -26,10 +26,11 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol
 
+from flowdrone_app.campaign.worker import fly_flight, fly_flight_shipped
 from flowdrone_app.config.loader import ConfigError
 
 EXECUTORS = ("local", "ray")
-_PRELOAD = ("flowdrone_app.campaign.runner", "flowdrone_app.app", "sim.backend", "sim.daq", "pybullet")
+_PRELOAD = ("flowdrone_app.campaign.worker", "flowdrone_app.app", "sim.backend", "sim.daq", "pybullet")
 
 
 class FlightExecutor(Protocol):
@@ -93,8 +94,6 @@ class LocalExecutor:
             self._pool = None
 
     def submit(self, flight: dict[str, Any], flight_dir: Path) -> cf.Future[dict[str, Any]]:
-        from flowdrone_app.campaign.runner import fly_flight
-
         assert self._pool is not None, "LocalExecutor used outside 'with'"
         try:
             fut = self._pool.submit(fly_flight, flight, str(flight_dir))
@@ -152,8 +151,6 @@ class RayExecutor:
                 # "local": always a fresh instance, never a cluster some earlier `ray start` left on record
                 ray.init(address="local", num_cpus=self.workers, include_dashboard=False, log_to_driver=False)
             self._owns_ray = True
-        from flowdrone_app.campaign.runner import fly_flight_shipped
-
         self._remote = ray.remote(num_cpus=1, max_retries=0)(fly_flight_shipped)
         cpus = int(ray.cluster_resources().get("CPU", self.workers))
         self.workers = max(1, cpus)

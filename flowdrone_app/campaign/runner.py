@@ -7,7 +7,8 @@ flight that fails is recorded as failed with its error and the campaign goes on.
 cleanly: the flights not started are dropped, those in the air finish (a second Ctrl-C aborts them) and
 ``campaign.json`` says what is done; running the same command again resumes.
 
-The worker side, :func:`fly_flight`, is one ``flowdrone fly`` (``fly_sync``) per flight.
+The worker side, :func:`~flowdrone_app.campaign.worker.fly_flight`, is one ``flowdrone fly`` (``fly_sync``)
+per flight.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import concurrent.futures as cf
 import contextlib
 import fcntl
 import os
-import tempfile
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -41,62 +41,6 @@ from flowdrone_app.campaign.spec import Campaign, FlightSpec, load_campaign
 from flowdrone_app.config.loader import ConfigError
 
 STATUS_WRITE_PERIOD_S = 1.0
-
-
-# --- the worker side --------------------------------------------------------------------------------
-
-
-def fly_flight(flight: dict[str, Any], flight_dir: str) -> dict[str, Any]:
-    """Fly one campaign flight with ``fly_sync``, its log into ``flight_dir``; never raises.
-
-    Returns the flight's record: ``status`` "done" with the log's file name and the metrics, or "failed"
-    with the error (and the log written so far, when there is one).
-    """
-    from flowdrone_app.app import FlightRequest, fly_sync
-
-    t0 = time.perf_counter()
-    spec = FlightSpec.from_dict(flight)
-    out = Path(flight_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    record: dict[str, Any] = {"id": spec.id, "worker_pid": os.getpid()}
-    try:
-        cfg = spec.load_config()
-        req = FlightRequest(
-            controller=spec.controller,
-            mission=spec.mission,
-            seed=spec.seed,
-            log_dir=out,
-            wind_source=spec.wind_source,
-            policy=Path(spec.policy) if spec.policy else None,
-            faults=spec.parsed_faults(),
-        )
-        result = fly_sync(req, cfg)
-    except Exception as exc:
-        log_path = getattr(exc, "log_path", None)
-        record.update(
-            status="failed",
-            error=f"{type(exc).__name__}: {exc}",
-            log=Path(log_path).name if log_path else None,
-        )
-    else:
-        record.update(
-            status="done",
-            log=result.log_path.name,
-            metrics=result.metrics.as_dict(),
-            sim_time_s=result.sim_time_s,
-            success=result.success,  # False: it left the flight envelope (the log and sidecar say how)
-            outcome=result.outcome,
-        )
-    record["wall_time_s"] = time.perf_counter() - t0
-    return record
-
-
-def fly_flight_shipped(flight: dict[str, Any]) -> dict[str, Any]:
-    """For remote workers: fly into a temporary folder and return the log files' bytes in ``files``."""
-    with tempfile.TemporaryDirectory(prefix="flowdrone-flight-") as tmp:
-        record = fly_flight(flight, tmp)
-        record["files"] = {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
-    return record
 
 
 # --- the driver side --------------------------------------------------------------------------------
