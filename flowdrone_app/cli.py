@@ -170,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_campaign_parsers(sub)
 
-    from sim.mavlink_vehicle import add_sim_vehicle_parser
+    from sim.vehicle_cli import add_sim_vehicle_parser
 
     add_sim_vehicle_parser(sub)
 

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from flowdrone_app.config.loader import ConfigError
+from sim.vehicle_cli import DEFAULT_URL
 
-DEFAULT_URL = "udpout://127.0.0.1:14540"
 _URL = re.compile(r"^(?P<mode>udpin|udpout):(//)?(?P<host>[^:/\s]+):(?P<port>\d+)$")
 
 

@@ -64,18 +64,19 @@ from pymavlink.dialects.v20 import common as mavlink2
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.backends.mast_link import DEFAULT_URL as DEFAULT_MAST_URL
 from flowdrone_app.backends.mast_link import SEND_PERIOD_S, MastLinkError, parse_mast_url
-from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_config
+from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.core.frames import quat_from_euler, quat_to_euler
 from flowdrone_app.core.types import VehicleState
 from sim.mavlink_commander import SEVERITY_WARNING, Commander, Event, LandedState
-from sim.mavlink_link import DEFAULT_URL, Fanout, LinkUrl, MavlinkLink, parse_link_url
+from sim.mavlink_link import Fanout, LinkUrl, MavlinkLink, parse_link_url
 from sim.mavlink_params import OBL_ACT_HOLD, OBL_ACT_LAND, OBL_ACT_RETURN, ParamError, ParamTable
 from sim.mavlink_protocol import AUTOPILOT_COMPONENT, LinkFaultRecord, Px4Protocol
 from sim.mavlink_px4 import FlightMode
 from sim.mavlink_telemetry import PX4_SITL_ORIGIN, Snapshot, Telemetry
 from sim.mavlink_wind import KeyedWind
+from sim.vehicle_cli import DEFAULT_URL, OF_LOSS_ACTION_NAMES, add_sim_vehicle_parser
 
 if TYPE_CHECKING:  # pybullet is imported when a vehicle is built, not with this module (the CLI)
     from sim.mavlink_mast import MastStreamer
@@ -101,7 +102,7 @@ _OPTION_OF_PARAM = {
 }
 
 
-OF_LOSS_ACTIONS = {"hold": OBL_ACT_HOLD, "land": OBL_ACT_LAND, "return": OBL_ACT_RETURN}  # COM_OBL_RC_ACT
+OF_LOSS_ACTIONS = dict(zip(OF_LOSS_ACTION_NAMES, (OBL_ACT_HOLD, OBL_ACT_LAND, OBL_ACT_RETURN), strict=True))
 
 
 @dataclass(frozen=True)
@@ -478,79 +479,6 @@ class MavlinkSimVehicle:
 
 
 # --- command line ---------------------------------------------------------------------------------
-def add_sim_vehicle_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``sim-vehicle`` on the ``flowdrone`` command line; ``func`` runs it."""
-    p = subparsers.add_parser(
-        "sim-vehicle",
-        help="run the simulator in real time behind a PX4-like MAVLink interface (for MAVSDK / QGC)",
-        description=(
-            "The bundled simulator in real time, speaking MAVLink like PX4 SITL: fly it with "
-            "'flowdrone fly --backend mavsdk', MAVSDK or QGroundControl. The MAST's voltages go to "
-            "--mast-url (see docs/MAST_LINK.md). Wind time 0 is the first OFFBOARD entry. Ctrl-C stops it."
-        ),
-    )
-    p.add_argument(
-        "--url",
-        action="append",
-        default=None,
-        metavar="URL",
-        help=f"MAVLink link, udpout://HOST:PORT or udpin://HOST:PORT; repeatable (default {DEFAULT_URL}, "
-        "which MAVSDK's udpin://0.0.0.0:14540 hears)",
-    )
-    p.add_argument(
-        "--mast-url",
-        default=DEFAULT_MAST_URL,
-        metavar="URL",
-        help=f"where the MAST samples go, or 'none' (default {DEFAULT_MAST_URL})",
-    )
-    p.add_argument(
-        "--seed", type=int, default=None, help="random seed: gust and MAST (default: sim.seed in the config)"
-    )
-    add_config_arguments(p)
-    p.add_argument(
-        "--of-loss-action",
-        choices=tuple(OF_LOSS_ACTIONS),
-        default="hold",
-        help="offboard loss failsafe (COM_OBL_RC_ACT)",
-    )
-    p.add_argument(
-        "--of-loss-timeout-s",
-        type=float,
-        default=1.0,
-        help="offboard loss timeout, s (COM_OF_LOSS_T, default 1.0)",
-    )
-    p.add_argument(
-        "--takeoff-alt-m",
-        type=float,
-        default=None,
-        help="takeoff altitude above home (MIS_TAKEOFF_ALT; default: the mission's 1 m)",
-    )
-    p.add_argument(
-        "--disarm-land-s", type=float, default=2.0, help="auto-disarm after landing, s (COM_DISARM_LAND)"
-    )
-    p.add_argument("--ready-after-s", type=float, default=1.0, help="arming allowed this long after boot, s")
-    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
-    p.add_argument("--duration-s", type=float, default=None, help="exit after this long (tests)")
-    p.add_argument(
-        "--ignore-setpoints",
-        action="store_true",
-        help="fault injection: drop every incoming setpoint (a broken link)",
-    )
-    p.add_argument(
-        "--inject-fault",
-        action="append",
-        default=None,
-        metavar="link:TYPE@T:S",
-        help="fault injection on the MAVLink link, from mission time T s (the first OFFBOARD entry) for "
-        "S s, on the setpoints only: link:off (all dropped; the offboard-loss failsafe fires after "
-        "COM_OF_LOSS_T), link:delayed (each reaches the rate loop 0.3 s late), link:intermittent "
-        "(every other one dropped); repeatable, e.g. --inject-fault link:off@10:2",
-    )
-    p.add_argument("--no-mast-truth", action="store_true", help="send the voltages only, not the true wind")
-    p.set_defaults(func=run_sim_vehicle)
-    return p
-
-
 def options_from_args(args: argparse.Namespace, cfg: FlowdroneConfig) -> SimVehicleOptions:
     mast_url = None if args.mast_url.strip().lower() == "none" else args.mast_url
     seed = cfg.sim.seed if args.seed is None else args.seed
@@ -574,14 +502,6 @@ def options_from_args(args: argparse.Namespace, cfg: FlowdroneConfig) -> SimVehi
         faults=faults,
         sysid=args.sysid,
     ).validated()
-
-
-def run_sim_vehicle(args: argparse.Namespace) -> int:
-    """``flowdrone sim-vehicle``: run until Ctrl-C / SIGTERM (or ``--duration-s``); 0 on a clean stop."""
-    cfg = load_config(args.config, args.overrides)
-    options = options_from_args(args, cfg)
-    asyncio.run(serve(cfg, options, duration_s=args.duration_s))
-    return 0
 
 
 def _say(line: str) -> None:

@@ -141,3 +141,21 @@ def test_no_import_cycles():
     for m in sorted(graph):
         if m not in state:
             visit(m)
+
+
+def test_the_command_line_imports_no_simulator():
+    """``flowdrone --help`` builds every subcommand's parser: none of it may load the simulator, pymavlink,
+    torch or MAVSDK (a flight computer may have none of them; the help must still come at once)."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys\n"
+        "from flowdrone_app.cli import build_parser\n"
+        "build_parser()\n"
+        "heavy = ('pybullet', 'pymavlink', 'torch', 'gymnasium', 'mavsdk', 'ray')\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy or "
+        "(m.startswith('sim.') and m != 'sim.vehicle_cli')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
