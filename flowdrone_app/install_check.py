@@ -105,10 +105,8 @@ def _pybullet() -> tuple[str, str]:
 
 
 def _mavsdk() -> tuple[str, str]:
-    loader = importlib.import_module("mavsdk.cmavsdk_loader")  # loads MAVSDK's C library, or raises
-    lib = getattr(loader, "_cmavsdk_lib", None)
-    where = f", {Path(lib._name).name}" if lib is not None and getattr(lib, "_name", None) else ""
-    return "ok", f"mavsdk {_version('mavsdk')}, its C library loads{where}"
+    importlib.import_module("mavsdk.cmavsdk_loader")  # loads MAVSDK's C library, or raises
+    return "ok", f"mavsdk {_version('mavsdk')}, its C library loads"
 
 
 def _daqhats() -> tuple[str, str]:

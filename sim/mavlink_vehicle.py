@@ -358,9 +358,6 @@ class MavlinkSimVehicle:
         """Seconds since boot (wall clock)."""
         return time.monotonic() - self.boot_monotonic_s
 
-    def true_wind_enu_m_s(self) -> np.ndarray:
-        return self.wind.velocity_enu_m_s(self._current_state().t_s)
-
     def _current_state(self) -> VehicleState:
         if self._state is None:
             raise RuntimeError("MavlinkSimVehicle used outside 'async with'")

@@ -279,11 +279,6 @@ class UdpMastDaq:
     def url(self) -> str:
         return f"udp://{self.host}:{self.port}"
 
-    @property
-    def offset_s(self) -> float | None:
-        """App clock minus vehicle boot time, once a packet has arrived."""
-        return self._offset_s
-
     async def __aenter__(self) -> Self:
         loop = asyncio.get_running_loop()
         try:

@@ -150,7 +150,9 @@ class MavsdkVehicle:
 
         # one instance of each plugin (MAVSDK's asyncio wrappers would make their own, and offboard's
         # "setpoint set" is per instance); blocking calls go to the executor through _blocking()
-        raw = self._system._system  # the native System the plugins take
+        # MAVSDK 4.1's asyncio System wraps the native one and has no public accessor for it, while the
+        # plugins take the native System: this one private attribute is the only way to them
+        raw = self._system._system
         telemetry = Telemetry(raw)
         self._plugins = {"action": Action(raw), "offboard": Offboard(raw), "telemetry": telemetry}
         for name in (

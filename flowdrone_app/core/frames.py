@@ -19,25 +19,6 @@ import numpy as np
 Array = np.ndarray
 
 
-def quat_mul(q: Array, r: Array) -> Array:
-    """Hamilton product ``q * r``."""
-    w0, x0, y0, z0 = q
-    w1, x1, y1, z1 = r
-    return np.array(
-        [
-            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
-            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-            w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
-            w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1,
-        ]
-    )
-
-
-def quat_conj(q: Array) -> Array:
-    """Conjugate (the inverse of a unit quaternion)."""
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
 def quat_normalize(q: Array) -> Array:
     n = float(np.linalg.norm(q))
     if n < 1e-12 or not math.isfinite(n):
@@ -191,11 +172,6 @@ def ned_to_enu(v_ned: Array) -> Array:
 def flu_to_frd(v_flu: Array) -> Array:
     """Body vector FLU -> FRD (the map is its own inverse)."""
     return np.array([v_flu[0], -v_flu[1], -v_flu[2]])
-
-
-def frd_to_flu(v_frd: Array) -> Array:
-    """Body vector FRD -> FLU."""
-    return np.array([v_frd[0], -v_frd[1], -v_frd[2]])
 
 
 def quat_enu_flu_to_ned_frd(q_enu_flu: Array) -> Array:

@@ -50,7 +50,8 @@ class PositionSetpoint:
 class RateThrustCommand:
     """What the companion computer sends the autopilot: body rates (FLU) and collective thrust (N).
 
-    The backend converts it once to what its autopilot takes (PX4: FRD deg/s and thrust 0..1).
+    The backend converts it once to what its autopilot takes (through MAVSDK's offboard ``AttitudeRate``:
+    FRD deg/s and thrust 0..1, which MAVLink's SET_ATTITUDE_TARGET carries to PX4 in rad/s).
     """
 
     rate_flu_rad_s: np.ndarray

@@ -1,7 +1,7 @@
 """The sensing pipeline as the control loop runs it: DAQ block -> recording -> wind estimate.
 
 Nothing here may stop the control loop: a DAQ that raises or an estimator that fails yields an
-invalid wind estimate with the reason, and the controllers fall back (issue 4's residual controllers).
+invalid wind estimate with the reason, and the controllers fall back (``core.controllers``).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ import asyncio
 import contextlib
 import json
 import logging
-from collections.abc import AsyncIterator, Callable, Mapping
+from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -221,22 +221,6 @@ async def serve(
         yield TelemetryServer(host=host, port=int(bound[1]), app=app)
     finally:
         await runner.cleanup()
-
-
-async def run_server(
-    hub: TelemetryHub,
-    host: str = DEFAULT_HOST,
-    port: int = DEFAULT_PORT,
-    flight_info: Mapping[str, Any] | None = None,
-    *,
-    stream_rate_hz: float | None = None,
-    started: Callable[[TelemetryServer], None] | None = None,
-) -> None:
-    """:func:`serve` as a task: serves until cancelled; ``started`` is called with the bound address."""
-    async with serve(hub, host, port, flight_info, stream_rate_hz=stream_rate_hz) as server:
-        if started is not None:
-            started(server)
-        await asyncio.Event().wait()
 
 
 INDEX_HTML = r"""<!doctype html>
