@@ -140,7 +140,7 @@ def test_a_hostile_policy_is_handed_back_on_the_tick_it_leaves(tmp_path, capsys,
     log = read_log(Path(res["log_path"]))
     t, in_charge = np.array(log["t_s"]), np.array(log["in_charge"])
     pos = np.stack([log["pos_enu_x_m"], log["pos_enu_y_m"]], axis=1)
-    k = int(np.searchsorted(t, env["first_left_at_s"]))
+    k = int(np.searchsorted(t, env["first_left_at_s"] - 1e-6))  # the log's times have 7 digits
     assert np.all(in_charge[:k] == 2) and np.all(in_charge[k:] == 0)  # wind-aware, then baseline: same tick
     assert np.all(np.array(log["fallback"])[k:] == 1)
     assert np.hypot(pos[:, 0], pos[:, 1]).max() < 3.5  # the baseline won: far inside GF_MAX_HOR_DIST 5 m

@@ -144,8 +144,10 @@ def test_feedforward_pushes_into_the_wind(cfg):
     acc = ff.feedforward_acc(hover, wind.wind_enu_m_s)
     force = np.array(drag_model(cfg.vehicle).force_body_n((5.0, 0.0, 0.0), 2800.0))
     assert acc == pytest.approx(-force / cfg.vehicle.mass_kg)
+    assert acc[0] < -0.5  # 5 m/s on the X500's drag (A 0.08 m^2, C_d 1.0, induced drag): ~0.8 m/s^2
     out = ff.step(hover, SP, wind, 0.025)
-    assert out.px4.acc_sp_enu_m_s2[0] < -1.0  # leans into the wind before any position error
+    # leans into the wind before any position error: PX4's acceleration setpoint is the feedforward
+    assert out.px4.acc_sp_enu_m_s2[0] == pytest.approx(acc[0], abs=1e-9)
     off = ff.step(hover, SP, WindEstimate(0.0, np.zeros(3), np.zeros(3), False, "sensor", "stale"), 0.025)
     assert off.in_charge == "baseline" and "no feedforward" in off.fallback_reason
 

@@ -41,9 +41,9 @@ class AeroConfig(_Strict):
 
     air_density_kg_m3: Annotated[float, In(0.5, 1.5)] = Field(1.225, description="sea level to ~6 km")
     frontal_area_m2: Annotated[float, In(0.0, 2.0, open_lo=True)] = Field(
-        0.06, description="bluff-body reference area A (calibrated)"
+        0.08, description="bluff-body reference area A: the X500 with its payload and the MAST, from the side"
     )
-    drag_coeff: Annotated[float, In(0.0, 3.0, open_lo=True)] = Field(0.8, description="bluff-body C_d")
+    drag_coeff: Annotated[float, In(0.0, 3.0, open_lo=True)] = Field(1.0, description="bluff-body C_d")
     induced_drag: bool = True
     inflow_ratio: Annotated[float, In(0.0, 0.5, open_lo=True)] = Field(0.075, description="lambda_0")
     blade_root_pitch_deg: Annotated[float, In(-45.0, 45.0)] = Field(16.0, description="theta_0")

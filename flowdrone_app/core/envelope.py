@@ -221,11 +221,11 @@ class FlightEnvelope:
         """What the flight's result says of the envelope."""
         return {
             "left": self.left,
-            "first_left_at_s": self.first_left_t_s,
+            "first_left_at_s": None if self.first_left_t_s is None else round(self.first_left_t_s, 6),
             "first_reason": self.first_left or None,
             "ticks_outside": self.ticks_outside,
             "terminated": self.terminated or None,
-            "terminated_at_s": self.terminated_t_s,
+            "terminated_at_s": None if self.terminated_t_s is None else round(self.terminated_t_s, 6),
             "events": list(self.events),
         }
 
