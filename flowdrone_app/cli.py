@@ -219,7 +219,13 @@ def _metrics_table(result: dict, console: Console) -> None:
     paper = PAPER_TABLE_I.get(result["controller"])
     table = Table(
         title=f"{result['mission']} | {result['controller']} | {result['backend']} | seed {result['seed']}",
-        caption=f"metrics on the {result['metrics_axis']} trajectory over {result['sim_time_s']:.1f} s",
+        caption=f"metrics on the {result['metrics_axis']} trajectory over {result['sim_time_s']:.1f} s"
+        + (
+            "; the PX4 port with PX4 v1.15's velocity-loop semantics: the paper's port applied the gains "
+            "as newtons (--set controller.profile=paper; docs/CALIBRATION.md)"
+            if paper and result.get("controller_profile") == "px4"
+            else ""
+        ),
     )
     table.add_column("metric")
     table.add_column("this flight", justify="right")
@@ -331,6 +337,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         raise
     out = result.as_dict()
     out["wind_source"] = req.wind_source
+    out["controller_profile"] = cfg.controller.profile
     if args.plot is not None:
         from flowdrone_app.plotting import plot_flight
         from flowdrone_app.runtime.flight_log import read_log
