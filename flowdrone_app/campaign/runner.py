@@ -274,6 +274,16 @@ def _record(status: FlightStatus, fut: cf.Future[dict[str, Any]], out_dir: Path,
     status.log = str((fdir / rec["log"]).relative_to(out_dir)) if rec.get("log") else None
 
 
+def _reconcile(out_dir: Path, statuses: list[FlightStatus]) -> None:
+    """After an interrupt, once the workers have stopped: a flight still pending whose folder holds a
+    finished log did finish (a Ctrl-C cut the driver off between a flight's submission or result and its
+    record): record it as a resumed run would."""
+    for s in statuses:
+        if s.status == "pending" and logs.finished_log(out_dir / logs.FLIGHTS_DIR / s.spec.id) is not None:
+            done = _prepare_flight(out_dir, s.spec)
+            s.status, s.log, s.metrics, s.wall_time_s = done.status, done.log, done.metrics, done.wall_time_s
+
+
 def _progress(console: Console, enabled: bool) -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),
@@ -313,16 +323,23 @@ def _fly(
                 logs.write_json_atomic(fdir / logs.FLIGHT_JSON, status.spec.as_dict())
                 in_flight[executor.submit(status.spec.as_dict(), fdir)] = status
 
+        recorded: set[cf.Future[dict[str, Any]]] = set()
+
         def wait_some() -> None:
             done, _ = cf.wait(list(in_flight), timeout=0.5, return_when=cf.FIRST_COMPLETED)
             for fut in done:
-                status = in_flight.pop(fut)
-                _record(status, fut, out_dir, interrupted=run.interrupted)
-                if status.status != "pending":
-                    run.flown += 1
-                    progress.advance(task)
-                if status.status == "failed":
-                    console.print(f"[red]flight {status.spec.id} failed:[/red] {status.error}")
+                # a flight leaves in_flight only once recorded: a Ctrl-C landing in between must not lose
+                # a flight that finished (recording twice gives the same status)
+                status = in_flight[fut]
+                if fut not in recorded:
+                    _record(status, fut, out_dir, interrupted=run.interrupted)
+                    recorded.add(fut)
+                    if status.status != "pending":
+                        run.flown += 1
+                        progress.advance(task)
+                    if status.status == "failed":
+                        console.print(f"[red]flight {status.spec.id} failed:[/red] {status.error}")
+                del in_flight[fut]
                 n_failed = sum(f.status == "failed" for f in todo)
                 progress.update(task, note=f"{n_failed} failed" if n_failed else "")
                 status_file.write()
@@ -395,6 +412,8 @@ def run_campaign(
                     this_run["workers"] = ex.workers
                     _fly(run, todo, ex, status_file, console, show_progress)
         finally:  # whatever happened, campaign.json says what is done
+            if run.interrupted:  # the workers have stopped: what finished meanwhile is on disk
+                _reconcile(out, todo)
             run.wall_time_s = time.perf_counter() - t0
             this_run.update(
                 finished_utc=datetime.now(UTC).isoformat(timespec="seconds"),
