@@ -239,7 +239,7 @@ def test_a_short_write_is_cut_back_to_the_last_whole_row(tmp_path, monkeypatch):
     log = FlightLog.create(tmp_path, "f", {})
     log.append(_row(0.0))
     log.flush()
-    real = flight_log._write_all
+    real = flight_log.write_all
 
     def half_then_eio(fd, data, offset=None):  # a chunk half written, then the disk fails
         written = real(fd, data[: len(data) // 2])
@@ -247,7 +247,7 @@ def test_a_short_write_is_cut_back_to_the_last_whole_row(tmp_path, monkeypatch):
         exc.written = written
         raise exc
 
-    monkeypatch.setattr(flight_log, "_write_all", half_then_eio)
+    monkeypatch.setattr(flight_log, "write_all", half_then_eio)
     for k in range(1, 11):
         log.append(_row(k / 40))
     log.flush()

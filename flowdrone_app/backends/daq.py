@@ -44,6 +44,7 @@ __all__ = [  # the DAQ vocabulary lives in the core (the estimator reads blocks 
     "ReplayDaq",
     "load_recording",
     "samples_between",
+    "write_all",
 ]
 RECORD_COLUMNS = ("t_s", "block", "v1", "v2", "v3", "v4", "v5", "flags")
 FLAG_OVERRUN = 1
@@ -119,7 +120,7 @@ class DaqRecorder:
     def _write_header(self) -> None:
         """The header at offset 0: rewriting it never needs disk space."""
         assert self._fd is not None
-        _pwrite_all(self._fd, self._header(), 0)
+        write_all(self._fd, self._header(), 0)
 
     def append(self, block: DaqBlock) -> None:
         if block.n == 0:
@@ -151,7 +152,7 @@ class DaqRecorder:
             data = rows.tobytes()
             start = self._HEADER_LEN + self.rows * self._ROW_BYTES
             try:
-                _pwrite_all(self._fd, data, start)
+                write_all(self._fd, data, start)
             except OSError as exc:
                 written = getattr(exc, "written", 0)
                 complete = written // self._ROW_BYTES
@@ -213,19 +214,22 @@ class DaqRecorder:
                 self._stop(exc, "closing: ")
 
 
-def _pwrite_all(fd: int, data: bytes, offset: int) -> None:
-    """All of ``data`` at ``offset``; an OSError after a short write carries ``written``."""
+def write_all(fd: int, data: bytes, offset: int | None = None) -> int:
+    """Write ``data`` (at ``offset``, else at the file position); returns the bytes written. On an error
+    after a short write, the OSError carries ``written``: how many bytes did reach the file. The DAQ
+    recording and the flight log both write through it."""
     view = memoryview(data)
     done = 0
     try:
         while done < len(view):
-            n = os.pwrite(fd, view[done:], offset + done)
+            n = os.write(fd, view[done:]) if offset is None else os.pwrite(fd, view[done:], offset + done)
             if n <= 0:
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
             done += n
     except OSError as exc:
         exc.written = done  # type: ignore[attr-defined]
         raise
+    return done
 
 
 def _bad(path: Path, what: str) -> DaqError:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flowdrone_app.backends.daq import write_all
 from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.core.controllers import ControlOutput
 from flowdrone_app.core.storage import DiskRecord
@@ -190,30 +191,13 @@ def _probe(folder: Path) -> None:
     try:
         fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         try:
-            _write_all(fd, b"flowdrone: can a flight log be written here?\n")
+            write_all(fd, b"flowdrone: can a flight log be written here?\n")
             os.fsync(fd)
         finally:
             os.close(fd)
     finally:
         with contextlib.suppress(OSError):
             probe.unlink()
-
-
-def _write_all(fd: int, data: bytes, offset: int | None = None) -> int:
-    """Write ``data`` (at ``offset``, else at the file position); returns the bytes written. On an error
-    after a short write, the OSError carries ``written``: how many bytes did reach the file."""
-    view = memoryview(data)
-    done = 0
-    try:
-        while done < len(view):
-            n = os.write(fd, view[done:]) if offset is None else os.pwrite(fd, view[done:], offset + done)
-            if n <= 0:
-                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-            done += n
-    except OSError as exc:
-        exc.written = done  # type: ignore[attr-defined]
-        raise
-    return done
 
 
 @dataclass
@@ -272,7 +256,7 @@ class FlightLog:
                 csv=csv_path.name,
             )
             header = (",".join(COLUMN_NAMES) + "\n").encode()
-            log._offset = _write_all(fd, header)
+            log._offset = write_all(fd, header)
             log._pending = []
             log._write_sidecar(reserve=SIDECAR_RESERVE_BYTES)
         except OSError as exc:
@@ -333,7 +317,7 @@ class FlightLog:
             data = "".join(_ROW_FORMAT % tuple(row) for row in rows).encode()
             written = 0
             try:
-                written = _write_all(self._fd, data)
+                written = write_all(self._fd, data)
                 os.fsync(self._fd)
             except OSError as exc:
                 written = getattr(exc, "written", written)
@@ -422,7 +406,7 @@ class FlightLog:
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
             try:
-                _write_all(fd, data)
+                write_all(fd, data)
                 os.fsync(fd)
             finally:
                 os.close(fd)
@@ -448,7 +432,7 @@ class FlightLog:
         try:
             if len(data) < size:
                 data += b" " * (size - len(data) - 1) + b"\n"
-            _write_all(fd, data, offset=0)
+            write_all(fd, data, offset=0)
             os.fsync(fd)
         finally:
             os.close(fd)
