@@ -307,7 +307,7 @@ def test_a_short_daq_write_loses_the_partial_row(tmp_path, monkeypatch):
 
     path = tmp_path / "f.daq.npy"
     rec = DaqRecorder(path)
-    real = daq._pwrite_all
+    real = daq.write_all
 
     def partial(fd, data, offset):
         if offset == 0:
@@ -317,7 +317,7 @@ def test_a_short_daq_write_loses_the_partial_row(tmp_path, monkeypatch):
         exc.written = 100
         raise exc
 
-    monkeypatch.setattr(daq, "_pwrite_all", partial)
+    monkeypatch.setattr(daq, "write_all", partial)
     rec.append(_block(0))
     rec.close()
     assert rec.storage["rows_written"] == 1 and rec.storage["rows_lost"] == 24
