@@ -162,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.set_defaults(func=_cmd_train)
 
-    from flowdrone_app.sensing.cli_sensor import add_sensor_parser
+    from flowdrone_app.sensor_cli import add_sensor_parser
 
     add_sensor_parser(sub)
 

@@ -30,17 +30,14 @@ LAYERS: list[tuple[int, tuple[str, ...]]] = [
             "flowdrone_app.plotting",
             "flowdrone_app.ui",
             "flowdrone_app.campaign",
+            "flowdrone_app.sensor_cli",
             "flowdrone_app",  # the package's __init__
         ),
     ),
 ]
 
-# (importing module, imported module): lazy imports that run up, and why
-LAZY_UP = {
-    # `flowdrone sensor synth` records the simulator's synthetic tunnel: an edge (the command line) that
-    # still lives in the models layer beside the sensor model it trains (issue 13: move it to the edges)
-    ("flowdrone_app.sensing.cli_sensor", "sim.tunnel"),
-}
+# (importing module, imported module): lazy imports that run up, and why (none today)
+LAZY_UP: set[tuple[str, str]] = set()
 
 
 def layer_of(module: str) -> int:

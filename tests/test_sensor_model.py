@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from flowdrone_app.sensing.calibration import CalibrationError, write_calibration_csv
-from flowdrone_app.sensing.cli_sensor import PAPER_TARGETS, add_sensor_parser
+from flowdrone_app.sensor_cli import PAPER_TARGETS, add_sensor_parser
 from flowdrone_app.sensing.mast_model import angle_error_deg, element_volts
 from flowdrone_app.sensing.sensor_model import (
     CARD_FILE,
