@@ -26,6 +26,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from flowdrone_app.core.frames import quat_to_euler, tilt_rad
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
 
 
@@ -77,15 +78,13 @@ INSIDE = EnvelopeVerdict()
 
 
 def roll_pitch_tilt(q: Any) -> tuple[float, float, float]:
-    """(roll, pitch, tilt) in rad of a body FLU -> world ENU quaternion (w, x, y, z); tilt is the angle
-    between the body's and the world's up axes, whatever the heading."""
-    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    """(roll, pitch, tilt) in rad of a body FLU -> world ENU quaternion (w, x, y, z), normalized first; tilt
+    is the angle between the body's and the world's up axes, whatever the heading (``core.frames``)."""
+    w, x, y, z = (float(c) for c in q)
     n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    cos_tilt = 1.0 - 2.0 * (x * x + y * y)
-    roll = math.atan2(2.0 * (w * x + y * z), cos_tilt)
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    return roll, pitch, math.acos(max(-1.0, min(1.0, cos_tilt)))
+    unit = (w / n, x / n, y / n, z / n)
+    roll, pitch, _yaw = quat_to_euler(unit)
+    return roll, pitch, tilt_rad(unit)
 
 
 @dataclass
@@ -141,10 +140,11 @@ class FlightEnvelope:
             return self._terminate(
                 t_s, f"GF_MAX_VER_DIST: {alt:.2f} m above home (limit {lim.max_ver_dist_m:g} m)"
             )
-        qn = math.sqrt(sum(c * c for c in state.quat_enu_flu.tolist()))
+        q = state.quat_enu_flu.tolist()
+        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         if not 0.9 < qn < 1.1:
             return self._terminate(t_s, f"attitude estimate not a unit quaternion (norm {qn:.3g})")
-        roll, pitch, tilt = roll_pitch_tilt(state.quat_enu_flu)
+        roll, pitch, tilt = roll_pitch_tilt(q)
         self._roll_since = _held(self._roll_since, abs(roll) > lim.fail_roll_rad, t_s)
         self._pitch_since = _held(self._pitch_since, abs(pitch) > lim.fail_pitch_rad, t_s)
         if self._roll_since is not None and t_s - self._roll_since >= lim.fail_roll_ttri_s:

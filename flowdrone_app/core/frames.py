@@ -13,6 +13,7 @@ Conventions used everywhere in FlowDrone:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -108,7 +109,7 @@ def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Array:
     return quat_from_euler_batch(np.float64(roll_rad), np.float64(pitch_rad), np.float64(yaw_rad))
 
 
-def quat_to_euler(q: Array) -> tuple[float, float, float]:
+def quat_to_euler(q: Array | Sequence[float]) -> tuple[float, float, float]:
     """Roll, pitch, yaw (rad) of a unit quaternion (intrinsic Z-Y-X)."""
     w, x, y, z = q
     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
@@ -146,7 +147,7 @@ def quat_from_two_vectors(src: Array, dst: Array) -> Array:
     return q / math.sqrt(float(q @ q))
 
 
-def tilt_rad(q: Array) -> float:
+def tilt_rad(q: Array | Sequence[float]) -> float:
     """Angle between the body z axis and the world vertical."""
     _w, x, y, _z = q
     cos_tilt = 1 - 2 * (x * x + y * y)
