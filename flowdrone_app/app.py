@@ -15,7 +15,7 @@ import numpy as np
 from rich.console import Console
 
 from flowdrone_app.backends.daq import DaqRecorder, DaqSource, load_recording
-from flowdrone_app.backends.factory import make_daq, make_vehicle
+from flowdrone_app.backends.factory import check_daq_spec, make_daq, make_vehicle
 from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.config.builders import (  # re-exported: the application's builders, from below it
     build_envelope,
@@ -282,9 +282,13 @@ def _prepare(req: FlightRequest, cfg: FlowdroneConfig) -> _Prepared:
     controller = build_controller(req.controller, cfg, req.policy)
     needs_model = req.wind_source == "sensor" and daq_spec(req) != "none"
     models = load_sensor_models(req.sensor_model, req.sensor_kernel) if needs_model else None
-    spec = daq_spec(req)
-    if spec.startswith("replay:") and spec[len("replay:") :]:
-        load_recording(Path(spec[len("replay:") :]))  # a bad recording: DaqError, exit 2
+    if daq_spec(req) != "none":
+        try:
+            kind, arg = check_daq_spec(daq_spec(req), req.backend, cfg.link.mast_url)
+        except ValueError as exc:  # a bad MAST URL raises MastLinkError, a DaqError: exit 2 as well
+            raise ConfigError(str(exc)) from None
+        if kind == "replay":
+            load_recording(Path(arg))  # a bad recording: DaqError, exit 2
     clock: Clock = WallClock() if (req.realtime or req.backend != "sim") else VirtualClock()
     if isinstance(controller, ResidualController):
         # a policy's answer later than its budget is not used: wall time where the clock is the wall's;

@@ -292,8 +292,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         overrides.append(f"mission.direction_deg={args.gust_direction_deg}")
     cfg = load_config(args.config, overrides)
     seed = cfg.sim.seed if args.seed is None else args.seed
-    if seed < 0:
-        raise ConfigError(f"--seed {seed}: must be >= 0")
+    if not 0 <= seed <= 2**63 - 1:  # sim.seed's range
+        raise ConfigError(f"--seed {seed}: must be in [0, 2**63 - 1]")
     req = FlightRequest(
         backend=args.backend,
         controller=args.controller,

@@ -621,3 +621,21 @@ def test_a_bad_replay_file_is_refused_before_anything_is_written(tmp_path, capsy
     err = capsys.readouterr().err
     assert rc == 2 and str(bad) in err.replace("\n", "") and "Traceback" not in err
     assert not logs.exists() or not list(logs.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("spec", "why"),
+    [
+        ("bogus", "unknown DAQ 'bogus'"),
+        ("udp:xx", "expected udp://HOST:PORT"),
+        ("mcc118:abc", "must be an integer"),
+        ("replay:", "needs a file"),
+    ],
+)
+def test_a_bad_daq_spec_is_refused_before_anything_is_written(tmp_path, capsys, spec, why):
+    from flowdrone_app.cli import main
+
+    logs = tmp_path / "logs"
+    assert main(["fly", "--no-dashboard", "--log-dir", str(logs), "--daq", spec]) == 2
+    assert why in capsys.readouterr().err
+    assert not logs.exists() or not list(logs.iterdir())

@@ -51,6 +51,31 @@ def make_vehicle(
     raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
 
 
+def check_daq_spec(spec: str, backend: str, mast_url: str = "udp://127.0.0.1:14600") -> tuple[str, str]:
+    """(kind, argument) of a ``--daq`` spec, or ValueError saying what is wrong with it: what
+    :func:`make_daq` builds from, checked before anything is flown or written (a replay file is read and
+    checked by ``backends.daq.load_recording`` then)."""
+    kind, _, arg = spec.partition(":")
+    if kind == "sim":
+        if backend != "sim":
+            raise ValueError("--daq sim needs --backend sim (the synthetic MAST reads the simulator)")
+    elif kind == "udp":
+        from flowdrone_app.backends.mast_link import parse_mast_url
+
+        parse_mast_url(f"udp://{arg}" if arg else mast_url)
+    elif kind == "mcc118":
+        try:
+            int(arg) if arg else 0
+        except ValueError:
+            raise ValueError(f"--daq {spec!r}: the MCC118 address must be an integer") from None
+    elif kind == "replay":
+        if not arg:
+            raise ValueError("--daq replay needs a file: --daq replay:FLIGHT.daq.npy")
+    elif kind != "none" or arg:
+        raise ValueError(f"unknown DAQ {spec!r}; known: {', '.join(DAQS)}")
+    return kind, arg
+
+
 def make_daq(
     spec: str,
     vehicle: VehicleBackend,
@@ -64,10 +89,8 @@ def make_daq(
 
     from flowdrone_app.backends.daq import ReplayDaq
 
-    kind, _, arg = spec.partition(":")
+    kind, arg = check_daq_spec(spec, vehicle.name, mast_url)
     if kind == "sim":
-        if vehicle.name != "sim":
-            raise ValueError("--daq sim needs --backend sim (the synthetic MAST reads the simulator)")
         from sim.daq import SimDaq
 
         return SimDaq(vehicle, rng)  # type: ignore[arg-type]
@@ -78,13 +101,7 @@ def make_daq(
     if kind == "mcc118":
         from flowdrone_app.backends.daq_mcc118 import Mcc118Daq
 
-        try:
-            address = int(arg) if arg else 0
-        except ValueError:
-            raise ValueError(f"--daq {spec!r}: the MCC118 address must be an integer") from None
-        return Mcc118Daq(clock, address=address)
+        return Mcc118Daq(clock, address=int(arg) if arg else 0)
     if kind == "replay":
-        if not arg:
-            raise ValueError("--daq replay needs a file: --daq replay:FLIGHT.daq.npy")
         return ReplayDaq(Path(arg), clock)
     raise ValueError(f"unknown DAQ {spec!r}; known: {', '.join(DAQS)}")

@@ -171,7 +171,7 @@ def _existing_folder(log_dir: Path, where: str) -> tuple[Path, bool]:
         raise LogStorageError(f"{where}: is a link to {os.readlink(log_dir)}, which does not exist")
     if log_dir.exists():
         if not log_dir.is_dir():
-            kind = "a file" if log_dir.is_file() else "not a folder"
+            kind = "a file" if log_dir.is_file() else "something else"
             raise LogStorageError(f"{where}: is {kind}, not a folder for flight logs")
         return log_dir, False
     parent = log_dir.parent
