@@ -1,4 +1,5 @@
-"""Drone control ticks per second of the batched twin (sim.batched), single-threaded.
+"""Drone control ticks per second of the batched twins (core.px4_control_batched, sim.quadrotor_batched),
+single-threaded.
 
     .venv/bin/python benchmarks/bench_batched.py [--sizes 64 256 1024] [--seconds 2.0]
 
@@ -20,7 +21,9 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from flowdrone_app.config import FlowdroneConfig, load_config  # noqa: E402
-from sim.batched import BatchedGusts, GustRanges, build_batched_px4, build_batched_quadrotor  # noqa: E402
+from flowdrone_app.config.builders import build_batched_px4  # noqa: E402
+from sim.quadrotor_batched import build_batched_quadrotor  # noqa: E402
+from sim.wind import BatchedGusts, GustRanges  # noqa: E402
 
 
 def batched_ticks_per_s(cfg: FlowdroneConfig, n: int, seconds: float, seed: int = 0) -> tuple[float, float]:

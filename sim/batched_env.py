@@ -1,8 +1,8 @@
-"""The training environment: ``HoverGustEnv``'s task for N vehicles at once, on ``sim.batched``.
+"""The training environment: ``HoverGustEnv``'s task for N vehicles at once, on the batched twins.
 
 The same scenario (``sim.scenario``), observation layout (``core.observation``), residual composition
 (``core.residual``) and wind filter as the Gymnasium env and as flight, with the single-vehicle physics
-and PX4 controller replaced by their batched twins (``sim.batched``, equal to them to ~1e-15 in
+and PX4 controller replaced by their batched twins (``*_batched`` beside each, equal to them to ~1e-15 in
 ``tests/test_batched.py``). Episodes that end are reset in place (auto-reset); ``step`` returns their
 final observation for bootstrapping truncated episodes.
 
@@ -14,15 +14,16 @@ four ticks) and the 5-values-5-ticks-apart history.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
 from flowdrone_app.config import FlowdroneConfig, load_config
+from flowdrone_app.config.builders import build_batched_px4
 from flowdrone_app.core.frames import quat_from_euler_batch
 from flowdrone_app.core.observation import LAYOUTS, build_observation
 from flowdrone_app.core.residual import ResidualSpec, compose
-from sim.batched import BatchedGusts, GustRanges, build_batched_px4, build_batched_quadrotor
+from sim.quadrotor_batched import build_batched_quadrotor
+from sim.wind import BatchedGusts
 from sim.scenario import Scenario, hover_reward
 
 SAMPLES_PER_TICK = 25
@@ -50,19 +51,7 @@ class BatchedHoverEnv:
         self.sim = build_batched_quadrotor(self.cfg, n)
         self.px4 = build_batched_px4(self.cfg, n)
         self.gusts = BatchedGusts(n)
-        self.ranges = GustRanges(
-            start_s=sc.gust_start_s,
-            base_m_s=sc.base_m_s,
-            top_m_s=sc.top_m_s,
-            slope_m_s2=sc.slope_m_s2,
-            direction_deg=(0.0, 360.0) if sc.random_direction else (0.0, 0.0),
-            dip_depth_m_s=sc.dip_depth_m_s,
-            dip_duration_s=sc.dip_duration_s,
-            dip_start_after_high_s=sc.dip_start_after_high_s,
-            end_s=(math.inf, math.inf),
-            turbulence_m_s=sc.turbulence_m_s,
-            turbulence_time_s=sc.turbulence_time_s,
-        )
+        self.ranges = sc.gust_ranges
         self.target = np.array(sc.target_enu_m)
         self.dt_s = 1.0 / self.cfg.sim.control_rate_hz
         self.steps_per_tick = self.cfg.sim.physics_steps_per_tick

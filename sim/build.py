@@ -8,7 +8,7 @@ from flowdrone_app.config.models import FlowdroneConfig, MissionConfig, VehicleC
 from sim.aero import DragModel
 from sim.px4_onboard import RateGains
 from sim.quadrotor import QuadrotorParams, QuadrotorSim
-from sim.wind import StepGust, WindProfile
+from sim.wind import GustRanges, StepGust, WindProfile
 
 
 def quadrotor_params(vehicle: VehicleConfig) -> QuadrotorParams:
@@ -30,21 +30,7 @@ def drag_model(vehicle: VehicleConfig) -> DragModel:
 
 def mission_gust(mission: MissionConfig, rng: np.random.Generator) -> StepGust:
     """The mission's gust: calm until ``calm_time_s``, then the step-like gust toward ``direction_deg``."""
-    g = mission.gust
-    return StepGust.randomized(
-        rng,
-        start_s=mission.calm_time_s,
-        top_m_s=mission.peak_speed_m_s,
-        direction_deg=mission.direction_deg,
-        base_range_m_s=tuple(g.base_speed_m_s),  # type: ignore[arg-type]
-        slope_range_m_s2=tuple(g.slope_m_s2),  # type: ignore[arg-type]
-        dip_depth_range_m_s=tuple(g.dip_depth_m_s),  # type: ignore[arg-type]
-        dip_duration_range_s=tuple(g.dip_duration_s),  # type: ignore[arg-type]
-        dip_start_range_s=tuple(g.dip_start_after_high_s),  # type: ignore[arg-type]
-        turbulence_m_s=g.turbulence_m_s,
-        turbulence_time_s=g.turbulence_time_s,
-        duration_s=mission.duration_s,
-    )
+    return StepGust.draw(rng, GustRanges.from_mission(mission), mission.duration_s)
 
 
 def true_drag_model(cfg: FlowdroneConfig) -> DragModel | None:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.wind import StepGust, Turbulence
+from sim.wind import GustRanges, StepGust
 
 
 @dataclass(frozen=True)
@@ -46,21 +46,24 @@ class Scenario:
     def as_dict(self) -> dict[str, object]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
-    def sample_gust(self, rng: np.random.Generator) -> StepGust:
-        direction = float(rng.uniform(0.0, 360.0)) if self.random_direction else 0.0
-        return StepGust(
-            start_s=float(rng.uniform(*self.gust_start_s)),
-            base_m_s=float(rng.uniform(*self.base_m_s)),
-            top_m_s=float(rng.uniform(*self.top_m_s)),
-            slope_m_s2=float(rng.uniform(*self.slope_m_s2)),
-            direction_deg=direction,
-            dip_start_after_high_s=float(rng.uniform(*self.dip_start_after_high_s)),
-            dip_depth_m_s=float(rng.uniform(*self.dip_depth_m_s)),
-            dip_duration_s=float(rng.uniform(*self.dip_duration_s)),
-            turbulence=Turbulence.sample(
-                rng, self.turbulence_m_s, self.turbulence_time_s, self.episode_s + 1.0
-            ),
+    @property
+    def gust_ranges(self) -> GustRanges:
+        """The training gusts' ranges (gusts from any direction unless ``random_direction`` is off)."""
+        return GustRanges(
+            start_s=self.gust_start_s,
+            base_m_s=self.base_m_s,
+            top_m_s=self.top_m_s,
+            slope_m_s2=self.slope_m_s2,
+            direction_deg=(0.0, 360.0) if self.random_direction else 0.0,
+            dip_depth_m_s=self.dip_depth_m_s,
+            dip_duration_s=self.dip_duration_s,
+            dip_start_after_high_s=self.dip_start_after_high_s,
+            turbulence_m_s=self.turbulence_m_s,
+            turbulence_time_s=self.turbulence_time_s,
         )
+
+    def sample_gust(self, rng: np.random.Generator) -> StepGust:
+        return StepGust.draw(rng, self.gust_ranges, self.episode_s + 1.0)
 
     def sample_initial(self, rng: np.random.Generator) -> tuple[np.ndarray, tuple[float, float, float]]:
         pos = np.array(self.target_enu_m) + rng.uniform(-self.init_pos_m, self.init_pos_m, 3)

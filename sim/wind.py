@@ -1,9 +1,10 @@
 """Wind profiles: the wind velocity (world ENU) as a pure function of time.
 
 ``NoWind`` and ``ConstantWind`` are the trivial profiles; ``StepGust`` is the paper's step-like gust
-(Low, Slope, High with a dip) with optional turbulence. Randomness is drawn once, at construction,
-from a passed-in ``numpy.random.Generator``, so a profile answers the same for the same time whatever
-the order of queries.
+(Low, Slope, High with a dip) with optional turbulence, ``GustRanges`` what it is drawn from, and
+``BatchedGusts`` its batched twin (one gust per vehicle, for training). Randomness is drawn once, at
+construction, from a passed-in ``numpy.random.Generator``, so a profile answers the same for the same
+time whatever the order of queries.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+
+from flowdrone_app.config.models import MissionConfig
+from flowdrone_app.core.batch import Mask, as_mask
 
 
 class WindProfile(Protocol):
@@ -184,33 +188,211 @@ class StepGust:
         return out
 
     @classmethod
-    def randomized(
-        cls,
-        rng: np.random.Generator,
-        *,
-        start_s: float,
-        top_m_s: float,
-        direction_deg: float,
-        base_range_m_s: tuple[float, float],
-        slope_range_m_s2: tuple[float, float],
-        dip_depth_range_m_s: tuple[float, float],
-        dip_duration_range_s: tuple[float, float],
-        dip_start_range_s: tuple[float, float],
-        turbulence_m_s: float,
-        turbulence_time_s: float,
-        duration_s: float,
-        end_s: float = math.inf,
-    ) -> StepGust:
-        """Draw one gust from the given ranges (each ``(low, high)``)."""
+    def draw(cls, rng: np.random.Generator, ranges: GustRanges, duration_s: float) -> StepGust:
+        """One gust from ``ranges`` (a pair is drawn uniformly, a number is fixed), with its turbulence
+        sampled over ``duration_s``. Draws in the order direction, start, base, top, slope, dip start,
+        dip depth, dip duration, then the turbulence: the same ranges and generator give the same gust."""
+        pick = ranges.draw_one
+        direction = pick(rng, ranges.direction_deg)
+        start = pick(rng, ranges.start_s)
+        base = pick(rng, ranges.base_m_s)
+        top = pick(rng, ranges.top_m_s)
+        slope = pick(rng, ranges.slope_m_s2)
+        dip_start = pick(rng, ranges.dip_start_after_high_s)
+        dip_depth = pick(rng, ranges.dip_depth_m_s)
+        dip_duration = pick(rng, ranges.dip_duration_s)
         return cls(
-            start_s=start_s,
-            base_m_s=float(rng.uniform(*base_range_m_s)),
-            top_m_s=top_m_s,
-            slope_m_s2=float(rng.uniform(*slope_range_m_s2)),
-            direction_deg=direction_deg,
-            dip_start_after_high_s=float(rng.uniform(*dip_start_range_s)),
-            dip_depth_m_s=float(rng.uniform(*dip_depth_range_m_s)),
-            dip_duration_s=float(rng.uniform(*dip_duration_range_s)),
-            end_s=end_s,
-            turbulence=Turbulence.sample(rng, turbulence_m_s, turbulence_time_s, duration_s),
+            start_s=start,
+            base_m_s=base,
+            top_m_s=top,
+            slope_m_s2=slope,
+            direction_deg=direction,
+            dip_start_after_high_s=dip_start,
+            dip_depth_m_s=dip_depth,
+            dip_duration_s=dip_duration,
+            end_s=pick(rng, ranges.end_s),
+            turbulence=Turbulence.sample(rng, ranges.turbulence_m_s, ranges.turbulence_time_s, duration_s),
         )
+
+
+Range = float | tuple[float, float]  # a fixed value, or (low, high) drawn uniformly
+
+
+@dataclass(frozen=True, slots=True)
+class GustRanges:
+    """What a gust is drawn from: the one definition of the gust's ranges, for flights and training.
+
+    Each field is a number (fixed) or a pair ``(low, high)`` (uniform). The stages follow
+    :class:`StepGust`: Low (``base_m_s``) until ``start_s``, Slope at ``slope_m_s2`` up to ``top_m_s``,
+    High with one dip, back to Low at ``end_s``; toward ``direction_deg`` (from +X, CCW). Turbulence: an
+    Ornstein-Uhlenbeck speed component of std ``turbulence_m_s`` (at the top speed, scaled by mean speed /
+    top speed) and correlation time ``turbulence_time_s``; 0 turns it off. ``StepGust.draw`` draws one
+    gust, ``BatchedGusts.resample`` one per vehicle.
+    """
+
+    start_s: Range = 12.0
+    base_m_s: Range = 0.0
+    top_m_s: Range = 5.0
+    slope_m_s2: Range = (5.0, 10.0)
+    direction_deg: Range = 0.0
+    dip_depth_m_s: Range = 0.0
+    dip_duration_s: Range = 0.0
+    dip_start_after_high_s: Range = math.inf
+    end_s: Range = math.inf
+    turbulence_m_s: float = 0.0
+    turbulence_time_s: float = 0.5
+
+    @classmethod
+    def from_mission(cls, mission: MissionConfig) -> GustRanges:
+        """The mission's gust: fixed start (``calm_time_s``), top speed and direction, the rest from
+        ``mission.gust``'s ranges (``config.models.GustConfig``, where the user sets them)."""
+        g = mission.gust
+        return cls(
+            start_s=mission.calm_time_s,
+            base_m_s=(g.base_speed_m_s[0], g.base_speed_m_s[1]),
+            top_m_s=mission.peak_speed_m_s,
+            slope_m_s2=(g.slope_m_s2[0], g.slope_m_s2[1]),
+            direction_deg=mission.direction_deg,
+            dip_depth_m_s=(g.dip_depth_m_s[0], g.dip_depth_m_s[1]),
+            dip_duration_s=(g.dip_duration_s[0], g.dip_duration_s[1]),
+            dip_start_after_high_s=(g.dip_start_after_high_s[0], g.dip_start_after_high_s[1]),
+            turbulence_m_s=g.turbulence_m_s,
+            turbulence_time_s=g.turbulence_time_s,
+        )
+
+    @staticmethod
+    def bounds(value: Range) -> tuple[float, float]:
+        return (float(value), float(value)) if isinstance(value, int | float) else value
+
+    @staticmethod
+    def draw_one(rng: np.random.Generator, value: Range) -> float:
+        """A pair is drawn (even a degenerate one: the generator moves on alike), a number is kept."""
+        if isinstance(value, int | float):
+            return float(value)
+        lo, hi = value
+        if lo > hi:
+            raise ValueError(f"range ({lo}, {hi}) has low > high")
+        return float(rng.uniform(lo, hi))
+
+
+def _draw(rng: np.random.Generator, value: Range, m: int) -> np.ndarray:
+    lo, hi = GustRanges.bounds(value)
+    if lo > hi:
+        raise ValueError(f"range ({lo}, {hi}) has low > high")
+    return np.full(m, float(lo)) if lo == hi else rng.uniform(lo, hi, size=m)
+
+
+class BatchedGusts:
+    """Per-vehicle step-like gusts (``StepGust`` semantics), optionally turbulent.
+
+    ``velocities_enu_m_s(t_s)`` is a pure function of each vehicle's time and of the turbulence state;
+    the turbulence (one Ornstein-Uhlenbeck speed per vehicle) moves only in :meth:`advance_turbulence`,
+    which the caller runs once per physics step or once per control tick (the turbulence is then held
+    over the tick). Starts calm (no gust) until :meth:`resample` or :meth:`set_from_step_gust`, the only
+    ways to change the parameters: the per-vehicle parameter arrays are read-only.
+    """
+
+    _PARAMS = (
+        "start_s",
+        "base_m_s",
+        "top_m_s",
+        "slope_m_s2",
+        "direction_deg",
+        "dip_depth_m_s",
+        "dip_duration_s",
+        "dip_start_after_high_s",
+        "end_s",
+        "turbulence_std_m_s",
+        "turbulence_time_s",
+    )
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        calm = {
+            "start_s": math.inf,
+            "slope_m_s2": 1.0,
+            "dip_start_after_high_s": math.inf,
+            "end_s": math.inf,
+            "turbulence_time_s": 0.5,
+        }
+        self._set(np.ones(n, dtype=bool), {name: calm.get(name, 0.0) for name in self._PARAMS})
+        self.turbulence_m_s = np.zeros(n)  # the current Ornstein-Uhlenbeck value (at the top speed), m/s
+
+    def _set(self, m: np.ndarray, values: dict[str, np.ndarray | float]) -> None:
+        for name, v in values.items():
+            arr = np.array(getattr(self, name, np.zeros(self.n)), dtype=float)
+            arr[m] = v
+            arr.flags.writeable = False
+            setattr(self, name, arr)
+        # derived per-vehicle constants, for velocities_enu_m_s
+        self.high_start_s = self.start_s + np.maximum(self.top_m_s - self.base_m_s, 0.0) / self.slope_m_s2
+        self.high_start_s.flags.writeable = False
+        self._dip_start_s = self.high_start_s + self.dip_start_after_high_s
+        self._has_dip = self.dip_duration_s > 0.0
+        self._turbulent = (self.turbulence_std_m_s > 0.0) & (self.top_m_s > 0.0)
+        a = np.radians(self.direction_deg)
+        self._unit_x, self._unit_y = np.cos(a), np.sin(a)
+
+    @classmethod
+    def from_step_gust(cls, gust: StepGust, n: int) -> BatchedGusts:
+        """N copies of one ``StepGust`` (its mean profile: a sampled ``Turbulence`` is not carried over)."""
+        out = cls(n)
+        out.set_from_step_gust(None, gust)
+        return out
+
+    def set_from_step_gust(self, mask: Mask, gust: StepGust) -> None:
+        m = as_mask(mask, self.n)
+        values: dict[str, np.ndarray | float] = {name: getattr(gust, name) for name in self._PARAMS[:9]}
+        self._set(m, {**values, "turbulence_std_m_s": 0.0})
+        self.turbulence_m_s[m] = 0.0
+
+    def resample(self, mask: Mask, rng: np.random.Generator, ranges: GustRanges) -> None:
+        """Draw new gusts for the masked vehicles (for envs that reset)."""
+        m = as_mask(mask, self.n)
+        k = int(m.sum())
+        values: dict[str, np.ndarray | float] = {
+            name: _draw(rng, getattr(ranges, name), k) for name in self._PARAMS[:9]
+        }
+        if (values["slope_m_s2"] <= 0.0).any():  # type: ignore[operator]
+            raise ValueError(f"slope_m_s2 must be positive, got range {ranges.slope_m_s2}")
+        self._set(
+            m,
+            {
+                **values,
+                "turbulence_std_m_s": ranges.turbulence_m_s,
+                "turbulence_time_s": ranges.turbulence_time_s,
+            },
+        )
+        self.turbulence_m_s[m] = rng.standard_normal(k) * ranges.turbulence_m_s  # stationary start
+
+    def advance_turbulence(self, dt_s: float, rng: np.random.Generator) -> None:
+        """One exact Ornstein-Uhlenbeck step of ``dt_s`` for every vehicle."""
+        a = np.exp(-dt_s / self.turbulence_time_s)
+        noise = rng.standard_normal(self.n) * self.turbulence_std_m_s * np.sqrt(1.0 - a * a)
+        self.turbulence_m_s = a * self.turbulence_m_s + noise
+
+    def speeds_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        """Mean speed (N,) of each vehicle's gust at its time ``t_s`` (N,), as ``StepGust.speed_m_s``."""
+        t = np.asarray(t_s, dtype=float)
+        high_t = self.high_start_s
+        speed = np.where(t < high_t, self.base_m_s + self.slope_m_s2 * (t - self.start_s), self.top_m_s)
+        dip_t = t - self._dip_start_s
+        in_dip = self._has_dip & (dip_t >= 0.0) & (dip_t < self.dip_duration_s) & (t >= high_t)
+        if in_dip.any():
+            phase = np.where(in_dip, dip_t, 0.0) / np.where(in_dip, self.dip_duration_s, 1.0)
+            dip = self.dip_depth_m_s * 0.5 * (1 - np.cos(2 * math.pi * phase))
+            speed = np.where(in_dip, speed - dip, speed)
+        speed = np.where((t < self.start_s) | (t >= self.end_s), self.base_m_s, speed)
+        return np.maximum(speed, 0.0)
+
+    def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        """Wind (N, 3) ENU, m/s, of each vehicle at its own time ``t_s`` (N,): a ``WindFn``."""
+        speed = self.speeds_m_s(t_s)
+        turbulent = self._turbulent
+        if turbulent.any():
+            gain = np.where(turbulent, speed / np.where(turbulent, self.top_m_s, 1.0), 0.0)
+            speed = np.where(turbulent, np.maximum(speed + self.turbulence_m_s * gain, 0.0), speed)
+        out = np.zeros((self.n, 3))
+        out[:, 0] = self._unit_x * speed
+        out[:, 1] = self._unit_y * speed
+        return out

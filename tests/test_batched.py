@@ -1,4 +1,5 @@
-"""The batched twin (``sim.batched``) against the single-vehicle code it mirrors: controller, physics, wind.
+"""The batched twins (``*_batched.py``, ``sim.wind.BatchedGusts``) against the single-vehicle code they
+mirror: controller, physics, wind.
 
 Measured agreement (pybullet 3.2.7, numpy 2.4, float64, this machine):
 * controller vs ``Px4Controller``: 6e-14 worst over 300 random states x 6 steps (asserted at 1e-9);
@@ -18,16 +19,12 @@ from flowdrone_app.app import build_px4
 from flowdrone_app.config import load_config
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
-from sim.batched import (
-    BatchedGusts,
-    BatchedPx4Controller,
-    BatchedQuadSim,
-    GustRanges,
-    as_mask,
-    build_batched_px4,
-    build_batched_quadrotor,
-    mix_rows,
-)
+from flowdrone_app.config.builders import build_batched_px4
+from flowdrone_app.core.batch import as_mask
+from flowdrone_app.core.px4_control_batched import BatchedPx4Controller
+from sim.px4_onboard_batched import mix_rows
+from sim.quadrotor_batched import BatchedQuadSim, build_batched_quadrotor
+from sim.wind import BatchedGusts, GustRanges
 from sim.build import build_quadrotor
 from sim.px4_onboard import OnboardCommand, mix
 from sim.quadrotor import GRAVITY_M_S2

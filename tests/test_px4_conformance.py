@@ -38,7 +38,7 @@ from flowdrone_app.core.px4_control import (
     constrain_xy,
 )
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
-from sim.batched import BatchedPx4Controller, _attitude_rate_setpoint
+from flowdrone_app.core.px4_control_batched import BatchedPx4Controller, _attitude_rate_setpoint
 
 G = 9.80665  # CONSTANTS_ONE_G
 FLT_EPSILON = 1.1920929e-07

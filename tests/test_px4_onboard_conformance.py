@@ -29,7 +29,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.batched import allocate_rows, build_batched_quadrotor, mix_rows, saturation_flags_rows
+from sim.px4_onboard_batched import allocate_rows, mix_rows, saturation_flags_rows
+from sim.quadrotor_batched import build_batched_quadrotor
 from sim.build import build_quadrotor
 from sim.px4_onboard import (
     MIX_FACTORS,
@@ -429,9 +430,9 @@ def test_item5_batched_rate_loop_matches_the_scalar_one_under_saturation(cfg):
             sim.step(1)
             bs.step(1)
             rc = sim.onboard.rate_controller
-            assert np.abs(np.array(rc.integral) - bs._integral[:, 0]).max() < 1e-12
-            assert tuple(bs._saturation_positive[:, 0]) == rc.saturation_positive
-            assert tuple(bs._saturation_negative[:, 0]) == rc.saturation_negative
+            assert np.abs(np.array(rc.integral) - bs.onboard.integral[:, 0]).max() < 1e-12
+            assert tuple(bs.onboard.saturation_positive[:, 0]) == rc.saturation_positive
+            assert tuple(bs.onboard.saturation_negative[:, 0]) == rc.saturation_negative
             assert np.abs(sim.omega_rad_s - bs.omega_rotor_rad_s[0]).max() < 1e-7
             frozen += any(rc.saturation_positive) or any(rc.saturation_negative)
         assert frozen > 30

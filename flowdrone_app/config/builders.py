@@ -14,6 +14,7 @@ import numpy as np
 from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
 from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
+from flowdrone_app.core.px4_control_batched import BatchedPx4Controller
 from flowdrone_app.core.safety import CommandLimits
 
 
@@ -48,3 +49,14 @@ def command_limits(cfg: FlowdroneConfig) -> CommandLimits:
 def build_envelope(cfg: FlowdroneConfig) -> FlightEnvelope:
     """The flight envelope every controller flies inside; home is the ENU origin (z = 0 on the ground)."""
     return FlightEnvelope(EnvelopeLimits.from_params(cfg.envelope.model_dump()), home_alt_m=0.0)
+
+
+def build_batched_px4(cfg: FlowdroneConfig, n: int) -> BatchedPx4Controller:
+    """:func:`build_px4`'s controller for N vehicles at once (training)."""
+    return BatchedPx4Controller(
+        n,
+        Px4Gains.from_params(cfg.controller.model_dump()),
+        cfg.vehicle.mass_kg,
+        cfg.vehicle.hover_thrust,
+        cfg.controller.profile,
+    )

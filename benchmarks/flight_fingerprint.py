@@ -1,0 +1,84 @@
+"""Fingerprints of simulated flights, to show a refactoring left behaviour bit-identical.
+
+    .venv/bin/python benchmarks/flight_fingerprint.py [--out FILE] [--compare FILE]
+
+Flies each controller on three seeds (gusts from 0, 90 and 225 deg, the default MAST pipeline and
+sensor-estimated wind, and one flight with the simulator's true wind) and prints, per flight, the
+SHA-256 of its flight log's values (every column but ``loop_compute_us``, the wall-clock cost of the
+tick) and of its DAQ recording's samples. ``--compare`` exits 1 naming every flight whose fingerprint
+differs from a file an earlier run wrote with ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import hashlib
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from flowdrone_app.app import FlightRequest, fly
+from flowdrone_app.config import load_config
+from flowdrone_app.runtime.flight_log import read_log
+
+CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward")
+CASES = ((0, 0.0), (1, 90.0), (2, 225.0))  # (seed, gust direction in degrees)
+
+
+def _digest(arrays: list[np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def fingerprint(controller: str, seed: int, direction_deg: float, wind_source: str, tmp: Path) -> dict:
+    cfg = load_config(overrides=[f"mission.direction_deg={direction_deg}"])
+    res = asyncio.run(
+        fly(
+            FlightRequest(controller=controller, seed=seed, log_dir=tmp, wind_source=wind_source),
+            cfg,
+        )
+    )
+    log = read_log(Path(res.log_path))
+    cols = [np.asarray(v) for k, v in log.items() if k != "loop_compute_us"]
+    out = {"log": _digest(cols), "max_err_m": round(float(res.metrics.max_error_m), 6)}
+    daq = Path(res.log_path).with_suffix(".daq.npy")
+    if daq.is_file():
+        out["daq"] = _digest([np.load(daq)])
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--compare", type=Path)
+    args = ap.parse_args()
+    prints: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for controller in CONTROLLERS:
+            for seed, direction in CASES:
+                key = f"{controller}/seed{seed}/{direction:g}deg/sensor"
+                prints[key] = fingerprint(controller, seed, direction, "sensor", Path(tmp))
+                print(key, prints[key], flush=True)
+            key = f"{controller}/seed0/0deg/truth"
+            prints[key] = fingerprint(controller, 0, 0.0, "truth", Path(tmp))
+            print(key, prints[key], flush=True)
+    if args.out:
+        args.out.write_text(json.dumps(prints, indent=1) + "\n")
+    if args.compare:
+        ref = json.loads(args.compare.read_text())
+        differ = sorted(k for k in ref.keys() | prints.keys() if ref.get(k) != prints.get(k))
+        for k in differ:
+            print(f"DIFFERS {k}: before {ref.get(k)} after {prints.get(k)}")
+        print(f"{len(prints) - len(differ)} of {len(prints)} flights bit-identical to {args.compare}")
+        return 1 if differ else 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
