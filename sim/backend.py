@@ -22,6 +22,7 @@ import numpy as np
 
 from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.backends.vehicle import VehicleError
+from flowdrone_app.core.px4_units import px4_rate_thrust
 from flowdrone_app.core.faults import LINK_DELAY_S, Fault
 from flowdrone_app.core.frames import world_to_body
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
@@ -122,9 +123,9 @@ class SimVehicle:
 
     async def send(self, command: RateThrustCommand) -> None:
         self._catch_up()
-        # the one conversion to what PX4 takes: FLU -> FRD rates, newtons -> normalized thrust
-        r = command.rate_flu_rad_s.tolist()
-        onboard = OnboardCommand((r[0], -r[1], -r[2]), command.thrust_n * self._thrust_norm_per_n)
+        onboard = OnboardCommand(
+            *px4_rate_thrust(command.rate_flu_rad_s, command.thrust_n, self._thrust_norm_per_n)
+        )
         if not self.link_faults:
             self.sim.set_command(onboard)
             return

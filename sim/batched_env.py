@@ -19,9 +19,10 @@ import numpy as np
 
 from flowdrone_app.config import FlowdroneConfig, load_config
 from flowdrone_app.config.builders import build_batched_px4
+from flowdrone_app.core.px4_units import px4_rate_thrust_rows
 from flowdrone_app.core.frames import quat_from_euler_batch
 from flowdrone_app.core.observation import LAYOUTS, build_observation
-from flowdrone_app.core.residual import ResidualSpec, compose
+from flowdrone_app.core.residual import ResidualSpec, compose, scale_residual
 from sim.quadrotor_batched import build_batched_quadrotor
 from sim.wind import BatchedGusts
 from sim.scenario import Scenario, hover_reward
@@ -134,15 +135,10 @@ class BatchedHoverEnv:
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
         sim = self.sim
         out = self.px4.step(sim.pos_enu_m, sim.vel_enu_m_s, sim.quat_enu_flu, self.target, 0.0, self.dt_s)
-        spec = self.residual
         rate, thrust = compose(
-            out.rate_sp_flu_rad_s,
-            out.thrust_n,
-            a[:, :3] * spec.rate_scale_rad_s,
-            a[:, 3] * spec.thrust_scale_n,
-            spec,
+            out.rate_sp_flu_rad_s, out.thrust_n, *scale_residual(a, self.residual), self.residual
         )
-        sim.set_command(rate * np.array([1.0, -1.0, -1.0]), thrust * self.norm_per_n)
+        sim.set_command(*px4_rate_thrust_rows(rate, thrust, self.norm_per_n))
         t0 = sim.t_s.copy()
         sim.step(self.steps_per_tick, wind_fn=self.gusts.velocities_enu_m_s)
         self.gusts.advance_turbulence(self.dt_s, self.rng)

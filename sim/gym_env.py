@@ -19,9 +19,10 @@ import numpy as np
 
 from flowdrone_app.config.builders import build_px4
 from flowdrone_app.config import FlowdroneConfig, load_config
+from flowdrone_app.core.px4_units import px4_rate_thrust
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.observation import LAYOUTS, build_observation
-from flowdrone_app.core.residual import ResidualSpec, compose
+from flowdrone_app.core.residual import ResidualSpec, compose, scale_residual
 from flowdrone_app.core.types import PositionSetpoint
 from flowdrone_app.core.wind_filter import RollingWindFilter, WindHistory
 from flowdrone_app.backends.daq import samples_between
@@ -97,13 +98,9 @@ class HoverGustEnv(gym.Env):
         st = self._sim.state()
         out = self._px4.step(st, self._sp, self._dt)
         rate, thrust = compose(
-            out.rate_sp_flu_rad_s,
-            out.thrust_n,
-            a[:3] * self.residual.rate_scale_rad_s,
-            float(a[3]) * self.residual.thrust_scale_n,
-            self.residual,
+            out.rate_sp_flu_rad_s, out.thrust_n, *scale_residual(a, self.residual), self.residual
         )
-        self._sim.set_command(OnboardCommand((rate[0], -rate[1], -rate[2]), float(thrust) * self._norm_per_n))
+        self._sim.set_command(OnboardCommand(*px4_rate_thrust(rate, float(thrust), self._norm_per_n)))
         t_prev = self._sim.t_s
         self._sim.step(self._steps_per_tick)
         self._update_wind(t_prev, self._sim.t_s)

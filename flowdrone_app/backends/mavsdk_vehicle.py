@@ -48,6 +48,7 @@ import numpy as np
 from flowdrone_app.backends.vehicle import VehicleError
 from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
 from flowdrone_app.core.frames import quat_ned_frd_to_enu_flu
+from flowdrone_app.core.px4_units import px4_rate_thrust
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 from flowdrone_app.core.clock import Clock
 
@@ -366,9 +367,11 @@ class MavsdkVehicle:
 
         if self._stopped.is_set() or not self._offboard_active:
             return  # stopped for safety, or someone else is in charge: send nothing
-        r = command.rate_flu_rad_s.tolist()
-        thrust = min(max(command.thrust_n * self._thrust_norm_per_n, 0.0), 1.0)
-        setpoint = AttitudeRate(math.degrees(r[0]), -math.degrees(r[1]), -math.degrees(r[2]), thrust)
+        (r0, r1, r2), thrust = px4_rate_thrust(
+            command.rate_flu_rad_s, command.thrust_n, self._thrust_norm_per_n
+        )
+        thrust = min(max(thrust, 0.0), 1.0)
+        setpoint = AttitudeRate(math.degrees(r0), math.degrees(r1), math.degrees(r2), thrust)
         t_call = time.monotonic()
         try:
             self._plugins["offboard"].set_attitude_rate(setpoint)

@@ -48,7 +48,12 @@ class ResidualSpec:
 
 def residual_from_action(action: np.ndarray, spec: ResidualSpec) -> tuple[np.ndarray, np.ndarray]:
     """Raw policy output (..., 4) -> (rate residual (..., 3) rad/s FLU, thrust residual (...) N)."""
-    squashed = np.tanh(np.asarray(action, dtype=float))
+    return scale_residual(np.tanh(np.asarray(action, dtype=float)), spec)
+
+
+def scale_residual(squashed: np.ndarray, spec: ResidualSpec) -> tuple[np.ndarray, np.ndarray]:
+    """A squashed action (..., 4) in [-1, 1] -> (rate residual (..., 3) rad/s FLU, thrust residual (...) N):
+    the one place the residual is scaled (flight, both training envs)."""
     return squashed[..., :3] * spec.rate_scale_rad_s, squashed[..., 3] * spec.thrust_scale_n
 
 
