@@ -17,16 +17,17 @@ import pytest
 from flowdrone_app.backends.daq import DaqBlock
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.types import VehicleState
-from flowdrone_app.sensing import sensor_model
+from flowdrone_app.sensing import sensor_kernel
 from flowdrone_app.sensing.estimator import WindEstimator
 from flowdrone_app.sensing.mast_model import element_volts
 from flowdrone_app.sensing.physical import PhysicalInversion
-from flowdrone_app.sensing.sensor_model import DEFAULT_MODEL_DIR, SensorModel
+from flowdrone_app.sensing.sensor_card import DEFAULT_MODEL_DIR
+from flowdrone_app.sensing.sensor_model import SensorModel
 from flowdrone_app.sensing.training import TrainingRecipe, train_sensor_model
 from sim.mast import SyntheticMast
 from sim.tunnel import TunnelGrid, grid_sweep, random_sweep
 
-kernel = sensor_model._mast_net
+kernel = sensor_kernel._mast_net
 needs_kernel = pytest.mark.skipif(kernel is None, reason="the C kernel is not built here (no C compiler)")
 AFFINE = (0.93, -0.21, 0.4, 0.2, 0.95, -0.3)  # a tilted, yawed MAST on a moving vehicle
 

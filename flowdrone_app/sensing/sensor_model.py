@@ -7,15 +7,11 @@ squares with ``features = "volts_and_squares"``: King's law is linear in E^2), n
 training data's mean and standard deviation. Trained by :mod:`flowdrone_app.sensing.training` (torch);
 inference here is plain numpy, with the normalization folded into the first layer, so the flight code
 never imports torch; the control loop's per-tick path (:meth:`SensorModel.world_block_stats`) also runs
-in C where the install built ``_mast_net.c``, numpy being its reference.
+in C where the install built ``_mast_net.c`` (:mod:`flowdrone_app.sensing.sensor_kernel`), numpy being
+its reference.
 
-A model is a directory::
-
-    model.npz   weights only, loaded with allow_pickle=False: angle_w0, angle_b0, angle_w1, angle_b1,
-                angle_w2, angle_b2, speed_w0, speed_b0, speed_w1, speed_b1; each w of shape (in, out)
-    card.json   the model card: format version, architecture, input normalization, the training input
-                range, the training data (sha256, rows, source), the recipe, the test metrics of the
-                network and of the physical inversion, and the fitted physical MastParams
+The model directory (``model.npz`` and ``card.json``), the card's schema and its checks are
+:mod:`flowdrone_app.sensing.sensor_card`; the accuracy metrics :mod:`flowdrone_app.sensing.sensor_eval`.
 
 Angles follow ``mast_model``: the flow moves TOWARD ``angle_rad`` in the MAST frame (= body FLU), from
 +x, counter-clockwise, in [0, 2 pi).
@@ -23,285 +19,38 @@ Angles follow ``mast_model``: the flow moves TOWARD ``angle_rad`` in the MAST fr
 
 from __future__ import annotations
 
-import dataclasses
-import itertools
 import json
 import math
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from flowdrone_app.sensing.calibration import CalibrationData
-from flowdrone_app.sensing.mast_model import N_ELEMENTS, MastParams, angle_error_deg
-from flowdrone_app.sensing.physical import FIT_BOUNDS  # the fit's limits per constant
-from flowdrone_app.sensing.physical import PhysicalInversion
+from flowdrone_app.sensing import sensor_kernel
+from flowdrone_app.sensing.mast_model import N_ELEMENTS, MastParams
+from flowdrone_app.sensing.sensor_card import (
+    DEFAULT_MODEL_DIR,
+    SensorModelError,
+    check_card,
+    check_weights,
+    read_model_dir,
+    weight_shapes,
+    write_model_dir,
+)
 
-try:  # the optional C accelerator of world_block_stats (setup.py builds it where a compiler exists)
-    from flowdrone_app.sensing import _mast_net
-except ImportError:  # pragma: no cover - depends on the build
-    _mast_net = None
+# Transition (issue 13): names that moved out of this module, kept here only until sensing/training.py,
+# sensor_cli.py and tests/test_input_files.py import them from sensor_card / sensor_eval; then delete.
+from flowdrone_app.sensing.sensor_card import CARD_FILE as CARD_FILE
+from flowdrone_app.sensing.sensor_card import FEATURES as FEATURES
+from flowdrone_app.sensing.sensor_card import FORMAT_VERSION as FORMAT_VERSION
+from flowdrone_app.sensing.sensor_card import MODEL_FILE as MODEL_FILE
+from flowdrone_app.sensing.sensor_eval import METRIC_KEYS as METRIC_KEYS
+from flowdrone_app.sensing.sensor_eval import evaluate as evaluate
 
-FORMAT_VERSION = 1
-MAST_PARAM_FIELDS = tuple(f.name for f in dataclasses.fields(MastParams))
 EXCESS_SCALE = 1e6  # see SensorModel._prepare
-MODEL_FILE = "model.npz"
-CARD_FILE = "card.json"
-FEATURES = {"volts": N_ELEMENTS, "volts_and_squares": 2 * N_ELEMENTS}  # name -> number of input features
-DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[2] / "policies" / "sensor" / "mast_unit1"
-
-# Card fields every model must carry (dotted paths), with the JSON type each must have.
-REQUIRED_CARD_FIELDS: dict[str, type | tuple[type, ...]] = {
-    "format_version": int,
-    "architecture.features": str,
-    "architecture.angle_net.layers": list,
-    "architecture.angle_net.activation": str,
-    "architecture.speed_net.layers": list,
-    "architecture.speed_net.activation": str,
-    "input_normalization.mean": list,
-    "input_normalization.std": list,
-    "output_normalization.speed_mean_m_s": (int, float),
-    "output_normalization.speed_std_m_s": (int, float),
-    "training_input_range_v.min": list,
-    "training_input_range_v.max": list,
-    "training_input_range_v.margin_v": list,
-    "training_speed_range_m_s.min": (int, float),
-    "training_speed_range_m_s.max": (int, float),
-    "training_speed_range_m_s.margin_m_s": (int, float),
-    "training_data.sha256": str,
-    "training_data.rows": int,
-    "training_data.source": str,
-    "physical_params": dict,
-}
-
-
-# The card's own sections (dotted paths) and the keys each may hold: anything else in them is refused
-# (a misspelt key would otherwise be ignored). Other top-level keys are metadata: kind, created_utc,
-# training_data's extras, training, test_metrics, notes.
-CARD_SECTIONS: dict[str, frozenset[str]] = {
-    "architecture": frozenset({"features", "angle_net", "speed_net", "angle_convention"}),
-    "architecture.angle_net": frozenset({"layers", "activation", "output"}),
-    "architecture.speed_net": frozenset({"layers", "activation", "output"}),
-    "input_normalization": frozenset({"mean", "std"}),
-    "output_normalization": frozenset({"speed_mean_m_s", "speed_std_m_s"}),
-    "training_input_range_v": frozenset({"min", "max", "margin_v"}),
-    "training_speed_range_m_s": frozenset({"min", "max", "margin_m_s"}),
-    "physical_params": frozenset(MAST_PARAM_FIELDS),
-}
-NORM_STD_MIN = 1e-6  # smallest input scale accepted (the shipped model's smallest is about 0.17)
 
 _max = np.maximum.reduce  # the ufunc's own reduction: no Python wrapper
-
-
-class SensorModelError(ValueError):
-    """A model directory, file or card that cannot be used; the message names the file and the problem."""
-
-
-def _field(card: Mapping[str, Any], dotted: str) -> Any:
-    node: Any = card
-    for key in dotted.split("."):
-        if not isinstance(node, Mapping) or key not in node:
-            raise KeyError(dotted)
-        node = node[key]
-    return node
-
-
-def _show(value: Any, limit: int = 80) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _vector(where: str, name: str, value: Any, n: int) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise SensorModelError(f"{where}: {name} must be a list of {n} numbers, got {_show(value)}") from None
-    if arr.shape != (n,) or not np.isfinite(arr).all() or any(isinstance(x, bool) for x in value):
-        raise SensorModelError(f"{where}: {name} must be {n} finite numbers, got {_show(value)}")
-    return arr
-
-
-def _scalar(where: str, name: str, value: float) -> float:
-    if not math.isfinite(value):
-        raise SensorModelError(f"{where}: {name} = {value!r}: must be a finite number")
-    return float(value)
-
-
-def _first_bad(where: str, name: str, arr: np.ndarray, ok: np.ndarray, why: str) -> None:
-    """SensorModelError naming the first element of ``arr`` where ``ok`` is False."""
-    bad = np.flatnonzero(~ok)
-    if bad.size:
-        i = int(bad[0])
-        raise SensorModelError(f"{where}: {name}[{i}] = {arr[i].item()!r}: {why}")
-
-
-def _check_card(card: Any, where: str) -> None:
-    if not isinstance(card, Mapping):
-        raise SensorModelError(f"{where}: the card must be a JSON object, got {type(card).__name__}")
-    if "format_version" not in card:
-        raise SensorModelError(f"{where}: missing field 'format_version' (expected {FORMAT_VERSION})")
-    if card["format_version"] != FORMAT_VERSION:
-        raise SensorModelError(
-            f"{where}: format_version {card['format_version']!r} is not supported (expected {FORMAT_VERSION})"
-        )
-    _check_sections(card, where)
-    for dotted, kind in REQUIRED_CARD_FIELDS.items():
-        try:
-            value = _field(card, dotted)
-        except KeyError:
-            raise SensorModelError(f"{where}: missing field {dotted!r}") from None
-        if not isinstance(value, kind) or isinstance(value, bool):
-            raise SensorModelError(f"{where}: field {dotted!r} has the wrong type: {_show(value)}")
-    _check_architecture(card["architecture"], where)
-    _check_vectors(card, where)
-    _check_physical(card["physical_params"], where)
-
-
-def _check_sections(card: Mapping[str, Any], where: str) -> None:
-    """The card's own sections are JSON objects that hold only the keys this code knows."""
-    for section, known in CARD_SECTIONS.items():
-        try:
-            node = _field(card, section)
-        except KeyError:  # a missing section: the required fields say which
-            continue
-        if not isinstance(node, Mapping):
-            raise SensorModelError(f"{where}: {section} = {_show(node)}: must be a JSON object")
-        for key in node:
-            if key not in known:
-                raise SensorModelError(
-                    f"{where}: {section}.{key} = {_show(node[key])}: unknown key "
-                    f"(known: {', '.join(sorted(known))})"
-                )
-
-
-def _check_architecture(arch: Mapping[str, Any], where: str) -> None:
-    if arch["features"] not in FEATURES:
-        raise SensorModelError(
-            f"{where}: architecture.features {arch['features']!r} is not one of {sorted(FEATURES)}"
-        )
-    n_in = FEATURES[arch["features"]]
-    for net, n_layers, act, n_out in (("angle_net", 4, "relu", 2), ("speed_net", 3, "tanh", 1)):
-        layers = arch[net]["layers"]
-        ok = len(layers) == n_layers and all(
-            isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in layers
-        )
-        if not ok or layers[0] != n_in or layers[-1] != n_out:
-            raise SensorModelError(
-                f"{where}: architecture.{net}.layers must be {n_layers} positive integers from {n_in} inputs "
-                f"to {n_out} outputs, got {layers!r}"
-            )
-        if arch[net]["activation"] != act:
-            raise SensorModelError(f"{where}: architecture.{net}.activation must be {act!r}")
-
-
-def _check_vectors(card: Mapping[str, Any], where: str) -> None:
-    n_in = FEATURES[card["architecture"]["features"]]
-    _vector(where, "input_normalization.mean", card["input_normalization"]["mean"], n_in)
-    std = _vector(where, "input_normalization.std", card["input_normalization"]["std"], n_in)
-    _first_bad(
-        where,
-        "input_normalization.std",
-        std,
-        std >= NORM_STD_MIN,
-        f"std must be > 0 (at least {NORM_STD_MIN}): the inputs are divided by it",
-    )
-    rng = card["training_input_range_v"]
-    lo = _vector(where, "training_input_range_v.min", rng["min"], N_ELEMENTS)
-    hi = _vector(where, "training_input_range_v.max", rng["max"], N_ELEMENTS)
-    margin = _vector(where, "training_input_range_v.margin_v", rng["margin_v"], N_ELEMENTS)
-    empty = np.flatnonzero(~(lo < hi))
-    if empty.size:
-        i = int(empty[0])
-        raise SensorModelError(
-            f"{where}: training_input_range_v.min[{i}] = {lo[i].item()!r}: min exceeds max or equals it "
-            f"(training_input_range_v.max[{i}] = {hi[i].item()!r}): a channel's range must have a width"
-        )
-    _first_bad(where, "training_input_range_v.margin_v", margin, margin >= 0, "must be >= 0")
-    srng = card["training_speed_range_m_s"]
-    for key in ("min", "max", "margin_m_s"):
-        _scalar(where, f"training_speed_range_m_s.{key}", srng[key])
-    if not 0 <= srng["min"] <= srng["max"] or srng["margin_m_s"] < 0:
-        raise SensorModelError(
-            f"{where}: training_speed_range_m_s: need 0 <= min <= max and margin_m_s >= 0, got {srng}"
-        )
-    out = card["output_normalization"]
-    _scalar(where, "output_normalization.speed_mean_m_s", out["speed_mean_m_s"])
-    if not _scalar(where, "output_normalization.speed_std_m_s", out["speed_std_m_s"]) > 0:
-        raise SensorModelError(
-            f"{where}: output_normalization.speed_std_m_s = {out['speed_std_m_s']!r}: must be > 0 "
-            "(the speed network's output is scaled by it)"
-        )
-
-
-def _check_physical(params: Mapping[str, Any], where: str) -> None:
-    """``physical_params``: every MastParams field, 5 finite numbers each, the fitted ones within the
-    limits the fit holds them to (``physical.fit_mast_params``)."""
-    missing = [name for name in MAST_PARAM_FIELDS if name not in params]
-    if missing:
-        raise SensorModelError(
-            f"{where}: physical_params.{missing[0]}: missing field (one number per element)"
-        )
-    for name in MAST_PARAM_FIELDS:
-        value = _vector(where, f"physical_params.{name}", params[name], N_ELEMENTS)
-        if name in FIT_BOUNDS:
-            low, high = FIT_BOUNDS[name]
-            _first_bad(
-                where,
-                f"physical_params.{name}",
-                value,
-                (value >= low) & (value <= high),
-                f"outside the physical limits [{low}, {high}] the fit holds it within",
-            )
-    try:
-        MastParams.from_dict(params)
-    except (TypeError, ValueError) as exc:
-        raise SensorModelError(f"{where}: physical_params: {exc}") from None
-
-
-def weight_shapes(card: Mapping[str, Any]) -> dict[str, tuple[int, ...]]:
-    """The arrays ``model.npz`` must hold for ``card``'s architecture, and their shapes."""
-    shapes: dict[str, tuple[int, ...]] = {}
-    for prefix, net in (("angle", "angle_net"), ("speed", "speed_net")):
-        layers = card["architecture"][net]["layers"]
-        for i, (n_in, n_out) in enumerate(itertools.pairwise(layers)):
-            shapes[f"{prefix}_w{i}"] = (n_in, n_out)
-            shapes[f"{prefix}_b{i}"] = (n_out,)
-    return shapes
-
-
-def _check_weights(
-    weights: Mapping[str, np.ndarray], shapes: Mapping[str, tuple[int, ...]], where: str
-) -> dict[str, np.ndarray]:
-    """The arrays of ``shapes`` as float32: each present, floating point, of its shape and finite (also
-    once in float32); no other array."""
-    for name in weights:
-        if name not in shapes:
-            raise SensorModelError(
-                f"{where}: array {name!r}: unexpected; the card's architecture has {', '.join(shapes)}"
-            )
-    out: dict[str, np.ndarray] = {}
-    for name, shape in shapes.items():
-        if name not in weights:
-            raise SensorModelError(f"{where}: missing array {name!r} (expected shape {shape})")
-        arr = np.asarray(weights[name])
-        if arr.dtype.kind != "f":
-            raise SensorModelError(f"{where}: array {name!r} must be floating point, got {arr.dtype}")
-        if arr.shape != shape:
-            raise SensorModelError(f"{where}: array {name!r} has shape {arr.shape}, expected {shape}")
-        with np.errstate(over="ignore"):
-            f4 = arr.astype(np.float32)
-        bad = ~np.isfinite(f4)
-        if bad.any():
-            idx = tuple(int(i) for i in np.argwhere(bad)[0])
-            at = "[" + ", ".join(map(str, idx)) + "]"
-            raise SensorModelError(
-                f"{where}: array {name!r} holds non-finite values (in float32): "
-                f"{name}{at} = {arr[idx].item()!r}, {int(bad.sum())} of {arr.size} values"
-            )
-        out[name] = f4
-    return out
 
 
 class SensorModel:
@@ -316,9 +65,9 @@ class SensorModel:
         kernel: bool = True,
     ) -> None:
         """``kernel=False``: :meth:`world_block_stats` runs numpy even where the C kernel is built."""
-        _check_card(card, where)
+        check_card(card, where)
         self.card: dict[str, Any] = json.loads(json.dumps(card))  # a plain, private copy
-        self.weights = _check_weights(weights, weight_shapes(self.card), where)
+        self.weights = check_weights(weights, weight_shapes(self.card), where)
         with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused just below
             self._prepare()
         for name in ("_w0", "_w1", "_w2", "_w2_air"):  # float32 products of the weights and the card
@@ -332,8 +81,8 @@ class SensorModel:
     def _attach_kernel(self, kernel: bool) -> None:
         """The C kernel's copy of the folded layers (None: numpy runs)."""
         self._net = None
-        if kernel and _mast_net is not None:
-            self._net = _mast_net.prepare(self._w0, self._w1, self._w2_air, self._rows[0], self._squares)
+        if kernel:
+            self._net = sensor_kernel.attach(self._w0, self._w1, self._w2_air, self._rows[0], self._squares)
 
     def __getstate__(self) -> dict[str, Any]:  # the kernel's network is a C object: rebuilt on load
         state = self.__dict__.copy()
@@ -530,8 +279,8 @@ class SensorModel:
     @property
     def kernel(self) -> str:
         """Which implementation :meth:`world_block_stats` runs: "numpy", or the compiled accelerator and
-        its instruction set: "c-avx2", "c-sse2", "c-neon" (:mod:`flowdrone_app.sensing._mast_net`)."""
-        return "numpy" if self._net is None else _mast_net.isa(self._net)
+        its instruction set: "c-avx2", "c-sse2", "c-neon" (:mod:`flowdrone_app.sensing.sensor_kernel`)."""
+        return sensor_kernel.isa(self._net)
 
     def world_block_stats(
         self,
@@ -553,7 +302,7 @@ class SensorModel:
         """
         if self._net is not None:
             try:
-                return _mast_net.block_stats(self._net, volts, *affine, window)
+                return sensor_kernel.block_stats(self._net, volts, affine, window)
             except ValueError:  # not float64 (n, 5): numpy converts, or says what is wrong
                 pass
         n = len(volts)
@@ -590,89 +339,11 @@ class SensorModel:
     # -- files -------------------------------------------------------------------------------------
     def save(self, model_dir: str | Path) -> Path:
         """Write ``model.npz`` and ``card.json`` into ``model_dir`` (created if needed)."""
-        model_dir = Path(model_dir)
-        model_dir.mkdir(parents=True, exist_ok=True)
-        with (model_dir / MODEL_FILE).open("wb") as f:
-            np.savez(f, **self.weights)
-        (model_dir / CARD_FILE).write_text(json.dumps(self.card, indent=2) + "\n", encoding="utf-8")
-        return model_dir
+        return write_model_dir(model_dir, self.weights, self.card)
 
     @classmethod
     def load(cls, model_dir: str | Path = DEFAULT_MODEL_DIR, *, kernel: bool = True) -> SensorModel:
         """Load a model directory; any problem raises :class:`SensorModelError` naming the file.
         ``kernel``: as in the constructor."""
-        model_dir = Path(model_dir)
-        if not model_dir.is_dir():
-            what = "not a directory" if model_dir.exists() else "no such directory"
-            raise SensorModelError(f"{model_dir}: cannot load a sensor model: {what}")
-        card_path, npz_path = model_dir / CARD_FILE, model_dir / MODEL_FILE
-        for path in (card_path, npz_path):
-            if not path.is_file():
-                raise SensorModelError(
-                    f"{path}: missing: a sensor model directory holds {CARD_FILE} and {MODEL_FILE}"
-                )
-        try:
-            card = json.loads(card_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise SensorModelError(f"{card_path}: not a valid JSON model card: {exc}") from None
-        _check_card(card, str(card_path))
-        try:
-            npz = np.load(npz_path, allow_pickle=False)
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise SensorModelError(f"{npz_path}: not a readable npz archive of weights: {exc}") from None
-        if not isinstance(npz, np.lib.npyio.NpzFile):
-            raise SensorModelError(f"{npz_path}: not an npz archive (a single .npy array?)")
-        try:
-            weights = {name: npz[name] for name in npz.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-            raise SensorModelError(f"{npz_path}: an array cannot be read: {exc}") from None
-        finally:
-            npz.close()
-        return cls(weights, card, where=str(npz_path), kernel=kernel)
-
-
-METRIC_KEYS = ("angle_mean_deg", "angle_p95_deg", "speed_mean_m_s", "speed_p95_m_s")
-
-
-STILL_AIR_M_S = 0.05  # below this true speed the flow has no direction to find: no angle error counted
-
-
-def accuracy_metrics(
-    speed_m_s: np.ndarray, angle_rad: np.ndarray, true_speed_m_s: np.ndarray, true_angle_rad: np.ndarray
-) -> dict[str, float]:
-    """Mean and 95th-percentile absolute errors: angle in deg (wrapped across 0/360), speed in m/s.
-
-    The angle errors leave out still air (true speed below :data:`STILL_AIR_M_S`: a tunnel sweep's
-    fans-off rows), where the flow has no direction; NaN when every row is still air. The speed errors
-    count every row."""
-    true_speed = np.asarray(true_speed_m_s)
-    moving = true_speed >= STILL_AIR_M_S
-    ang = angle_error_deg(np.asarray(angle_rad)[moving], np.asarray(true_angle_rad)[moving])
-    spd = np.abs(np.asarray(speed_m_s) - true_speed)
-    return {
-        "angle_mean_deg": float(np.mean(ang)) if len(ang) else math.nan,
-        "angle_p95_deg": float(np.percentile(ang, 95)) if len(ang) else math.nan,
-        "speed_mean_m_s": float(np.mean(spd)),
-        "speed_p95_m_s": float(np.percentile(spd, 95)),
-    }
-
-
-def evaluate(model: SensorModel, data: CalibrationData, physical: MastParams | None = None) -> dict[str, Any]:
-    """The network's and the physical inversion's errors on ``data``, and their ratio (network/physical).
-
-    ``physical`` defaults to the parameters in the model's card. Every row counts, in range or not;
-    still-air rows count for the speed errors only (``still_air_rows`` says how many there were).
-    """
-    speed, angle, in_range = model.predict(data.volts)
-    p_speed, p_angle, _ = PhysicalInversion(physical or model.physical_params).predict(data.volts)
-    net = accuracy_metrics(speed, angle, data.speed_m_s, data.angle_rad)
-    phys = accuracy_metrics(p_speed, p_angle, data.speed_m_s, data.angle_rad)
-    return {
-        "n_samples": len(data),
-        "still_air_rows": int(np.sum(np.asarray(data.speed_m_s) < STILL_AIR_M_S)),
-        "in_range_fraction": float(np.mean(in_range)),
-        "network": net,
-        "physical": phys,
-        "ratio": {k: net[k] / phys[k] if phys[k] > 0 else None for k in METRIC_KEYS},
-        "source": data.source,
-    }
+        files = read_model_dir(model_dir)
+        return cls(files.weights, files.card, where=files.weights_file, kernel=kernel)
