@@ -23,9 +23,11 @@ import pytest
 from flowdrone_app.campaign import logs
 from flowdrone_app.campaign.cli import add_campaign_parsers, cmd_campaign, cmd_report
 from flowdrone_app.campaign.executors import make_executor
-from flowdrone_app.campaign.report import PAPER_TABLE_I, build_report, compute
+from flowdrone_app.campaign.report import build_report
 from flowdrone_app.campaign.runner import config_differences, run_campaign
 from flowdrone_app.campaign.spec import direction_label, draw_sweep, load_campaign, parse_campaign
+from flowdrone_app.campaign.statistics import PAPER_TABLE_I
+from flowdrone_app.campaign.summary import compute
 from flowdrone_app.config.loader import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
