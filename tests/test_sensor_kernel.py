@@ -22,7 +22,7 @@ from flowdrone_app.sensing.estimator import WindEstimator
 from flowdrone_app.sensing.mast_model import element_volts
 from flowdrone_app.sensing.physical import PhysicalInversion
 from flowdrone_app.sensing.sensor_card import DEFAULT_MODEL_DIR
-from flowdrone_app.sensing.sensor_model import SensorModel
+from flowdrone_app.sensing.sensor_model import BlockStats, SensorModel
 from flowdrone_app.sensing.training import TrainingRecipe, train_sensor_model
 from sim.mast import SyntheticMast
 from sim.tunnel import TunnelGrid, grid_sweep, random_sweep
@@ -102,11 +102,13 @@ def test_the_statistics_are_those_of_the_mapped_air(shipped, sweep):
     ax, ay = speed * np.cos(angle), speed * np.sin(angle)
     r00, r01, c0, r10, r11, c1 = AFFINE
     wx, wy = (r00 * ax + r01 * ay + c0)[-100:], (r10 * ax + r11 * ay + c1)[-100:]
-    n, top, sx, sy, lx, ly = model.world_block_stats(volts, AFFINE, 100)
-    assert n == 100
-    assert top == pytest.approx(np.hypot(wx, wy).max(), abs=5e-4)
-    assert (sx, sy) == pytest.approx((wx.sum(), wy.sum()), abs=2e-2)
-    assert (lx, ly) == pytest.approx((wx[-1], wy[-1]), abs=5e-4)
+    for m in shipped:  # the kernel (where built) and numpy
+        stats = m.world_block_stats(volts, AFFINE, 100)
+        assert type(stats) is BlockStats
+        assert stats.samples == 100
+        assert stats.top_m_s == pytest.approx(np.hypot(wx, wy).max(), abs=5e-4)
+        assert (stats.sum_x_m_s, stats.sum_y_m_s) == pytest.approx((wx.sum(), wy.sum()), abs=2e-2)
+        assert (stats.newest_x_m_s, stats.newest_y_m_s) == pytest.approx((wx[-1], wy[-1]), abs=5e-4)
 
 
 def test_the_plain_voltage_features_pass_too(volts_only):

@@ -29,6 +29,7 @@ from flowdrone_app.core.frames import quat_to_rotmat_rows
 from flowdrone_app.core.types import VehicleState, WindEstimate
 from flowdrone_app.core.wind_filter import RollingWindFilter, WindHistory
 from flowdrone_app.sensing.mast_model import speed_angle_to_air
+from flowdrone_app.sensing.sensor_model import BlockStats
 
 
 class SpeedAngleModel(Protocol):
@@ -45,7 +46,7 @@ class AirModel(SpeedAngleModel, Protocol):
 
     def world_block_stats(
         self, volts: np.ndarray, affine: tuple[float, float, float, float, float, float], window: int
-    ) -> tuple[int, float, float, float, float, float] | None: ...
+    ) -> BlockStats | None: ...
 
 
 @dataclass(frozen=True)
@@ -226,9 +227,8 @@ class WindEstimator:
                 reason = self._frozen_reason(volts)
                 if reason:
                     return None, "", reason
-                n_used, top, sum_x, sum_y, newest_x, newest_y = stats
-                self.filter.push_stats(n_used, top, sum_x, sum_y)
-                return (newest_x, newest_y, 0.0), "sensor", ""
+                self.filter.push_stats(stats.samples, stats.top_m_s, stats.sum_x_m_s, stats.sum_y_m_s)
+                return (stats.newest_x_m_s, stats.newest_y_m_s, 0.0), "sensor", ""
         wind, source = self._wind_from_volts(volts, affine)
         if not source:
             return None, "", self._volts_reason(volts)

@@ -37,8 +37,8 @@ def isa(net: object | None) -> str:
 def block_stats(
     net: object, volts: np.ndarray, affine: tuple[float, float, float, float, float, float], window: int
 ) -> tuple[int, float, float, float, float, float] | None:
-    """The kernel's ``world_block_stats`` on ``net``: ``(samples, max horizontal speed, sum x, sum y,
-    newest x, newest y)``, or None for the full path. Raises
+    """The kernel's ``world_block_stats`` on ``net``, as a plain tuple (the fields of
+    :class:`~flowdrone_app.sensing.sensor_model.BlockStats`), or None for the full path. Raises
     ValueError where ``volts`` is not float64 (n, 5): the caller's numpy path converts it, or says what
     is wrong."""
     return _mast_net.block_stats(net, volts, *affine, window)

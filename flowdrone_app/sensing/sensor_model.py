@@ -23,7 +23,7 @@ import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -51,6 +51,18 @@ from flowdrone_app.sensing.sensor_eval import evaluate as evaluate
 EXCESS_SCALE = 1e6  # see SensorModel._prepare
 
 _max = np.maximum.reduce  # the ufunc's own reduction: no Python wrapper
+
+
+class BlockStats(NamedTuple):
+    """One DAQ block's world wind as the rolling maximum keeps it (:meth:`SensorModel.world_block_stats`):
+    over the newest ``window`` samples of the block."""
+
+    samples: int  # how many samples (at most the window)
+    top_m_s: float  # their maximum horizontal speed
+    sum_x_m_s: float  # the sums of their x and y
+    sum_y_m_s: float
+    newest_x_m_s: float  # the block's newest sample
+    newest_y_m_s: float
 
 
 class SensorModel:
@@ -287,24 +299,25 @@ class SensorModel:
         volts: np.ndarray,
         affine: tuple[float, float, float, float, float, float],
         window: int,
-    ) -> tuple[int, float, float, float, float, float] | None:
+    ) -> BlockStats | None:
         """The control loop's whole per-tick use of the networks, in one call.
 
         The air velocity of each sample (:meth:`predict_air_xy`), mapped by ``affine`` =
         ``(r00, r01, c0, r10, r11, c1)``: ``(x, y) -> (r00 x + r01 y + c0, r10 x + r11 y + c1)`` (the
         estimator's MAST -> world map), summarized over the newest ``window`` samples of the block as
-        ``(samples, max horizontal speed, sum x, sum y, newest x, newest y)``: what the rolling
-        maximum keeps per block. None when any sample of ``volts`` (n, 5), float64, is not finite,
-        lies outside the network's range or gives a non-finite air velocity: the caller then takes
-        the full path (reasons, physical inversion). Runs the compiled kernel where it is built
-        (:attr:`kernel`; about 5x faster), else numpy; the two agree to float32
-        precision.
+        :class:`BlockStats`: what the rolling maximum keeps per block. None when any sample of
+        ``volts`` (n, 5), float64, is not finite, lies outside the network's range or gives a
+        non-finite air velocity: the caller then takes the full path (reasons, physical inversion).
+        Runs the compiled kernel where it is built (:attr:`kernel`; about 5x faster), else numpy; the
+        two agree to float32 precision.
         """
         if self._net is not None:
             try:
-                return sensor_kernel.block_stats(self._net, volts, affine, window)
+                stats = sensor_kernel.block_stats(self._net, volts, affine, window)
             except ValueError:  # not float64 (n, 5): numpy converts, or says what is wrong
                 pass
+            else:
+                return None if stats is None else BlockStats._make(stats)
         n = len(volts)
         if n == 0 or not np.isfinite(volts).all():
             return None
@@ -318,7 +331,9 @@ class SensorModel:
         first = max(0, n - window)
         ax, ay = air[0, first:].astype(np.float64), air[1, first:].astype(np.float64)
         wx, wy = (r00 * ax + r01 * ay + c0).tolist(), (r10 * ax + r11 * ay + c1).tolist()
-        return n - first, max(map(math.hypot, wx, wy)), math.fsum(wx), math.fsum(wy), wx[-1], wy[-1]
+        return BlockStats(
+            n - first, max(map(math.hypot, wx, wy)), math.fsum(wx), math.fsum(wy), wx[-1], wy[-1]
+        )
 
     # -- card views --------------------------------------------------------------------------------
     @property
