@@ -18,17 +18,21 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from flowdrone_app.campaign import logs
 from flowdrone_app.campaign.cli import add_campaign_parsers, cmd_campaign, cmd_report
 from flowdrone_app.campaign.executors import make_executor
 from flowdrone_app.campaign.report import build_report
+from flowdrone_app.campaign.results import FlightData
 from flowdrone_app.campaign.runner import config_differences, run_campaign
 from flowdrone_app.campaign.spec import direction_label, draw_sweep, load_campaign, parse_campaign
-from flowdrone_app.campaign.statistics import PAPER_TABLE_I
+from flowdrone_app.campaign.statistics import PAPER_TABLE_I, aligned_mean, group_stats, representative_flight
 from flowdrone_app.campaign.summary import compute
+from flowdrone_app.campaign.tables import stats_row, tables_by_direction
 from flowdrone_app.config.loader import ConfigError
+from flowdrone_app.core.metrics import AxisMetrics
 
 REPO = Path(__file__).resolve().parents[1]
 CAMPAIGNS = REPO / "missions" / "campaigns"
@@ -452,6 +456,80 @@ def test_report_metrics_are_the_flights_own(reference: tuple[Path, str]) -> None
     mean = sum(f.metrics.max_error_m for f in wa) / len(wa)
     assert report.stats[0].group == "wind-aware" and report.stats[0].mean["max_error_m"] == pytest.approx(
         mean
+    )
+
+
+def _synthetic_flight(
+    fid: str, group: str, onset_s: float, max_error_m: float, wind: bool = True
+) -> FlightData:
+    """Error along +X: a bump 0.5 s after the gust onset, where the true wind steps to 5 m/s."""
+    t = np.arange(0.0, 4.0, 0.025)
+    gusting = t >= onset_s
+    error = max_error_m * np.exp(-(((t - onset_s - 0.5) / 0.2) ** 2))
+    pos = np.column_stack([error, np.zeros_like(t), np.ones_like(t)])
+    true = np.column_stack([5.0 * gusting, np.zeros_like(t), np.zeros_like(t)])
+    est = true if wind else np.full_like(true, np.nan)
+    return FlightData(
+        id=fid,
+        group=group,
+        controller=group,
+        seed=1,
+        direction_deg=0.0,
+        direction_label="d000",
+        csv=f"flights/{fid}/log.csv",
+        t_s=t,
+        pos_enu_m=pos,
+        phase=gusting.astype(float),
+        wind_est_enu_m_s=est,
+        wind_raw_enu_m_s=est,
+        wind_true_enu_m_s=true,
+        setpoint_enu_m=np.array([0.0, 0.0, 1.0]),
+        axis_enu=np.array([1.0, 0.0, 0.0]),
+        metrics=AxisMetrics(max_error_m, max_error_m**2 / 10, max_error_m),
+        mission={"peak_speed_m_s": 5.0},
+    )
+
+
+def test_statistics_align_the_flights_at_their_gust_onset() -> None:
+    curve = aligned_mean(
+        [_synthetic_flight(i, "wind-aware", onset, 0.3) for i, onset in (("a", 1.0), ("b", 1.5))]
+    )
+    assert curve.t_s[0] == pytest.approx(-1.0) and curve.t_s[-1] == pytest.approx(2.475)
+    assert curve.mean_m.max() == pytest.approx(0.3) and curve.t_s[curve.mean_m.argmax()] == pytest.approx(0.5)
+    assert np.allclose(curve.std_m, 0.0)
+    flights = [_synthetic_flight(f"w{i}", "wind-aware", 1.0, e) for i, e in enumerate((0.3, 0.1, 0.2, 0.4))]
+    rep = representative_flight(flights)
+    assert rep is not None and rep.id == "w2"  # the lower median by max error
+    assert representative_flight([_synthetic_flight("b", "baseline", 1.0, 0.5, wind=False)]) is None
+
+
+def test_tables_set_the_paper_beside_its_controllers() -> None:
+    flights = [_synthetic_flight("w", "wind-aware", 1.0, 0.3), _synthetic_flight("b", "baseline", 1.0, 0.6)]
+    stats = group_stats(flights)
+    assert [(s.group, s.flights) for s in stats] == [("wind-aware", 1), ("baseline", 1)]
+    assert stats[0].paper == PAPER_TABLE_I["wind-aware"] and stats[0].paper["range_m"].std == 0.072
+    (table,) = tables_by_direction(stats)
+    assert table.heading == "gust toward 0 deg from +X (d000)"
+    assert table.header == [
+        "metric",
+        "wind-aware (sim, n=1)",
+        "wind-aware (paper, hardware)",
+        "baseline (sim, n=1)",
+        "baseline (paper, hardware)",
+    ]
+    assert table.rows[0] == [
+        "max error (m)",
+        "**0.300 (0.000)**",
+        "0.441 (0.064)",
+        "0.600 (0.000)",
+        "0.780 (0.142)",
+    ]
+    assert table.rows[-1] == ["max error vs baseline", "-50 %", "-43 %", "+0 %", "+0 %"]
+    row = stats_row(stats[1])
+    assert (row["max_error_m_mean"], row["paper_max_error_m_mean"], row["paper_max_error_m_std"]) == (
+        0.6,
+        0.78,
+        0.142,
     )
 
 
