@@ -3,7 +3,8 @@
 * ``GET /`` a self-contained page (inline JS, no CDN) with live canvas plots of the position error and
   the wind speed (raw, filtered, true) and the operator's key numbers, fed by the WebSocket;
 * ``GET /api/status`` the latest snapshot (``TelemetrySnapshot.as_dict()``) with the schema version,
-  the flight's description and the hub's counters; 503 with the reason before the first snapshot;
+  the flight's description, the hub's counters and ``exposure`` (bound beyond loopback, where, the
+  warning); 503 with the reason before the first snapshot;
 * ``GET /api/stream`` a WebSocket that sends every published snapshot as JSON (40 Hz with the
   default loop), or the newest at most ``stream_rate_hz`` times a second (>= 20 Hz) when throttled.
   Its messages are ``as_dict(history=False)``: without the ``hist_*`` sparkline buffers, which a
@@ -13,17 +14,52 @@ Only GET (and HEAD) routes exist; any other method gets 405. A client that goes 
 costs its subscription and nothing else: the send loop ends quietly, the subscriber is removed, the
 hub and the control loop never see it. Build the app with :func:`make_app` (tests use it with the
 ``aiohttp_client`` fixture); :func:`serve` runs it on a TCP port for the length of an ``async with``.
+
+Who may ask (every route, checked before the handler runs, so a WebSocket is refused before the
+upgrade):
+
+* **Host** must name this server, or the request gets 421 with a plain-text reason: a web page that
+  DNS-rebinds its own name (``evil.example``) onto this address still sends ``Host: evil.example:PORT``.
+  The port must be the one the connection arrived on (no port: 80). Accepted names: the address the
+  connection arrived on and the one bound (``0.0.0.0`` included); when that is loopback, ``localhost``
+  and every loopback literal (``127.0.0.1``, ``[::1]``) alike; when bound beyond loopback (``0.0.0.0``,
+  ``::`` or an interface's address), also this machine's host name (short, ``NAME.local``, the FQDN);
+  a name given to ``--serve`` itself; and the ``HOST:PORT`` of every allowed origin (how a page opened
+  under a DNS name or through a port forward is allowed). A missing or repeated Host is refused too.
+* **Origin**, when present, must be this server's own (``http``/``https`` and a HOST:PORT that passes
+  the Host check above) or one allowed with ``--allow-origin URL`` (``allowed_origins``); otherwise 403
+  before anything is sent. Browsers send Origin with every WebSocket handshake and cross-origin fetch,
+  so this is what stops a page on another origin from reading the stream; ``null`` (a sandboxed frame,
+  a ``file:`` page) is refused.
+* **No Origin** is allowed, with the right Host: that is a client that is not a browser page (curl,
+  websocat, a script). Such a client is not held by the browser's same-origin rules, and could send any
+  Origin it liked, so refusing it would protect nothing; what protects the telemetry from other machines
+  is binding loopback (the default). Bound beyond loopback, :func:`serve` says so on stderr (and the page
+  shows it, from ``/api/status``'s ``exposure``): anyone on that network can read the telemetry.
+
+Every response carries ``X-Content-Type-Options: nosniff``, ``X-Frame-Options: DENY``, ``Referrer-Policy:
+no-referrer``, ``Cross-Origin-Resource-Policy: same-origin`` and a Content-Security-Policy that loads
+nothing and may not be framed (``frame-ancestors 'none'``); the page's own lets its inline script and style
+run (by their SHA-256) and connect only to itself (``connect-src 'self'``). No CORS header is ever sent.
 """
 
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
+import contextvars
+import hashlib
+import ipaddress
 import json
 import logging
-from collections.abc import AsyncIterator, Mapping
+import re
+import socket
+import sys
+from collections.abc import AsyncIterator, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
+from urllib.parse import urlsplit
 
 from aiohttp import WSCloseCode, WSMsgType, web
 
@@ -67,9 +103,220 @@ def parse_host_port(value: str | None) -> tuple[str, int]:
     return host, port
 
 
+# --- who may ask: Host and Origin ---------------------------------------------------------------
+_IPAddress = ipaddress.IPv4Address | ipaddress.IPv6Address
+_NAME_RE = re.compile(r"[a-z0-9_]([a-z0-9_.-]*[a-z0-9_])?")
+_DEFAULT_PORTS = {"http": 80, "https": 443}
+_ALLOWED_ORIGINS: contextvars.ContextVar[tuple[str, ...]] = contextvars.ContextVar(
+    "flowdrone_allowed_origins", default=()
+)
+
+
+def _ip(text: str) -> _IPAddress | None:
+    """An IP literal (IPv4-mapped IPv6 as its IPv4, a zone dropped), or None for a name."""
+    try:
+        ip = ipaddress.ip_address(text.split("%", 1)[0])
+    except ValueError:
+        return None
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        return ip.ipv4_mapped
+    return ip
+
+
+def _split_authority(text: str, default_port: int = 80) -> tuple[str, int] | None:
+    """``host[:port]`` or ``[v6][:port]`` -> (host in lower case, without brackets; port), or None."""
+    text = text.strip().lower()
+    if text.startswith("["):
+        host, sep, rest = text[1:].partition("]")
+        if not sep or _ip(host) is None or (rest and not rest.startswith(":")):
+            return None
+        port_text = rest[1:] if rest else None
+    else:
+        host, sep, port_text = text.partition(":")
+        port_text = port_text if sep else None
+        if not (_NAME_RE.fullmatch(host) or _ip(host) is not None) or ":" in (port_text or ""):
+            return None
+    if port_text is None:
+        return host, default_port
+    if not (port_text.isdigit() and len(port_text) <= 5 and int(port_text) <= 65535):
+        return None
+    return host, int(port_text)
+
+
+def parse_origin(value: str) -> str:
+    """An origin, ``http[s]://HOST[:PORT]`` (a trailing ``/`` allowed), in its normalized form:
+    lower case, the scheme's default port left out. A ValueError names the value and what is wrong."""
+    text = value.strip()
+    try:
+        parts = urlsplit(text)
+        port = parts.port
+    except ValueError as exc:
+        raise ValueError(f"{value!r}: not a URL ({exc})") from None
+    scheme = parts.scheme.lower()
+    if scheme not in _DEFAULT_PORTS:
+        raise ValueError(f"{value!r}: the scheme must be http or https (an origin: http[s]://HOST[:PORT])")
+    if not parts.hostname or parts.username is not None or parts.password is not None:
+        raise ValueError(f"{value!r}: expected http[s]://HOST[:PORT], with a host and nothing else")
+    if parts.path not in ("", "/") or parts.query or parts.fragment or text.endswith(("?", "#")):
+        raise ValueError(f"{value!r}: an origin has no path, query or fragment (http[s]://HOST[:PORT])")
+    if port == 0:
+        raise ValueError(f"{value!r}: port 0 is no origin's port")
+    host = parts.hostname.lower()
+    if _split_authority(f"[{host}]" if ":" in host else host) is None:
+        raise ValueError(f"{value!r}: {host!r} is not a host name or an IP address")
+    shown = f"[{host}]" if ":" in host else host
+    if port is not None and port != _DEFAULT_PORTS[scheme]:
+        shown = f"{shown}:{port}"
+    return f"{scheme}://{shown}"
+
+
+def set_allowed_origins(origins: Iterable[str]) -> tuple[str, ...]:
+    """The command line's ``--allow-origin`` values, validated (ValueError naming a bad one), for every
+    :func:`serve` in this context that is not given ``allowed_origins`` itself. Returns them normalized.
+
+    A bridge: the flight application (``app.TelemetryOptions``) does not carry allowed origins to
+    :func:`serve` yet; ``asyncio.run`` copies this context into the flight, so the setting reaches it.
+    """
+    normalized = tuple(parse_origin(o) for o in origins)
+    _ALLOWED_ORIGINS.set(normalized)
+    return normalized
+
+
+def _show(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+class _Guard:
+    """What this server answers to (the module docstring has the rules) and what it refused."""
+
+    def __init__(self, allowed_origins: Iterable[str] = ()) -> None:
+        self.allowed_origins = frozenset(parse_origin(o) for o in allowed_origins)
+        self.origin_authorities: frozenset[tuple[str, int]] = frozenset(
+            a for o in self.allowed_origins if (a := self._origin_authority(o)) is not None
+        )
+        self.names: set[str] = set()  # host names accepted on the bound port (a --serve name, this machine's)
+        self.bound_ips: set[_IPAddress] = set()  # what serve() bound (0.0.0.0 and :: included)
+        self.beyond_loopback = False
+        self.bound: list[str] = []
+        self.warning: str | None = None
+        self.refused = {"host": 0, "origin": 0}
+
+    @staticmethod
+    def _origin_authority(origin: str) -> tuple[str, int] | None:
+        scheme, _, rest = origin.partition("://")
+        return _split_authority(rest, _DEFAULT_PORTS.get(scheme, 80))
+
+    def host_ok(
+        self, host: str, port: int, local: tuple[_IPAddress, int], *, allowed_origins: bool = True
+    ) -> bool:
+        """Does ``host:port`` name this server, on a connection that arrived at ``local``? With
+        ``allowed_origins``, the HOST:PORT of an allowed origin does too."""
+        if allowed_origins and (host, port) in self.origin_authorities:
+            return True
+        local_ip, local_port = local
+        if port != local_port:
+            return False
+        ip = _ip(host)
+        if ip is None:
+            return host in self.names or (host == "localhost" and local_ip.is_loopback)
+        return ip == local_ip or ip in self.bound_ips or (ip.is_loopback and local_ip.is_loopback)
+
+    def origin_ok(self, origin: str, local: tuple[_IPAddress, int]) -> bool:
+        try:
+            normalized = parse_origin(origin)
+        except ValueError:  # "null", garbage
+            return False
+        if normalized in self.allowed_origins:
+            return True
+        authority = self._origin_authority(normalized)  # the server's own origin, any of its names
+        return authority is not None and self.host_ok(*authority, local, allowed_origins=False)
+
+    def refusal(self, request: web.Request) -> web.Response | None:
+        """None when ``request`` may be served, else the 421 or 403 response that refuses it."""
+        sockname = request.transport.get_extra_info("sockname") if request.transport else None
+        local_ip = _ip(str(sockname[0])) if isinstance(sockname, tuple) and sockname else None
+        hosts = request.headers.getall("Host", [])
+        if local_ip is None or len(hosts) != 1:
+            self.refused["host"] += 1
+            return _refuse(421, "Misdirected Request", "a request needs exactly one Host header naming it.")
+        local = (local_ip, int(sockname[1]))
+        authority = _split_authority(hosts[0])
+        if authority is None or not self.host_ok(*authority, local):
+            self.refused["host"] += 1
+            return _refuse(
+                421,
+                "Misdirected Request",
+                f"this server does not answer to Host {hosts[0][:100]!r}; it answers to its own address "
+                f"({self._local_names(local)}). Other names are refused so that a web page cannot "
+                "reach it through DNS rebinding.",
+            )
+        origin = request.headers.get("Origin")
+        if origin is not None and not self.origin_ok(origin, local):
+            self.refused["origin"] += 1
+            allowed = f" or {', '.join(sorted(self.allowed_origins))}" if self.allowed_origins else ""
+            return _refuse(
+                403,
+                "Forbidden",
+                f"a page from origin {origin[:100]!r} may not read this telemetry; only this server's own "
+                f"pages{allowed} may (the operator allows another with --allow-origin URL).",
+            )
+        return None
+
+    def _local_names(self, local: tuple[_IPAddress, int]) -> str:
+        ip, port = local
+        names = [_show(str(ip), port)]
+        if ip.is_loopback:
+            names.append(f"localhost:{port}")
+        names += [_show(n, port) for n in sorted(self.names)]
+        return ", ".join(dict.fromkeys(names))
+
+    def exposure(self) -> dict[str, Any]:
+        return {"beyond_loopback": self.beyond_loopback, "bound": list(self.bound), "warning": self.warning}
+
+
+GUARD_KEY = web.AppKey("flowdrone_guard", _Guard)
+
+
+def _refuse(status: int, reason: str, text: str) -> web.Response:
+    return web.Response(
+        status=status,
+        text=f"{status} {reason}: {text}\n",
+        content_type="text/plain",
+        headers={"Cache-Control": "no-store"},
+    )
+
+
+@web.middleware
+async def _guard_middleware(request: web.Request, handler: Any) -> web.StreamResponse:
+    refusal = request.app[GUARD_KEY].refusal(request)
+    if refusal is not None:
+        return refusal
+    return await handler(request)
+
+
+BASE_HEADERS = {
+    "Content-Security-Policy": (
+        "default-src 'none'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+    ),
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Referrer-Policy": "no-referrer",
+    "Cross-Origin-Resource-Policy": "same-origin",
+}
+
+
+async def _security_headers(request: web.Request, response: web.StreamResponse) -> None:
+    for key, value in BASE_HEADERS.items():
+        response.headers.setdefault(key, value)
+
+
 # --- handlers -----------------------------------------------------------------------------------
 async def _index(request: web.Request) -> web.Response:
-    return web.Response(text=INDEX_HTML, content_type="text/html", headers={"Cache-Control": "no-store"})
+    return web.Response(
+        text=INDEX_HTML,
+        content_type="text/html",
+        headers={"Cache-Control": "no-store", "Content-Security-Policy": PAGE_CSP},
+    )
 
 
 async def _status(request: web.Request) -> web.Response:
@@ -84,6 +331,7 @@ async def _status(request: web.Request) -> web.Response:
             "dropped": hub.dropped,
             "closed": hub.closed,
         },
+        "exposure": app[GUARD_KEY].exposure(),
     }
     snap = hub.latest
     headers = {"Cache-Control": "no-store"}
@@ -158,24 +406,31 @@ async def _close_sockets(app: web.Application) -> None:
 
 
 def make_app(
-    hub: TelemetryHub, flight_info: Mapping[str, Any] | None = None, *, stream_rate_hz: float | None = None
+    hub: TelemetryHub,
+    flight_info: Mapping[str, Any] | None = None,
+    *,
+    stream_rate_hz: float | None = None,
+    allowed_origins: Iterable[str] = (),
 ) -> web.Application:
     """The read-only telemetry app over ``hub``.
 
     ``flight_info``: what the page and ``/api/status`` say about the flight (mission, controller,
     backend, seed, log path...); anything not JSON becomes its ``str``. ``stream_rate_hz``: None
-    sends every snapshot; a number (>= 20) sends the newest at most that often.
+    sends every snapshot; a number (>= 20) sends the newest at most that often. ``allowed_origins``:
+    origins (``http[s]://HOST[:PORT]``) whose pages may read it besides its own (ValueError on a bad one).
     """
     if stream_rate_hz is not None and not stream_rate_hz >= STREAM_MIN_HZ:
         raise ValueError(
             f"stream_rate_hz must be >= {STREAM_MIN_HZ:g} Hz (or None: every snapshot), got {stream_rate_hz}"
         )
-    app = web.Application()
+    app = web.Application(middlewares=[_guard_middleware])
+    app.on_response_prepare.append(_security_headers)
     app[HUB_KEY] = hub
     app[INFO_KEY] = json.loads(json.dumps(dict(flight_info or {}), default=str))
     app[SOCKETS_KEY] = set()
     app[PERIOD_KEY] = 0.0 if stream_rate_hz is None else 1.0 / stream_rate_hz
     app[STATS_KEY] = {"clients": 0, "messages": 0, "send_errors": 0}
+    app[GUARD_KEY] = _Guard(allowed_origins)
     app.router.add_get("/", _index)
     app.router.add_get("/api/status", _status)
     app.router.add_get("/api/stream", _stream)
@@ -205,22 +460,68 @@ async def serve(
     flight_info: Mapping[str, Any] | None = None,
     *,
     stream_rate_hz: float | None = None,
+    allowed_origins: Iterable[str] | None = None,
     shutdown_timeout_s: float = 2.0,
 ) -> AsyncIterator[TelemetryServer]:
     """Serve ``hub`` on ``host:port`` for the body of the ``async with``; yields the bound address.
 
     Binding fails at once (OSError: port in use, bad address) before anything flies, if entered first.
+    ``allowed_origins``: as :func:`make_app`'s; None takes :func:`set_allowed_origins`' (none unless the
+    command line set some). Bound beyond loopback, it warns on stderr that anyone on the network can read
+    the telemetry, and the page and ``/api/status`` say so too.
     """
-    app = make_app(hub, flight_info, stream_rate_hz=stream_rate_hz)
+    if allowed_origins is None:
+        allowed_origins = _ALLOWED_ORIGINS.get()
+    app = make_app(hub, flight_info, stream_rate_hz=stream_rate_hz, allowed_origins=allowed_origins)
     runner = web.AppRunner(app, handle_signals=False, access_log=None, shutdown_timeout=shutdown_timeout_s)
     await runner.setup()
     try:
         site = web.TCPSite(runner, host, port)
         await site.start()
         bound = runner.addresses[0]
-        yield TelemetryServer(host=host, port=int(bound[1]), app=app)
+        server = TelemetryServer(host=host, port=int(bound[1]), app=app)
+        await _note_binding(app[GUARD_KEY], host, server.port, runner.addresses)
+        yield server
     finally:
         await runner.cleanup()
+
+
+async def _note_binding(guard: _Guard, host: str, port: int, addresses: list[Any]) -> None:
+    """Tell the guard what was bound and, beyond loopback, this machine's names; warn on stderr then."""
+    ips = {ip for a in addresses if isinstance(a, tuple) and (ip := _ip(str(a[0]))) is not None}
+    guard.bound_ips = ips
+    guard.bound = sorted({_show(str(ip), port) for ip in ips})
+    if host and _ip(host) is None:  # --serve NAME:PORT answers to NAME
+        guard.names.add(host.lower())
+    guard.beyond_loopback = any(not ip.is_loopback for ip in ips)
+    if not guard.beyond_loopback:
+        return
+    guard.names |= _machine_names()
+    wildcard = any(ip.is_unspecified for ip in ips)
+    where = "every interface of this machine" if wildcard else ", ".join(guard.bound)
+    short = socket.gethostname().split(".")[0].lower() or "THIS-MACHINE"
+    guard.warning = (
+        f"WARNING: live telemetry is served beyond loopback ({where}, port {port}): anyone on that "
+        "network can read it (the vehicle's position, the wind, the flight's state), with no password "
+        "and no encryption. Serve on 127.0.0.1 (the default) to keep it on this machine. "
+        f"Open it as http://{short}:{port}/ or http://ADDRESS:{port}/ (this machine's address)."
+    )
+    print(f"flowdrone: {guard.warning}", file=sys.stderr, flush=True)
+    with contextlib.suppress(Exception):  # a resolver lookup: at most a second, and only now
+        loop = asyncio.get_running_loop()
+        fqdn = await asyncio.wait_for(loop.run_in_executor(None, socket.getfqdn), 1.0)
+        guard.names |= _machine_names(fqdn)
+
+
+def _machine_names(*more: str) -> set[str]:
+    """This machine's host name as given, short and ``.local`` (mDNS), and ``more`` (its FQDN)."""
+    names: set[str] = set(more)
+    name = socket.gethostname()
+    if name:
+        short = name.split(".")[0]
+        names |= {name, short, f"{short}.local"}
+    names = {n.lower().rstrip(".") for n in names}
+    return {n for n in names if n and _split_authority(n) is not None}
 
 
 INDEX_HTML = r"""<!doctype html>
@@ -239,6 +540,8 @@ INDEX_HTML = r"""<!doctype html>
   .phase.gust { background: #c9a227; color: #111; }
   #envelope, #fallback { display: none; margin: .6em 1em; padding: .5em 1em; background: #a4161a; color: #fff;
               font-weight: bold; border-radius: .3em; }
+  #exposed { display: none; margin: .6em 1em; padding: .5em 1em; background: #ffca3a; color: #111;
+             font-weight: bold; border-radius: .3em; }
   #conn.ok { color: #70e000; } #conn.bad { color: #ff595e; }
   main { display: grid; grid-template-columns: minmax(0, 3fr) minmax(16em, 1fr); gap: 1em; padding: 1em; }
   .plot { background: #161a20; border: 1px solid #2c333d; border-radius: .3em; margin-bottom: 1em; }
@@ -259,6 +562,7 @@ INDEX_HTML = r"""<!doctype html>
   <span>in charge: <b id="in-charge">—</b> <small>(requested <span id="requested">—</span>)</small></span>
   <span>stream: <b id="conn" class="bad">connecting</b>, <span id="msg-count">0</span> msgs</span>
 </header>
+<div id="exposed"></div>
 <div id="envelope"></div>
 <div id="fallback"></div>
 <main>
@@ -443,6 +747,10 @@ function connect() {
 
 fetch("/api/status").then((r) => r.json()).then((j) => {
   if (j.flight) setText("flight-info", Object.entries(j.flight).map(([k, v]) => k + ": " + v).join(" · "));
+  if (j.exposure && j.exposure.warning) {
+    setText("exposed", j.exposure.warning);
+    $("exposed").style.display = "block";
+  }
 }).catch(() => {});
 setInterval(draw, 100);
 connect();
@@ -450,3 +758,17 @@ connect();
 </body>
 </html>
 """
+
+
+def _inline_hash(tag: str) -> str:
+    """The CSP source of the page's one inline ``<tag>``: its SHA-256, as browsers compute it."""
+    found = re.findall(rf"<{tag}>(.*?)</{tag}>", INDEX_HTML, flags=re.DOTALL)
+    if len(found) != 1:
+        raise RuntimeError(f"the page must have exactly one inline <{tag}>, has {len(found)}")
+    return "'sha256-" + base64.b64encode(hashlib.sha256(found[0].encode()).digest()).decode() + "'"
+
+
+PAGE_CSP = (
+    f"default-src 'none'; script-src {_inline_hash('script')}; style-src {_inline_hash('style')}; "
+    "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+)
