@@ -93,7 +93,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="HOST:PORT",
         help="serve live telemetry (read-only): a page, /api/status and a WebSocket at /api/stream "
-        "(default 127.0.0.1:8080)",
+        "(default 127.0.0.1:8080: this machine only; 0.0.0.0 or an interface's address lets anyone on that "
+        "network read it). Requests naming another Host (DNS rebinding) and pages from other origins are "
+        "refused",
+    )
+    fly.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="with --serve, repeatable: pages from this origin, http[s]://HOST[:PORT], may read the "
+        "telemetry too (e.g. a ground station's dashboard, or a DNS name or port forward of this server)",
     )
     fly.add_argument(
         "--wind-source",
@@ -268,15 +278,24 @@ def _metrics_table(result: dict, console: Console) -> None:
         console.print(f"[bold red]FLIGHT NOT A SUCCESS: {result['outcome']}[/]")
 
 
-def _serve_address(text: str | None) -> tuple[str, int] | None:
+def _serve_address(text: str | None, allow_origins: Sequence[str] = ()) -> tuple[str, int] | None:
     if text is None:
+        if allow_origins:
+            raise ConfigError(f"--allow-origin {allow_origins[0]!r}: only with --serve (nothing is served)")
         return None
-    from flowdrone_app.ui.server import parse_host_port
+    from flowdrone_app.ui.server import parse_host_port, parse_origin, set_allowed_origins
 
+    for value in allow_origins:
+        try:
+            parse_origin(value)
+        except ValueError as exc:
+            raise ConfigError(f"--allow-origin {exc}") from None
     try:
-        return parse_host_port(text or None)
+        address = parse_host_port(text or None)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    set_allowed_origins(allow_origins)  # serve() takes them from here (app.TelemetryOptions has no field)
+    return address
 
 
 def _parse_faults(texts: list[str]) -> tuple[Fault, ...]:
@@ -326,7 +345,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     console = Console(stderr=args.json)
     telemetry = TelemetryOptions(
         dashboard=console if should_show(console, args.no_dashboard) else None,
-        serve=_serve_address(args.serve),
+        serve=_serve_address(args.serve, args.allow_origin),
         on_serving=lambda url: console.print(f"live telemetry: {url} (read-only)"),
     )
     try:
