@@ -4,12 +4,17 @@ pytest-aiohttp, on loopback with a real server, and the page in a real headless 
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
+import contextvars
+import hashlib
+import html
 import json
 import math
 import os
 import shutil
 import signal
+import socket
 import tempfile
 import time
 from pathlib import Path
@@ -32,7 +37,17 @@ from flowdrone_app.runtime.telemetry import (
     horizontal_speed_dir,
 )
 from flowdrone_app.ui.demo import SyntheticFlight, publish_synthetic
-from flowdrone_app.ui.server import SOCKETS_KEY, make_app, parse_host_port, serve
+from flowdrone_app.ui.server import (
+    GUARD_KEY,
+    PAGE_CSP,
+    SOCKETS_KEY,
+    STATS_KEY,
+    make_app,
+    parse_host_port,
+    parse_origin,
+    serve,
+    set_allowed_origins,
+)
 
 FLIGHT_INFO = {"mission": "hover-gust", "controller": "wind-aware", "backend": "synthetic", "seed": 7}
 
@@ -308,9 +323,9 @@ async def test_page_is_self_contained(aiohttp_client):
     client = await aiohttp_client(make_app(TelemetryHub(), FLIGHT_INFO))
     resp = await client.get("/")
     assert resp.status == 200 and resp.content_type == "text/html"
-    html = await resp.text()
-    assert "/api/stream" in html and "<canvas" in html and 'id="msg-count"' in html
-    assert "http://" not in html and "https://" not in html and "<script src" not in html  # no CDN
+    text = await resp.text()
+    assert "/api/stream" in text and "<canvas" in text and 'id="msg-count"' in text
+    assert "http://" not in text and "https://" not in text and "<script src" not in text  # no CDN
 
 
 @pytest.mark.asyncio
@@ -482,68 +497,525 @@ READ_PAGE = """JSON.stringify({
   wind: document.getElementById("wind-speed").textContent,
   plot: document.getElementById("plot-wind").toDataURL().length + ":" +
         document.getElementById("plot-wind").toDataURL().slice(-64),
+  exposed: document.getElementById("exposed").style.display === "block" ?
+           document.getElementById("exposed").textContent : "",
 })"""
 
 
-@pytest.mark.asyncio
-@pytest.mark.skipif(
+class Browser:
+    """A headless Chromium driven over its DevTools HTTP endpoint and protocol."""
+
+    def __init__(self, session: aiohttp.ClientSession, port: int) -> None:
+        self.session = session
+        self.port = port
+
+    async def targets(self) -> list[dict]:
+        async with self.session.get(f"http://127.0.0.1:{self.port}/json/list") as resp:
+            return await resp.json(content_type=None)
+
+    async def open(self, url: str) -> dict:
+        """A new tab at ``url`` (headless Chromium takes one URL on its command line)."""
+        async with self.session.put(f"http://127.0.0.1:{self.port}/json/new?{url}") as resp:
+            return await resp.json(content_type=None)
+
+    async def page(self, url_prefix: str) -> dict:
+        return next(
+            t for t in await self.targets() if t.get("type") == "page" and t["url"].startswith(url_prefix)
+        )
+
+    @contextlib.asynccontextmanager
+    async def devtools(self, target: dict):
+        async with self.session.ws_connect(target["webSocketDebuggerUrl"], max_msg_size=0) as ws:
+            yield DevTools(ws)
+
+
+@contextlib.asynccontextmanager
+async def chromium(url: str = "about:blank", *extra_args: str):
+    """Headless Chromium on ``url`` for the body of the block; yields a :class:`Browser`."""
+    with tempfile.TemporaryDirectory(prefix="flowdrone-chromium-") as profile:
+        proc = await asyncio.create_subprocess_exec(
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--disable-dev-shm-usage",
+            f"--user-data-dir={profile}",
+            "--remote-debugging-address=127.0.0.1",
+            "--remote-debugging-port=0",
+            "--window-size=1200,900",
+            *extra_args,
+            url,
+            stdout=asyncio.subprocess.DEVNULL,
+            stderr=asyncio.subprocess.DEVNULL,
+            start_new_session=True,  # its own process group: its helpers go with it
+        )
+        try:
+            port = int((await _wait_for(Path(profile) / "DevToolsActivePort", 20.0)).split()[0])
+            async with aiohttp.ClientSession() as session:
+                yield Browser(session, port)
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                await asyncio.wait_for(proc.wait(), 5.0)
+            except TimeoutError:
+                os.killpg(proc.pid, signal.SIGKILL)
+                await proc.wait()
+
+
+needs_chromium = pytest.mark.skipif(
     CHROMIUM is None, reason="chromium is not installed (Debian: apt-get install -y chromium)"
 )
+
+
+@pytest.mark.asyncio
+@needs_chromium
 async def test_page_plots_update_in_headless_chromium():
     hub = TelemetryHub()
-    with tempfile.TemporaryDirectory(prefix="flowdrone-chromium-") as profile:
-        async with serve(hub, "127.0.0.1", 0, FLIGHT_INFO) as server, publishing(hub, 40.0):
-            proc = await asyncio.create_subprocess_exec(
-                CHROMIUM,
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--disable-quic",
-                "--no-first-run",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-                "--disable-dev-shm-usage",
-                f"--user-data-dir={profile}",
-                "--remote-debugging-address=127.0.0.1",
-                "--remote-debugging-port=0",
-                "--window-size=1200,900",
-                server.url,
-                stdout=asyncio.subprocess.DEVNULL,
-                stderr=asyncio.subprocess.DEVNULL,
-                start_new_session=True,  # its own process group: its helpers go with it
-            )
-            try:
-                port = int((await _wait_for(Path(profile) / "DevToolsActivePort", 20.0)).split()[0])
-                async with aiohttp.ClientSession() as session:
-                    async with session.get(f"http://127.0.0.1:{port}/json/list") as resp:
-                        targets = await resp.json(content_type=None)
-                    page = next(
-                        t for t in targets if t.get("type") == "page" and t["url"].startswith(server.url)
-                    )
-                    async with session.ws_connect(page["webSocketDebuggerUrl"], max_msg_size=0) as cdp_ws:
-                        cdp = DevTools(cdp_ws)
-                        first = None
-                        deadline = time.monotonic() + 15.0
-                        while time.monotonic() < deadline:
-                            value = await cdp.evaluate(READ_PAGE)  # None until the page has loaded
-                            first = json.loads(value) if value else None
-                            if first and first["count"] >= 5 and first["draws"] >= 1:
-                                break
-                            await asyncio.sleep(0.2)
-                        await asyncio.sleep(1.0)
-                        second = json.loads(await cdp.evaluate(READ_PAGE))
-            finally:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGTERM)
-                try:
-                    await asyncio.wait_for(proc.wait(), 5.0)
-                except TimeoutError:
-                    os.killpg(proc.pid, signal.SIGKILL)
-                    await proc.wait()
+    async with serve(hub, "127.0.0.1", 0, FLIGHT_INFO) as server, publishing(hub, 40.0):
+        async with chromium(server.url) as browser:
+            async with browser.devtools(await browser.page(server.url)) as cdp:
+                first = None
+                deadline = time.monotonic() + 15.0
+                while time.monotonic() < deadline:
+                    value = await cdp.evaluate(READ_PAGE)  # None until the page has loaded
+                    first = json.loads(value) if value else None
+                    if first and first["count"] >= 5 and first["draws"] >= 1:
+                        break
+                    await asyncio.sleep(0.2)
+                await asyncio.sleep(1.0)
+                second = json.loads(await cdp.evaluate(READ_PAGE))
     assert first is not None and first["count"] >= 5, first
     assert first["conn"] == "live" and first["phase"] in ("CALM", "GUST") and first["inCharge"]
     assert first["wind"].endswith("m/s") or first["wind"] == "—"
     assert second["count"] >= first["count"] + 20, (first, second)  # >= 20 messages/s reached the page
     assert second["t"] > first["t"] and second["draws"] > first["draws"]
     assert second["plot"] != first["plot"]  # the canvas itself changed
+    assert not first["exposed"]  # served on loopback: no warning on the page
+
+
+# --- who may ask: Host, Origin, security headers ------------------------------------------------------
+# Unit tests with the aiohttp client (which sends no Origin unless told, and any Host it is given), a
+# server bound beyond loopback, the command line's --allow-origin, and a real browser on three origins.
+
+
+async def _ws_status(client, host: str | None = None, origin: str | None = None) -> int:
+    """101 when the stream opened (and sent a snapshot), else the handshake's HTTP status."""
+    headers = {"Host": host} if host is not None else {}
+    try:
+        ws = await client.ws_connect("/api/stream", headers=headers, origin=origin)
+    except aiohttp.WSServerHandshakeError as exc:
+        return exc.status
+    try:
+        msg = await ws.receive(timeout=2.0)
+        assert msg.type == WSMsgType.TEXT and json.loads(msg.data)["seq"] >= 0
+    finally:
+        await ws.close()
+    return 101
+
+
+def _published_hub(n: int = 3) -> TelemetryHub:
+    hub = TelemetryHub()
+    for s in snapshots(n):
+        hub.publish(s)
+    return hub
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("name", ["127.0.0.1", "localhost", "LOCALHOST", "[::1]", "127.0.0.2"])
+async def test_loopback_names_with_the_right_port_are_served(aiohttp_client, name):
+    client = await aiohttp_client(make_app(_published_hub(), FLIGHT_INFO))
+    host = f"{name}:{client.server.port}"
+    for path in ("/", "/api/status"):
+        resp = await client.get(path, headers={"Host": host})
+        assert resp.status == 200, (path, host, await resp.text())
+    assert await _ws_status(client, host) == 101  # no Origin: a tool, not a browser page
+    assert await _ws_status(client, host, origin=f"http://{host}") == 101  # the page's own origin
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    "host",
+    [
+        "evil.example:{port}",  # DNS rebinding: the attacker's name, now resolving to 127.0.0.1
+        "evil.example",
+        "localhost",  # no port: 80, not this one
+        "127.0.0.1:{other}",
+        "localhost.:{port}",
+        "10.11.12.13:{port}",  # not this server's address
+        "{name}:{port}",  # this machine's name, but the server is bound to loopback only
+        "",
+        "a b:{port}",
+        "127.0.0.1:{port}:1",
+    ],
+)
+async def test_a_wrong_host_is_refused_on_every_route(aiohttp_client, host):
+    hub = _published_hub()
+    app = make_app(hub, FLIGHT_INFO)
+    client = await aiohttp_client(app)
+    port = client.server.port
+    host = host.format(port=port, other=port + 1 if port < 65535 else port - 1, name=socket.gethostname())
+    for method, path in [("GET", "/"), ("GET", "/api/status"), ("GET", "/nowhere"), ("POST", "/")]:
+        resp = await client.request(method, path, headers={"Host": host})
+        body = await resp.text()
+        assert resp.status == 421, (method, path, host, resp.status)
+        assert body.startswith("421 Misdirected Request: ") and "DNS rebinding" in body, body
+        assert resp.content_type == "text/plain" and resp.headers["X-Content-Type-Options"] == "nosniff"
+    assert await _ws_status(client, host) == 421
+    assert await _ws_status(client, host, origin=f"http://{host}") == 421  # a rebound page's own origin
+    assert hub.subscriber_count == 0 and app[STATS_KEY]["clients"] == 0
+    assert app[GUARD_KEY].refused["host"] == 6
+
+
+@pytest.mark.asyncio
+async def test_the_refusal_names_the_host_and_what_the_server_answers_to(aiohttp_client):
+    client = await aiohttp_client(make_app(TelemetryHub()))
+    port = client.server.port
+    resp = await client.get("/", headers={"Host": f"evil.example:{port}"})
+    body = await resp.text()
+    assert f"'evil.example:{port}'" in body and f"127.0.0.1:{port}" in body and f"localhost:{port}" in body
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    ("origin", "status"),
+    [
+        (None, 101),  # curl, websocat, a script: allowed with the right Host
+        ("http://127.0.0.1:{port}", 101),  # the page's own
+        ("http://localhost:{port}", 101),  # the page opened as localhost, the stream as 127.0.0.1
+        ("HTTP://LocalHost:{port}", 101),
+        ("http://127.0.0.1:{other}", 403),  # another server on this machine: another origin
+        ("http://evil.example:{port}", 403),
+        ("http://evil.example", 403),
+        ("https://evil.example", 403),
+        ("null", 403),  # a sandboxed frame or a file: page
+        ("file://", 403),
+        ("http://127.0.0.1:{port}/path", 403),  # not an origin
+        ("garbage", 403),
+    ],
+)
+async def test_websocket_origin(aiohttp_client, origin, status):
+    hub = _published_hub()
+    app = make_app(hub, FLIGHT_INFO)
+    client = await aiohttp_client(app)
+    port = client.server.port
+    origin = origin and origin.format(port=port, other=port + 1 if port < 65535 else port - 1)
+    assert await _ws_status(client, origin=origin) == status
+    if status == 403:
+        assert hub.subscriber_count == 0 and app[STATS_KEY]["clients"] == 0  # refused before the upgrade
+        resp = await client.get("/api/status", headers={"Origin": origin})  # and on the other routes
+        body = await resp.text()
+        assert resp.status == 403 and body.startswith("403 Forbidden: ") and repr(origin) in body
+        assert "--allow-origin" in body and "Access-Control-Allow-Origin" not in resp.headers
+        assert app[GUARD_KEY].refused == {"host": 0, "origin": 2}
+
+
+@pytest.mark.asyncio
+async def test_an_allowed_origin_may_read_the_stream(aiohttp_client):
+    hub = _published_hub()
+    app = make_app(
+        hub, allowed_origins=["http://gcs.example:3000", "HTTPS://Dash.Example/", "http://lab:9000"]
+    )
+    client = await aiohttp_client(app)
+    assert await _ws_status(client, origin="http://gcs.example:3000") == 101
+    assert await _ws_status(client, origin="https://dash.example:443") == 101  # the default port, spelled
+    assert await _ws_status(client, origin="http://gcs.example:3001") == 403
+    assert await _ws_status(client, origin="https://gcs.example:3000") == 403  # another scheme
+    assert await _ws_status(client, origin="http://dash.example") == 403
+    # an allowed origin's HOST:PORT is a name this server answers to: a DNS name or a port forward of it
+    assert await _ws_status(client, host="lab:9000", origin="http://lab:9000") == 101
+    assert (await client.get("/", headers={"Host": "lab:9000"})).status == 200
+    resp = await client.get("/", headers={"Host": "gcs.example:3001"})
+    assert resp.status == 421
+    resp = await client.get("/api/status", headers={"Origin": "http://evil.example"})
+    assert "http://gcs.example:3000" in await resp.text()  # the refusal lists what is allowed
+
+
+@pytest.mark.parametrize(
+    ("value", "normalized"),
+    [
+        ("http://gcs.example:3000", "http://gcs.example:3000"),
+        ("https://GCS.example:443/", "https://gcs.example"),
+        ("http://192.168.1.20", "http://192.168.1.20"),
+        ("http://[fe80::1]:8080", "http://[fe80::1]:8080"),
+        ("http://localhost:80", "http://localhost"),
+    ],
+)
+def test_parse_origin(value, normalized):
+    assert parse_origin(value) == normalized
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "gcs.example:3000",
+        "ftp://gcs.example",
+        "ws://gcs.example",
+        "http://",
+        "http://:80",
+        "http://gcs.example/dash",
+        "http://gcs.example?x=1",
+        "http://gcs.example#top",
+        "http://user@gcs.example",
+        "http://gcs.example:0",
+        "http://gcs.example:70000",
+        "http://gcs.example:port",
+        "http://evil example",
+        "*",
+        "null",
+        "",
+    ],
+)
+def test_parse_origin_names_the_bad_value(bad):
+    with pytest.raises(ValueError) as err:
+        parse_origin(bad)
+    assert repr(bad) in str(err.value)
+    with pytest.raises(ValueError):
+        make_app(TelemetryHub(), allowed_origins=[bad])
+
+
+@pytest.mark.asyncio
+async def test_security_headers(aiohttp_client):
+    client = await aiohttp_client(make_app(_published_hub()))
+    page = await client.get("/")
+    csp = page.headers["Content-Security-Policy"]
+    assert csp == PAGE_CSP
+    directives = dict(d.strip().split(" ", 1) for d in csp.split(";"))
+    assert directives["connect-src"] == "'self'" and directives["frame-ancestors"] == "'none'"
+    assert directives["default-src"] == "'none'" and "unsafe-inline" not in csp
+    text = await page.text()
+    script = text.split("<script>", 1)[1].split("</script>", 1)[0]
+    digest = base64.b64encode(hashlib.sha256(script.encode()).digest()).decode()
+    assert directives["script-src"] == f"'sha256-{digest}'"  # the page's own script, and only it, runs
+    for resp in (page, await client.get("/api/status"), await client.get("/", headers={"Host": "x:1"})):
+        assert resp.headers["X-Content-Type-Options"] == "nosniff"
+        assert resp.headers["X-Frame-Options"] == "DENY"
+        assert "frame-ancestors 'none'" in resp.headers["Content-Security-Policy"]
+        assert resp.headers["Cross-Origin-Resource-Policy"] == "same-origin"
+        assert resp.headers["Referrer-Policy"] == "no-referrer"
+
+
+@pytest.mark.asyncio
+async def test_loopback_serve_says_nothing_and_the_status_says_so(capsys):
+    async with aiohttp.ClientSession() as session, serve(_published_hub(), "127.0.0.1", 0) as server:
+        async with session.get(server.url + "api/status") as resp:
+            exposure = (await resp.json())["exposure"]
+    assert exposure == {"beyond_loopback": False, "bound": [f"127.0.0.1:{server.port}"], "warning": None}
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.asyncio
+async def test_serving_beyond_loopback_warns_and_answers_to_the_machines_names(capsys):
+    name = socket.gethostname().lower()
+    async with aiohttp.ClientSession() as session, serve(_published_hub(), "0.0.0.0", 0) as server:
+        port = server.port
+        err = capsys.readouterr().err
+        assert "WARNING" in err and "beyond loopback" in err and "every interface" in err
+        assert "anyone on that network can read it" in err and "127.0.0.1" in err and str(port) in err
+        url = f"http://127.0.0.1:{port}/"
+        for host, status in [
+            (f"127.0.0.1:{port}", 200),
+            (f"localhost:{port}", 200),
+            (f"0.0.0.0:{port}", 200),  # the bound address itself
+            (f"{name}:{port}", 200),
+            (f"{name.split('.')[0]}.local:{port}", 200),  # mDNS, as a Pi is often reached
+            (f"evil.example:{port}", 421),
+            (f"{name}:{port + 1}", 421),
+        ]:
+            async with session.get(url + "api/status", headers={"Host": host}) as resp:
+                assert resp.status == status, host
+                if status == 200:
+                    exposure = (await resp.json())["exposure"]
+                    assert exposure["beyond_loopback"] and exposure["bound"] == [f"0.0.0.0:{port}"]
+                    assert exposure["warning"] in err
+        ws = await session.ws_connect(url + "api/stream", origin=f"http://{name}:{port}")
+        assert (await ws.receive(timeout=2.0)).type == WSMsgType.TEXT
+        await ws.close()
+        with pytest.raises(aiohttp.WSServerHandshakeError) as refused:
+            await session.ws_connect(url + "api/stream", origin=f"http://evil.example:{port}")
+        assert refused.value.status == 403
+
+
+def _lan_address() -> str | None:
+    """This machine's address on its default route (nothing is sent), or None without one."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.1", 9))  # TEST-NET-1: only picks the route
+        except OSError:
+            return None
+        ip = s.getsockname()[0]
+    return None if ip.startswith("127.") or ip == "0.0.0.0" else ip
+
+
+@pytest.mark.asyncio
+async def test_serving_on_an_interface_address_answers_to_it_and_warns(capsys):
+    ip = _lan_address()
+    if ip is None:
+        pytest.skip("no non-loopback IPv4 address on this machine")
+    async with aiohttp.ClientSession() as session, serve(_published_hub(), ip, 0) as server:
+        port = server.port
+        err = capsys.readouterr().err
+        assert f"beyond loopback ({ip}:{port}, port {port})" in err
+        for host, status in [
+            (f"{ip}:{port}", 200),
+            (f"127.0.0.1:{port}", 421),
+            (f"evil.example:{port}", 421),
+        ]:
+            async with session.get(f"http://{ip}:{port}/", headers={"Host": host}) as resp:
+                assert resp.status == status, host
+
+
+def test_allow_origin_on_the_command_line(tmp_path, capsys):
+    from flowdrone_app.cli import _serve_address, main
+
+    base = ["fly", "--log-dir", str(tmp_path), "--no-dashboard", "--daq", "none"]
+    ctx = contextvars.copy_context()  # what the command line sets stays in there
+    for bad in ("ftp://gcs.example", "http://gcs.example/dash", "gcs.example:3000"):
+        assert ctx.run(main, [*base, "--serve", "127.0.0.1:0", "--allow-origin", bad]) == 2
+        err = capsys.readouterr().err
+        assert f"--allow-origin {bad!r}" in err, err
+    assert ctx.run(main, [*base, "--allow-origin", "http://gcs.example"]) == 2  # nothing served
+    assert "only with --serve" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())  # nothing flown, nothing written
+
+    async def allowed() -> tuple[int, int]:  # what a serve() inside the flight's asyncio.run does
+        async with aiohttp.ClientSession() as session, serve(_published_hub(), "127.0.0.1", 0) as server:
+            codes = []
+            for origin in ("http://gcs.example:3000", "http://evil.example:3000"):
+                try:
+                    ws = await session.ws_connect(server.url + "api/stream", origin=origin)
+                    await ws.close()
+                    codes.append(101)
+                except aiohttp.WSServerHandshakeError as exc:
+                    codes.append(exc.status)
+            return codes[0], codes[1]
+
+    assert ctx.run(_serve_address, "127.0.0.1:0", ["HTTP://GCS.example:3000"]) == ("127.0.0.1", 0)
+    assert ctx.run(asyncio.run, allowed()) == (101, 403)
+    assert contextvars.copy_context().run(asyncio.run, allowed()) == (403, 403)  # not set out here
+    ctx.run(set_allowed_origins, [])
+    assert ctx.run(asyncio.run, allowed()) == (403, 403)
+
+
+# The same probe script on two origins: it opens the telemetry stream and reports, in its title and by
+# a POST to the server it came from, what it received.
+PROBE_HTML = """<!doctype html><html><head><meta charset="utf-8"><title>probing</title></head><body><script>
+const out = { messages: 0, opened: false, closed: null, first: null };
+let reported = false;
+function report() {
+  if (reported) return;
+  reported = true;
+  document.title = "probe:" + JSON.stringify(out);
+  fetch("/report", { method: "POST", body: JSON.stringify(out) }).catch(() => {});
+}
+const ws = new WebSocket("TARGET");
+ws.onopen = () => { out.opened = true; };
+ws.onmessage = (ev) => {
+  out.messages += 1;
+  if (out.first === null) out.first = ev.data.slice(0, 60);
+  if (out.messages >= 3) { report(); ws.close(); }
+};
+ws.onclose = (ev) => { out.closed = ev.code; report(); };
+</script></body></html>"""
+
+
+def _probe_routes(app: aiohttp.web.Application, target: dict[str, str], reports: list[dict]) -> None:
+    """``/probe`` (the script, streaming from ``target["url"]``, set once the port is known) and
+    ``/report``, where the script says what it received."""
+
+    async def probe(request):
+        return aiohttp.web.Response(
+            text=PROBE_HTML.replace("TARGET", target["url"]),
+            content_type="text/html",
+            headers={"Content-Security-Policy": "script-src 'unsafe-inline'; connect-src *"},
+        )
+
+    async def report(request):
+        reports.append(json.loads(await request.text()))
+        return aiohttp.web.Response(text="thanks")
+
+    app.router.add_get("/probe", probe)
+    app.router.add_post("/report", report)
+
+
+@contextlib.asynccontextmanager
+async def _running(app: aiohttp.web.Application, host: str = "127.0.0.1"):
+    runner = aiohttp.web.AppRunner(app, handle_signals=False, access_log=None)
+    await runner.setup()
+    try:
+        site = aiohttp.web.TCPSite(runner, host, 0)
+        await site.start()
+        yield runner.addresses[0][1]
+    finally:
+        await runner.cleanup()
+
+
+async def _title(browser: Browser, url: str, prefix: str, timeout_s: float) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        # /json/list escapes the title as HTML
+        title = html.unescape(next((t["title"] for t in await browser.targets() if t["url"] == url), ""))
+        if title.startswith(prefix):
+            return title
+        await asyncio.sleep(0.1)
+    raise TimeoutError(f"{url}: no title {prefix!r} in {timeout_s} s")
+
+
+@pytest.mark.asyncio
+@needs_chromium
+async def test_in_chromium_a_page_from_another_origin_reads_nothing():
+    """The same script: served by the telemetry server it streams; served by another server on another
+    port (another origin) it is refused before the upgrade, and its server learns nothing; a page under a
+    rebound name (evil.example -> 127.0.0.1) gets 421; a server bound beyond loopback says so on its page."""
+    hub = TelemetryHub()
+    telemetry = make_app(hub, FLIGHT_INFO)
+    evil = aiohttp.web.Application()
+    own_reports: list[dict] = []
+    evil_reports: list[dict] = []
+    target: dict[str, str] = {}
+    _probe_routes(telemetry, target, own_reports)  # a test route on the server's own origin
+    _probe_routes(evil, target, evil_reports)
+    async with (
+        publishing(hub, 40.0),
+        _running(telemetry) as port,
+        _running(evil) as evil_port,
+        serve(_published_hub(), "0.0.0.0", 0) as exposed,
+    ):
+        target["url"] = f"ws://127.0.0.1:{port}/api/stream"
+        own_url = f"http://127.0.0.1:{port}/probe"
+        evil_url = f"http://127.0.0.1:{evil_port}/probe"
+        rebound_url = f"http://evil.example:{port}/"
+        exposed_url = f"http://127.0.0.1:{exposed.port}/"
+        async with chromium(own_url, "--host-resolver-rules=MAP evil.example 127.0.0.1") as browser:
+            for url in (evil_url, rebound_url, exposed_url):
+                await browser.open(url)
+            own = json.loads((await _title(browser, own_url, "probe:", 15.0)).removeprefix("probe:"))
+            other = json.loads((await _title(browser, evil_url, "probe:", 15.0)).removeprefix("probe:"))
+            async with browser.devtools(await browser.page(rebound_url)) as cdp:
+                rebound = await cdp.evaluate("document.body ? document.body.innerText : ''")
+            async with browser.devtools(await browser.page(exposed_url)) as cdp:
+                banner = ""
+                deadline = time.monotonic() + 10.0
+                while not banner and time.monotonic() < deadline:
+                    banner = await cdp.evaluate(
+                        "(e => e && e.style.display === 'block' ? e.textContent : '')"
+                        "(document.getElementById('exposed'))"
+                    )
+                    await asyncio.sleep(0.1)
+            for _ in range(50):  # the POSTs back may land just after the titles
+                if own_reports and evil_reports:
+                    break
+                await asyncio.sleep(0.05)
+    assert own["opened"] and own["messages"] >= 3 and '"mission":"hover-gust"' in own["first"], own
+    assert other == {"messages": 0, "opened": False, "closed": 1006, "first": None}, other
+    assert evil_reports == [other] and own_reports == [own]  # the other origin's server learned nothing
+    assert rebound.startswith("421 Misdirected Request") and "DNS rebinding" in rebound, rebound
+    guard = telemetry[GUARD_KEY]
+    assert guard.refused["origin"] >= 1 and guard.refused["host"] >= 1
+    assert telemetry[STATS_KEY]["clients"] == 1  # only the page on the server's own origin was streamed to
+    assert "anyone on that network can read it" in banner, banner
