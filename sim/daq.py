@@ -22,17 +22,6 @@ from sim.backend import SimVehicle
 from sim.mast import SyntheticMast
 
 
-def _rotmat(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q.tolist()
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 class SimDaq:
     name = "sim"
 
@@ -72,7 +61,7 @@ class SimDaq:
         wind = self.vehicle.wind.velocities_enu_m_s(t)
         # attitude held at the tick's end: it turns by well under a degree in 25 ms of hover or gust,
         # while the velocity and the wind, which set the flow, are taken at every sample
-        air_body = (wind - vel) @ _rotmat(now.quat_enu_flu)  # R^T (w - v), row by row
+        air_body = (wind - vel) @ now.kinematics.rotmat  # R^T (w - v), row by row
         h = self.mast_offset_flu_m[2]  # - omega x (0, 0, h) = (-wy h, wx h, 0)
         air_body[:, 0] -= rate[:, 1] * h
         air_body[:, 1] += rate[:, 0] * h

@@ -19,7 +19,7 @@ from conftest import write_hostile_policy
 from flowdrone_app.app import build_envelope
 from flowdrone_app.cli import main
 from flowdrone_app.config import load_config
-from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope, roll_pitch_tilt
+from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
 from flowdrone_app.runtime.flight_log import read_log
@@ -71,13 +71,6 @@ def test_tilt_rate_and_floor(env):
     assert env.check(0.0, state(rate=(0.0, 0.0, math.radians(200))), SP).outside.startswith("FDE_RATE")
     env.reset()
     assert env.check(0.0, state(pos=(0.0, 0.0, 0.2)), SP).outside.startswith("FDE_MIN_ALT")
-
-
-def test_roll_pitch_tilt_match_euler():
-    for roll, pitch, yaw in [(0.3, -0.2, 1.0), (-1.0, 0.5, -2.5), (0.0, 0.0, 3.0)]:
-        r, p, tilt = roll_pitch_tilt(quat_from_euler(roll, pitch, yaw))
-        assert (r, p) == pytest.approx((roll, pitch), abs=1e-12)
-        assert math.cos(tilt) == pytest.approx(math.cos(roll) * math.cos(pitch), abs=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -15,8 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from flowdrone_app.core.aero import DragModel
-from flowdrone_app.core.frames import quat_to_rotmat
-from flowdrone_app.core.observation import ObservationLayout, build_observation
+from flowdrone_app.core.observation import ObservationLayout, assemble_observation
 from flowdrone_app.core.px4_control import Px4Controller, Px4Output
 from flowdrone_app.core.residual import ResidualSpec, compose, residual_from_action
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
@@ -107,12 +106,13 @@ class Policy(Protocol):
 
 
 def policy_observation(policy: Policy, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate):
-    return build_observation(
+    kin = state.kinematics
+    return assemble_observation(
         policy.layout,
         state.pos_enu_m - setpoint.pos_enu_m,
-        state.quat_enu_flu,
+        np.array(kin.euler_rad),
         state.vel_enu_m_s,
-        state.rate_flu_rad_s,
+        kin.rate_enu_rad_s,
         wind.history_enu_m_s,
     )
 
@@ -240,7 +240,7 @@ class WindFeedforwardController:
             self.handed_back = f"flight envelope left ({reason}): baseline in charge, no feedforward"
 
     def feedforward_acc(self, state: VehicleState, wind_enu_m_s: np.ndarray) -> np.ndarray:
-        r = quat_to_rotmat(state.quat_enu_flu)
+        r = state.kinematics.rotmat
         air_body = r.T @ (wind_enu_m_s - state.vel_enu_m_s)
         force_body = np.array(self.drag.force_body_n(air_body.tolist(), self.rotor_speed_sum_rad_s))
         return -(r @ force_body) / self.mass_kg

@@ -26,7 +26,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from flowdrone_app.core.frames import quat_to_euler, tilt_rad
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
 
 
@@ -75,16 +74,6 @@ class EnvelopeVerdict:
 
 
 INSIDE = EnvelopeVerdict()
-
-
-def roll_pitch_tilt(q: Any) -> tuple[float, float, float]:
-    """(roll, pitch, tilt) in rad of a body FLU -> world ENU quaternion (w, x, y, z), normalized first; tilt
-    is the angle between the body's and the world's up axes, whatever the heading (``core.frames``)."""
-    w, x, y, z = (float(c) for c in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    unit = (w / n, x / n, y / n, z / n)
-    roll, pitch, _yaw = quat_to_euler(unit)
-    return roll, pitch, tilt_rad(unit)
 
 
 @dataclass
@@ -140,11 +129,11 @@ class FlightEnvelope:
             return self._terminate(
                 t_s, f"GF_MAX_VER_DIST: {alt:.2f} m above home (limit {lim.max_ver_dist_m:g} m)"
             )
-        q = state.quat_enu_flu.tolist()
-        qn = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        if not 0.9 < qn < 1.1:
-            return self._terminate(t_s, f"attitude estimate not a unit quaternion (norm {qn:.3g})")
-        roll, pitch, tilt = roll_pitch_tilt(q)
+        kin = state.kinematics
+        if not 0.9 < kin.quat_norm < 1.1:
+            return self._terminate(t_s, f"attitude estimate not a unit quaternion (norm {kin.quat_norm:.3g})")
+        roll, pitch, _yaw = kin.euler_rad
+        tilt = kin.tilt_rad
         self._roll_since = _held(self._roll_since, abs(roll) > lim.fail_roll_rad, t_s)
         self._pitch_since = _held(self._pitch_since, abs(pitch) > lim.fail_pitch_rad, t_s)
         if self._roll_since is not None and t_s - self._roll_since >= lim.fail_roll_ttri_s:

@@ -86,6 +86,14 @@ def world_to_body(q: Array, v_world: Array) -> Array:
     )
 
 
+def body_to_world_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate body vectors (..., 3) into the world frame with quaternions (..., 4)."""
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
 def quat_from_euler_batch(
     roll: np.ndarray | np.float64, pitch: np.ndarray | np.float64, yaw: np.ndarray | np.float64
 ) -> np.ndarray:

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowdrone_app.core.frames import body_to_world_batch
+
 BASE_FIELDS: tuple[tuple[str, int, float], ...] = (
     ("pos_err_enu_m", 3, 1.0),
     ("euler_rad", 3, 0.5),
@@ -74,14 +76,6 @@ def euler_from_quat_batch(q: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
-def body_to_world_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate body vectors (..., 3) into the world frame with quaternions (..., 4)."""
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
 def build_observation(
     layout: ObservationLayout,
     pos_err_enu_m: np.ndarray,
@@ -90,13 +84,28 @@ def build_observation(
     rate_flu_rad_s: np.ndarray,
     wind_hist_enu_m_s: np.ndarray | None,
 ) -> np.ndarray:
-    """Observation (..., layout.size), float32. ``wind_hist_enu_m_s`` is (..., 5, 3), newest first."""
-    parts = [
+    """Observation (..., layout.size), float32, from quaternions and body rates (the training envs' form).
+    ``wind_hist_enu_m_s`` is (..., 5, 3), newest first."""
+    return assemble_observation(
+        layout,
         pos_err_enu_m,
         euler_from_quat_batch(quat_enu_flu),
         vel_enu_m_s,
         body_to_world_batch(quat_enu_flu, rate_flu_rad_s),
-    ]
+        wind_hist_enu_m_s,
+    )
+
+
+def assemble_observation(
+    layout: ObservationLayout,
+    pos_err_enu_m: np.ndarray,
+    euler_rad: np.ndarray,
+    vel_enu_m_s: np.ndarray,
+    rate_enu_rad_s: np.ndarray,
+    wind_hist_enu_m_s: np.ndarray | None,
+) -> np.ndarray:
+    """Observation (..., layout.size), float32, from the derived values (a flight's ``Kinematics``)."""
+    parts = [pos_err_enu_m, euler_rad, vel_enu_m_s, rate_enu_rad_s]
     if layout.wind_axes:
         if wind_hist_enu_m_s is None:
             raise ValueError(f"layout {layout.name!r} needs the wind history")

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flowdrone_app.core.frames import quat_to_euler
+from flowdrone_app.core.kinematics import Kinematics
 
 
 @dataclass(frozen=True, slots=True)
@@ -21,11 +21,21 @@ class VehicleState:
     vel_enu_m_s: np.ndarray
     quat_enu_flu: np.ndarray  # (w, x, y, z), body FLU -> world ENU
     rate_flu_rad_s: np.ndarray  # body angular velocity in FLU
+    _kinematics: Kinematics | None = field(default=None, init=False, repr=False, compare=False)
+
+    @property
+    def kinematics(self) -> Kinematics:
+        """Rotation, Euler angles, tilt and world-frame rate, derived once per state (``core.kinematics``)."""
+        kin = self._kinematics
+        if kin is None:
+            kin = Kinematics.of(self.quat_enu_flu, self.rate_flu_rad_s)
+            object.__setattr__(self, "_kinematics", kin)
+        return kin
 
     @property
     def euler_rad(self) -> tuple[float, float, float]:
         """(roll, pitch, yaw) in rad."""
-        return quat_to_euler(self.quat_enu_flu)
+        return self.kinematics.euler_rad
 
     def is_finite(self) -> bool:
         return bool(

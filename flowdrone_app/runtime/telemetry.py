@@ -30,7 +30,6 @@ import numpy as np
 
 from flowdrone_app.backends.daq import SAMPLE_RATE_HZ
 from flowdrone_app.core.controllers import ControlOutput
-from flowdrone_app.core.frames import quat_to_euler
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
 
 SCHEMA_VERSION = 2  # 2: envelope_state
@@ -379,8 +378,7 @@ class SnapshotBuilder:
         sp = _vec3(setpoint.pos_enu_m)
         err = (pos[0] - sp[0], pos[1] - sp[1], pos[2] - sp[2])
         err_norm = math.sqrt(err[0] * err[0] + err[1] * err[1] + err[2] * err[2])
-        q = state.quat_enu_flu.tolist()
-        roll, pitch, yaw = quat_to_euler(q) if all(map(math.isfinite, q)) else NAN3
+        roll, pitch, yaw = state.kinematics.euler_rad
         err_axis = self._metrics.push(pos, sp)
         n_metrics, max_err, mse, rng = self._metrics.values()
 

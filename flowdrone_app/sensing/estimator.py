@@ -25,7 +25,6 @@ from typing import Protocol
 import numpy as np
 
 from flowdrone_app.core.types import N_CHANNELS, DaqBlock
-from flowdrone_app.core.frames import quat_to_rotmat_rows
 from flowdrone_app.core.types import VehicleState, WindEstimate
 from flowdrone_app.core.wind_filter import RollingWindFilter, WindHistory
 from flowdrone_app.sensing.mast_model import speed_angle_to_air
@@ -249,7 +248,7 @@ class WindEstimator:
         if reason:
             return self.invalid(state, reason)
         volts = block.volts
-        r = quat_to_rotmat_rows(state.quat_enu_flu)
+        r = state.kinematics.rot_rows
         vx, vy, vz = state.vel_enu_m_s.tolist()
         if self.source == "truth":
             reason = self._volts_reason(volts)
