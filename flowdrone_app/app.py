@@ -55,6 +55,7 @@ class TelemetryOptions:
 
     dashboard: Console | None = None  # draw the dashboard on this console
     serve: tuple[str, int] | None = None  # (host, port) of the live telemetry server
+    allow_origins: tuple[str, ...] = ()  # origins besides the server's own whose pages may read it
     on_serving: Callable[[str], None] | None = None  # told the server's URL once it listens
     dashboard_hz: float = 5.0  # an operator reads a few updates a second; each frame costs ~4 ms here
 
@@ -427,7 +428,9 @@ async def _start_server(
     assert telemetry.serve is not None
     host, port = telemetry.serve
     try:
-        server = await stack.enter_async_context(serve(hub, host, port, flight_info=info))
+        server = await stack.enter_async_context(
+            serve(hub, host, port, flight_info=info, allowed_origins=telemetry.allow_origins)
+        )
     except OSError as exc:
         raise ConfigError(f"--serve {host}:{port}: cannot listen there: {exc.strerror or exc}") from None
     if telemetry.on_serving is not None:

@@ -278,24 +278,27 @@ def _metrics_table(result: dict, console: Console) -> None:
         console.print(f"[bold red]FLIGHT NOT A SUCCESS: {result['outcome']}[/]")
 
 
-def _serve_address(text: str | None, allow_origins: Sequence[str] = ()) -> tuple[str, int] | None:
+def _serve_address(text: str | None) -> tuple[str, int] | None:
     if text is None:
-        if allow_origins:
-            raise ConfigError(f"--allow-origin {allow_origins[0]!r}: only with --serve (nothing is served)")
         return None
-    from flowdrone_app.ui.server import parse_host_port, parse_origin, set_allowed_origins
+    from flowdrone_app.ui.server import parse_host_port
 
-    for value in allow_origins:
-        try:
-            parse_origin(value)
-        except ValueError as exc:
-            raise ConfigError(f"--allow-origin {exc}") from None
     try:
-        address = parse_host_port(text or None)
+        return parse_host_port(text or None)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    set_allowed_origins(allow_origins)  # serve() takes them from here (app.TelemetryOptions has no field)
-    return address
+
+
+def _allowed_origins(serve: str | None, values: Sequence[str]) -> tuple[str, ...]:
+    """``--allow-origin`` values, checked and normalized (a bad one, or one without --serve, exits 2)."""
+    if values and serve is None:
+        raise ConfigError(f"--allow-origin {values[0]!r}: only with --serve (nothing is served)")
+    from flowdrone_app.ui.server import parse_origin
+
+    try:
+        return tuple(parse_origin(v) for v in values)
+    except ValueError as exc:
+        raise ConfigError(f"--allow-origin {exc}") from None
 
 
 def _parse_faults(texts: list[str]) -> tuple[Fault, ...]:
@@ -345,7 +348,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     console = Console(stderr=args.json)
     telemetry = TelemetryOptions(
         dashboard=console if should_show(console, args.no_dashboard) else None,
-        serve=_serve_address(args.serve, args.allow_origin),
+        serve=_serve_address(args.serve),
+        allow_origins=_allowed_origins(args.serve, args.allow_origin),
         on_serving=lambda url: console.print(f"live telemetry: {url} (read-only)"),
     )
     try:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
-import contextvars
 import hashlib
 import html
 import json
@@ -46,7 +45,6 @@ from flowdrone_app.ui.server import (
     parse_host_port,
     parse_origin,
     serve,
-    set_allowed_origins,
 )
 
 FLIGHT_INFO = {"mission": "hover-gust", "controller": "wind-aware", "backend": "synthetic", "seed": 7}
@@ -871,35 +869,53 @@ async def test_serving_on_an_interface_address_answers_to_it_and_warns(capsys):
 
 
 def test_allow_origin_on_the_command_line(tmp_path, capsys):
-    from flowdrone_app.cli import _serve_address, main
+    from flowdrone_app.cli import _allowed_origins, main
 
     base = ["fly", "--log-dir", str(tmp_path), "--no-dashboard", "--daq", "none"]
-    ctx = contextvars.copy_context()  # what the command line sets stays in there
     for bad in ("ftp://gcs.example", "http://gcs.example/dash", "gcs.example:3000"):
-        assert ctx.run(main, [*base, "--serve", "127.0.0.1:0", "--allow-origin", bad]) == 2
+        assert main([*base, "--serve", "127.0.0.1:0", "--allow-origin", bad]) == 2
         err = capsys.readouterr().err
         assert f"--allow-origin {bad!r}" in err, err
-    assert ctx.run(main, [*base, "--allow-origin", "http://gcs.example"]) == 2  # nothing served
+    assert main([*base, "--allow-origin", "http://gcs.example"]) == 2  # nothing served
     assert "only with --serve" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())  # nothing flown, nothing written
+    assert _allowed_origins("127.0.0.1:0", ["HTTP://GCS.example:3000"]) == ("http://gcs.example:3000",)
 
-    async def allowed() -> tuple[int, int]:  # what a serve() inside the flight's asyncio.run does
-        async with aiohttp.ClientSession() as session, serve(_published_hub(), "127.0.0.1", 0) as server:
-            codes = []
+
+def test_a_flight_serves_the_origins_it_was_told_to_allow(tmp_path):
+    """TelemetryOptions.allow_origins reaches the flight's server: a 1 s real-time flight, watched from an
+    allowed origin (streams) and from another (refused before the upgrade)."""
+    from flowdrone_app.app import FlightRequest, TelemetryOptions, fly
+    from flowdrone_app.config import load_config
+
+    cfg = load_config(overrides=["mission.calm_time_s=0.5", "mission.gust_time_s=1.0"])
+    urls: list[str] = []
+    telemetry = TelemetryOptions(
+        serve=("127.0.0.1", 0), allow_origins=("http://gcs.example:3000",), on_serving=urls.append
+    )
+
+    async def watch() -> tuple[int, int]:
+        while not urls:
+            await asyncio.sleep(0.01)
+        codes = []
+        async with aiohttp.ClientSession() as session:
             for origin in ("http://gcs.example:3000", "http://evil.example:3000"):
                 try:
-                    ws = await session.ws_connect(server.url + "api/stream", origin=origin)
+                    ws = await session.ws_connect(urls[0] + "api/stream", origin=origin)
+                    msg = await ws.receive(timeout=2.0)
+                    assert msg.type == WSMsgType.TEXT
                     await ws.close()
                     codes.append(101)
                 except aiohttp.WSServerHandshakeError as exc:
                     codes.append(exc.status)
-            return codes[0], codes[1]
+        return codes[0], codes[1]
 
-    assert ctx.run(_serve_address, "127.0.0.1:0", ["HTTP://GCS.example:3000"]) == ("127.0.0.1", 0)
-    assert ctx.run(asyncio.run, allowed()) == (101, 403)
-    assert contextvars.copy_context().run(asyncio.run, allowed()) == (403, 403)  # not set out here
-    ctx.run(set_allowed_origins, [])
-    assert ctx.run(asyncio.run, allowed()) == (403, 403)
+    async def both() -> tuple[int, int]:
+        req = FlightRequest(log_dir=tmp_path, daq="none", realtime=True)
+        _, codes = await asyncio.gather(fly(req, cfg, telemetry), watch())
+        return codes
+
+    assert asyncio.run(both()) == (101, 403)
 
 
 # The same probe script on two origins: it opens the telemetry stream and reports, in its title and by

@@ -48,7 +48,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
-import contextvars
 import hashlib
 import ipaddress
 import json
@@ -107,9 +106,6 @@ def parse_host_port(value: str | None) -> tuple[str, int]:
 _IPAddress = ipaddress.IPv4Address | ipaddress.IPv6Address
 _NAME_RE = re.compile(r"[a-z0-9_]([a-z0-9_.-]*[a-z0-9_])?")
 _DEFAULT_PORTS = {"http": 80, "https": 443}
-_ALLOWED_ORIGINS: contextvars.ContextVar[tuple[str, ...]] = contextvars.ContextVar(
-    "flowdrone_allowed_origins", default=()
-)
 
 
 def _ip(text: str) -> _IPAddress | None:
@@ -168,18 +164,6 @@ def parse_origin(value: str) -> str:
     if port is not None and port != _DEFAULT_PORTS[scheme]:
         shown = f"{shown}:{port}"
     return f"{scheme}://{shown}"
-
-
-def set_allowed_origins(origins: Iterable[str]) -> tuple[str, ...]:
-    """The command line's ``--allow-origin`` values, validated (ValueError naming a bad one), for every
-    :func:`serve` in this context that is not given ``allowed_origins`` itself. Returns them normalized.
-
-    A bridge: the flight application (``app.TelemetryOptions``) does not carry allowed origins to
-    :func:`serve` yet; ``asyncio.run`` copies this context into the flight, so the setting reaches it.
-    """
-    normalized = tuple(parse_origin(o) for o in origins)
-    _ALLOWED_ORIGINS.set(normalized)
-    return normalized
 
 
 def _show(host: str, port: int) -> str:
@@ -460,18 +444,16 @@ async def serve(
     flight_info: Mapping[str, Any] | None = None,
     *,
     stream_rate_hz: float | None = None,
-    allowed_origins: Iterable[str] | None = None,
+    allowed_origins: Iterable[str] = (),
     shutdown_timeout_s: float = 2.0,
 ) -> AsyncIterator[TelemetryServer]:
     """Serve ``hub`` on ``host:port`` for the body of the ``async with``; yields the bound address.
 
     Binding fails at once (OSError: port in use, bad address) before anything flies, if entered first.
-    ``allowed_origins``: as :func:`make_app`'s; None takes :func:`set_allowed_origins`' (none unless the
-    command line set some). Bound beyond loopback, it warns on stderr that anyone on the network can read
+    ``allowed_origins``: as :func:`make_app`'s (``--allow-origin``, through ``app.TelemetryOptions``).
+    Bound beyond loopback, it warns on stderr that anyone on the network can read
     the telemetry, and the page and ``/api/status`` say so too.
     """
-    if allowed_origins is None:
-        allowed_origins = _ALLOWED_ORIGINS.get()
     app = make_app(hub, flight_info, stream_rate_hz=stream_rate_hz, allowed_origins=allowed_origins)
     runner = web.AppRunner(app, handle_signals=False, access_log=None, shutdown_timeout=shutdown_timeout_s)
     await runner.setup()
