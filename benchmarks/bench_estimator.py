@@ -26,7 +26,8 @@ from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.types import VehicleState
 from flowdrone_app.runtime.flight_log import read_log
 from flowdrone_app.sensing.estimator import WindEstimator
-from flowdrone_app.sensing.sensor_model import DEFAULT_MODEL_DIR, SensorModel
+from flowdrone_app.sensing.sensor_card import DEFAULT_MODEL_DIR
+from flowdrone_app.sensing.sensor_model import SensorModel
 
 
 def flight_data() -> tuple[list[DaqBlock], list[VehicleState]]:

@@ -172,7 +172,8 @@ def load_sensor_models(
         raise ValueError(f"sensor kernel must be one of {', '.join(SENSOR_KERNELS)}, got {kernel!r}")
     from flowdrone_app.sensing.mast_model import MastParams
     from flowdrone_app.sensing.physical import PhysicalInversion
-    from flowdrone_app.sensing.sensor_model import DEFAULT_MODEL_DIR, SensorModel
+    from flowdrone_app.sensing.sensor_card import DEFAULT_MODEL_DIR
+    from flowdrone_app.sensing.sensor_model import SensorModel
 
     model = SensorModel.load(model_dir or DEFAULT_MODEL_DIR, kernel=kernel == "auto")
     params = model.card.get("physical_params")

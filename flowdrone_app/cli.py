@@ -31,7 +31,7 @@ from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_
 from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.sensing.calibration import CalibrationError
-from flowdrone_app.sensing.sensor_model import SensorModelError
+from flowdrone_app.sensing.sensor_card import SensorModelError
 from flowdrone_app.ui.dashboard import should_show
 
 # The paper's Table I (hardware, mean over 10 flights), for reference next to each result.

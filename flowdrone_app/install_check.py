@@ -63,7 +63,8 @@ def _config() -> tuple[str, str]:
 
 def _sensor_model(model_dir: Path | None) -> Callable[[], tuple[str, str]]:
     def check() -> tuple[str, str]:
-        from flowdrone_app.sensing.sensor_model import DEFAULT_MODEL_DIR, SensorModel
+        from flowdrone_app.sensing.sensor_card import DEFAULT_MODEL_DIR
+        from flowdrone_app.sensing.sensor_model import SensorModel
 
         model = SensorModel.load(model_dir or DEFAULT_MODEL_DIR)
         data = model.card["training_data"]

@@ -26,13 +26,8 @@ from flowdrone_app.models.policy import (
     ResidualPolicy,
     shipped_policy_dir,
 )
-from flowdrone_app.sensing.sensor_model import (
-    CARD_FILE,
-    DEFAULT_MODEL_DIR,
-    MODEL_FILE,
-    SensorModel,
-    SensorModelError,
-)
+from flowdrone_app.sensing.sensor_card import CARD_FILE, DEFAULT_MODEL_DIR, MODEL_FILE, SensorModelError
+from flowdrone_app.sensing.sensor_model import SensorModel
 
 Card = dict[str, Any]
 Arrays = dict[str, np.ndarray]

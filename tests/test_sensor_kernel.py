@@ -23,7 +23,7 @@ from flowdrone_app.sensing.mast_model import element_volts
 from flowdrone_app.sensing.physical import PhysicalInversion
 from flowdrone_app.sensing.sensor_card import DEFAULT_MODEL_DIR
 from flowdrone_app.sensing.sensor_model import BlockStats, SensorModel
-from flowdrone_app.sensing.training import TrainingRecipe, train_sensor_model
+from flowdrone_app.sensor_training import TrainingRecipe, train_sensor_model
 from sim.mast import SyntheticMast
 from sim.tunnel import TunnelGrid, grid_sweep, random_sweep
 

@@ -14,7 +14,7 @@ from flowdrone_app.sensing.mast_model import angle_error_deg, element_volts
 from flowdrone_app.sensing.sensor_card import CARD_FILE, DEFAULT_MODEL_DIR, MODEL_FILE, SensorModelError
 from flowdrone_app.sensing.sensor_eval import METRIC_KEYS, accuracy_metrics, evaluate
 from flowdrone_app.sensing.sensor_model import SensorModel
-from flowdrone_app.sensing.training import TrainingRecipe, train_sensor_model
+from flowdrone_app.sensor_training import TrainingRecipe, train_sensor_model
 from sim.mast import SyntheticMast
 from sim.tunnel import TunnelGrid, grid_sweep, random_sweep
 

@@ -54,7 +54,7 @@ def add_campaign_parsers(subparsers: Any) -> None:
 
 
 def _rich_tables(stats: list[Any]) -> list[Table]:
-    from flowdrone_app.campaign.report import TABLE_NOTE, tables_by_direction
+    from flowdrone_app.campaign.tables import TABLE_NOTE, tables_by_direction
 
     out = []
     for heading, header, rows in tables_by_direction(stats):
@@ -68,7 +68,8 @@ def _rich_tables(stats: list[Any]) -> list[Table]:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from flowdrone_app.campaign.report import build_report, stats_row
+    from flowdrone_app.campaign.report import build_report
+    from flowdrone_app.campaign.tables import stats_row
     from flowdrone_app.campaign.runner import run_campaign
     from flowdrone_app.config.loader import ConfigError
 

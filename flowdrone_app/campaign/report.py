@@ -24,16 +24,7 @@ from flowdrone_app.campaign.plots import write_figures
 from flowdrone_app.campaign.reliability import write_reliability
 from flowdrone_app.campaign.statistics import group_order
 from flowdrone_app.campaign.summary import Report, compute
-from flowdrone_app.campaign.tables import (
-    TABLE_NOTE,
-    stats_row,
-    table_markdown,
-    tables_by_direction,
-    write_table_csv,
-)
-
-# TABLE_NOTE, stats_row and tables_by_direction: campaign/cli.py still imports them from here
-__all__ = ["TABLE_NOTE", "build_report", "stats_row", "tables_by_direction"]
+from flowdrone_app.campaign.tables import table_markdown, write_table_csv
 
 
 def build_report(out_dir: str | Path) -> Report:

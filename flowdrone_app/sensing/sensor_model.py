@@ -4,7 +4,7 @@ Two networks, as in the paper: the angle network is fully connected with two hid
 predicts (cos, sin) of the flow angle, whose ``atan2`` wraps correctly across 0/360 deg; the speed
 network has one hidden Tanh layer. Both take the same input features (the five voltages, and their
 squares with ``features = "volts_and_squares"``: King's law is linear in E^2), normalized with the
-training data's mean and standard deviation. Trained by :mod:`flowdrone_app.sensing.training` (torch);
+training data's mean and standard deviation. Trained by :mod:`flowdrone_app.sensor_training` (torch);
 inference here is plain numpy, with the normalization folded into the first layer, so the flight code
 never imports torch; the control loop's per-tick path (:meth:`SensorModel.world_block_stats`) also runs
 in C where the install built ``_mast_net.c`` (:mod:`flowdrone_app.sensing.sensor_kernel`), numpy being
@@ -38,15 +38,6 @@ from flowdrone_app.sensing.sensor_card import (
     weight_shapes,
     write_model_dir,
 )
-
-# Transition (issue 13): names that moved out of this module, kept here only until sensing/training.py,
-# sensor_cli.py and tests/test_input_files.py import them from sensor_card / sensor_eval; then delete.
-from flowdrone_app.sensing.sensor_card import CARD_FILE as CARD_FILE
-from flowdrone_app.sensing.sensor_card import FEATURES as FEATURES
-from flowdrone_app.sensing.sensor_card import FORMAT_VERSION as FORMAT_VERSION
-from flowdrone_app.sensing.sensor_card import MODEL_FILE as MODEL_FILE
-from flowdrone_app.sensing.sensor_eval import METRIC_KEYS as METRIC_KEYS
-from flowdrone_app.sensing.sensor_eval import evaluate as evaluate
 
 EXCESS_SCALE = 1e6  # see SensorModel._prepare
 

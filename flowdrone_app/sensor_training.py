@@ -29,12 +29,9 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 
 from flowdrone_app.sensing.calibration import CalibrationData, CalibrationError, sha256_data
 from flowdrone_app.sensing.physical import fit_mast_params
-from flowdrone_app.sensing.sensor_model import (
-    FEATURES,
-    FORMAT_VERSION,
-    SensorModel,
-    evaluate,
-)
+from flowdrone_app.sensing.sensor_card import FEATURES, FORMAT_VERSION
+from flowdrone_app.sensing.sensor_eval import evaluate
+from flowdrone_app.sensing.sensor_model import SensorModel
 
 
 @dataclass(frozen=True)
