@@ -54,3 +54,12 @@ def test_a_broken_attitude_gives_nan_not_a_made_up_one(quat):
     assert all(math.isnan(a) for a in kin.euler_rad)
     assert math.isnan(kin.tilt_rad)
     assert np.isnan(kin.rotmat).all() and np.isnan(kin.rate_enu_rad_s).all()
+
+
+def test_the_world_rate_is_body_to_world_batch_bit_for_bit_on_random_states():
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        rate = rng.normal(scale=3.0, size=3)
+        assert Kinematics.of(q, rate).rate_enu_rad_s.tolist() == body_to_world_batch(q, rate).tolist()

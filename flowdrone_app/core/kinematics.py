@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flowdrone_app.core.frames import body_to_world_batch, quat_to_euler, tilt_rad
+from flowdrone_app.core.frames import quat_to_euler, tilt_rad
 
 UNIT_TOLERANCE = 1e-9  # |norm^2 - 1| below this: used as it is (bit for bit what the backend gave)
 _NAN3 = (math.nan, math.nan, math.nan)
@@ -31,13 +31,9 @@ class Kinematics:
     rot_rows: Rows3  # body FLU -> world ENU, row by row, plain floats (the scalar code's form)
     euler_rad: tuple[float, float, float]  # roll, pitch, yaw (intrinsic Z-Y-X)
     tilt_rad: float  # angle between the body's up axis and the world's
+    rotmat: np.ndarray  # the same rotation as a (3, 3) array
     rate_enu_rad_s: np.ndarray  # the body's angular velocity in the world frame
     quat_norm: float  # the state's quaternion norm before any normalization
-
-    @property
-    def rotmat(self) -> np.ndarray:
-        """The rotation as a (3, 3) array."""
-        return np.array(self.rot_rows)
 
     @classmethod
     def of(cls, quat_enu_flu: np.ndarray, rate_flu_rad_s: np.ndarray) -> Kinematics:
@@ -46,22 +42,25 @@ class Kinematics:
         n2 = w * w + x * x + y * y + z * z
         if not math.isfinite(n2) or n2 == 0.0:
             nan_rows = (_NAN3, _NAN3, _NAN3)
-            return cls(
-                nan_rows, _NAN3, math.nan, np.full(3, math.nan), 0.0 if n2 == 0.0 else math.nan
-            )
+            nan = np.full(3, math.nan)
+            return cls(nan_rows, _NAN3, math.nan, np.array(nan_rows), nan, 0.0 if n2 == 0.0 else math.nan)
         norm = math.sqrt(n2)
         if abs(n2 - 1.0) > UNIT_TOLERANCE:
             w, x, y, z = w / norm, x / norm, y / norm, z / norm
-            q = np.array((w, x, y, z))
         rows: Rows3 = (
             (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
             (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
             (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
         )
-        return cls(
-            rows,
-            quat_to_euler((w, x, y, z)),
-            tilt_rad((w, x, y, z)),
-            body_to_world_batch(q, np.asarray(rate_flu_rad_s, dtype=float)),
-            norm,
+        # the world-frame rate as frames.body_to_world_batch computes it (v + w t + u x t, t = 2 u x v),
+        # in plain floats: the same operations in the same order, so the same bits, at a tenth of the cost
+        v0, v1, v2 = np.asarray(rate_flu_rad_s, dtype=float).tolist()
+        t0, t1, t2 = 2.0 * (y * v2 - z * v1), 2.0 * (z * v0 - x * v2), 2.0 * (x * v1 - y * v0)
+        rate_enu = np.array(
+            (
+                v0 + w * t0 + (y * t2 - z * t1),
+                v1 + w * t1 + (z * t0 - x * t2),
+                v2 + w * t2 + (x * t1 - y * t0),
+            )
         )
+        return cls(rows, quat_to_euler((w, x, y, z)), tilt_rad((w, x, y, z)), np.array(rows), rate_enu, norm)
