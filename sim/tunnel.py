@@ -15,14 +15,22 @@ Two kinds of sweep:
 
 Both return :class:`flowdrone_app.sensing.calibration.CalibrationData`; write it with
 ``write_calibration_csv`` for the documented tunnel CSV.
+
+:class:`TunnelStand` is the same tunnel station by station, in time, for ``flowdrone sensor record
+--daq sim``: the MAST on a turntable in the tunnel's flow, which ``set(speed, angle)`` changes (the
+scripted turntable), seen by the flight simulator's DAQ (``sim.daq.SimDaq``) as a vehicle standing
+still: the voltages come from the same synthetic unit, noise, drift and ADC as in a simulated flight.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from flowdrone_app.core.clock import Clock
+from flowdrone_app.core.types import VehicleState
 from flowdrone_app.sensing.calibration import CalibrationData
 from sim.mast import MastNoise, SyntheticMast
 
@@ -123,3 +131,71 @@ def random_sweep(
         f"{lo:.2f}-{hi:.2f} m/s x 0-360 deg, {samples_per_point} samples per point"
     )
     return CalibrationData(s, a, v, source)
+
+
+class TunnelFlow:
+    """The tunnel's flow, world ENU: along +x at the set speed, reached with a first-order spin-up
+    (time constant ``spin_up_s``) from whatever it was when it was set. A wind profile
+    (``velocities_enu_m_s``) for ``sim.daq.SimDaq``."""
+
+    def __init__(self, spin_up_s: float = 0.3) -> None:
+        if not spin_up_s >= 0:
+            raise ValueError(f"spin_up_s: must be >= 0, got {spin_up_s}")
+        self.spin_up_s = spin_up_s
+        self._t_set = [-math.inf]  # each setting: when, the speed then, the target
+        self._from = [0.0]
+        self._to = [0.0]
+
+    def speeds_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.asarray(t_s, float)
+        k = np.searchsorted(np.asarray(self._t_set), t, side="right") - 1
+        t_set, v0, v1 = (np.asarray(a)[k] for a in (self._t_set, self._from, self._to))
+        if self.spin_up_s == 0:
+            return v1
+        with np.errstate(invalid="ignore"):
+            decay = np.where(np.isfinite(t_set), np.exp(-(t - t_set) / self.spin_up_s), 0.0)
+        return v1 + (v0 - v1) * decay
+
+    def set_speed(self, t_s: float, speed_m_s: float) -> None:
+        now = float(self.speeds_m_s(np.array([t_s]))[0])
+        self._t_set.append(t_s)
+        self._from.append(now)
+        self._to.append(float(speed_m_s))
+
+    def velocity_enu_m_s(self, t_s: float) -> np.ndarray:
+        return self.velocities_enu_m_s(np.array([t_s]))[0]
+
+    def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(t_s), 3))
+        out[:, 0] = self.speeds_m_s(t_s)
+        return out
+
+
+class TunnelStand:
+    """The MAST on a turntable in the tunnel, as ``sim.daq.SimDaq`` sees a vehicle: still, its yaw the
+    turntable's. ``set(speed, angle)`` is the scripted turntable: the flow then moves toward ``angle``
+    (deg) in the MAST frame, as the tunnel CSV's ``angle_deg`` says, at ``speed`` once spun up."""
+
+    name = "tunnel"
+
+    def __init__(self, clock: Clock, spin_up_s: float = 0.3) -> None:
+        self.clock = clock
+        self.wind = TunnelFlow(spin_up_s)
+        self._yaw_rad = 0.0
+
+    def set(self, speed_m_s: float, angle_deg: float) -> None:
+        if not (math.isfinite(speed_m_s) and speed_m_s >= 0 and math.isfinite(angle_deg)):
+            raise ValueError(f"TunnelStand.set: speed >= 0 and a finite angle, got {speed_m_s}, {angle_deg}")
+        self.wind.set_speed(self.clock.now(), speed_m_s)
+        # flow along world +x seen from a body turned by yaw psi moves toward -psi in the body frame
+        self._yaw_rad = -math.radians(angle_deg)
+
+    def sync(self) -> VehicleState:
+        h = 0.5 * self._yaw_rad
+        return VehicleState(
+            t_s=self.clock.now(),
+            pos_enu_m=np.zeros(3),
+            vel_enu_m_s=np.zeros(3),
+            quat_enu_flu=np.array([math.cos(h), 0.0, 0.0, math.sin(h)]),
+            rate_flu_rad_s=np.zeros(3),
+        )
