@@ -1,12 +1,13 @@
-"""``flowdrone sensor ...``: synthesize tunnel sweeps, train and evaluate the MAST sensor model.
+"""``flowdrone sensor ...``: record or synthesize tunnel sweeps, train and evaluate the MAST sensor model.
 
+* ``flowdrone sensor record --out F --daq SPEC (--plan P | --speeds ... --angles ...) [--yes] ...``
 * ``flowdrone sensor synth --out F [--seed S] [--serial N] [--samples-per-point K] [--test [--points P]]``
 * ``flowdrone sensor train CSV --out DIR [--seed S] [--epochs E]``
 * ``flowdrone sensor evaluate MODEL_DIR CSV [--json]``
 
 Handlers return the exit status; unusable inputs raise :class:`CalibrationError` or
 :class:`SensorModelError` (the caller's ``main`` prints the message and exits 2). Torch is imported only
-by ``train``.
+by ``train``; the recorder (``flowdrone_app/sensor_record.py``) and its DAQs only by ``record``.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from rich.console import Console
 from rich.table import Table
 
 from flowdrone_app.sensing.calibration import CalibrationError, read_calibration_csv, write_calibration_csv
-from flowdrone_app.sensing.sensor_model import METRIC_KEYS, SensorModel, evaluate
+from flowdrone_app.sensing.sensor_eval import METRIC_KEYS, evaluate
+from flowdrone_app.sensing.sensor_model import SensorModel
 
 # The paper's MAST (Sec. III-C): mean and empirical 95 % bound of the angle and speed errors.
 PAPER_TARGETS = {"angle_mean_deg": 1.6, "angle_p95_deg": 5.0, "speed_mean_m_s": 0.14, "speed_p95_m_s": 0.36}
@@ -57,6 +59,8 @@ def add_sensor_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``sensor`` command and its subcommands (each with ``func``) to ``subparsers``."""
     sensor = subparsers.add_parser("sensor", help="MAST sensor model: synthetic tunnel data, train, evaluate")
     sub = sensor.add_subparsers(dest="sensor_command", required=True)
+
+    _add_record_parser(sub)
 
     synth = sub.add_parser("synth", help="write a synthetic wind-tunnel sweep CSV of a synthetic MAST unit")
     synth.add_argument("--out", type=Path, required=True, metavar="FILE", help="CSV to write")
@@ -112,6 +116,155 @@ def add_sensor_parser(subparsers: Any) -> argparse.ArgumentParser:
     return sensor
 
 
+def _add_record_parser(sub: Any) -> None:
+    rec = sub.add_parser(
+        "record",
+        help="record a tunnel calibration sweep of a MAST from a DAQ into a tunnel CSV (resumable)",
+        description="Record a wind-tunnel calibration sweep, station by station (speeds x angles), into the "
+        "CSV that 'flowdrone sensor train' reads. Rerun the same command to continue an interrupted sweep.",
+    )
+    rec.add_argument("--out", type=Path, required=True, metavar="FILE", help="tunnel CSV to write")
+    rec.add_argument(
+        "--daq",
+        required=True,
+        metavar="SPEC",
+        help="mcc118[:ADDRESS] (the HAT), udp[:HOST:PORT] (the MAST link), sim (the simulated tunnel), "
+        "replay:FILE (a DAQ recording)",
+    )
+    rec.add_argument("--plan", type=Path, default=None, metavar="PLAN.toml", help="stations and settings")
+    rec.add_argument(
+        "--speeds", nargs="+", default=None, metavar="V", help="m/s: numbers, or START:STOP:COUNT (both ends)"
+    )
+    rec.add_argument(
+        "--angles",
+        nargs="+",
+        default=None,
+        metavar="DEG",
+        help="deg: numbers, or START:STOP:STEP (stop excluded)",
+    )
+    rec.add_argument(
+        "--settle-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="settling after the turntable turns (default 2)",
+    )
+    rec.add_argument(
+        "--speed-settle-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="settling after the tunnel's speed changes (default 10)",
+    )
+    rec.add_argument(
+        "--record-s", type=float, default=None, metavar="S", help="seconds recorded per station (default 1)"
+    )
+    rec.add_argument(
+        "--rows-per-station",
+        type=int,
+        default=None,
+        metavar="K",
+        help="rows written per station (default all)",
+    )
+    rec.add_argument(
+        "--reference-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="a still-air reference reading every N stations (default: once per speed; 0: none)",
+    )
+    rec.add_argument(
+        "--max-rerecords",
+        type=int,
+        default=None,
+        metavar="K",
+        help="with --yes: re-records of a failed station (default 2)",
+    )
+    rec.add_argument(
+        "--yes", action="store_true", help="ask nothing: the tunnel is scripted (--set-command, or --daq sim)"
+    )
+    rec.add_argument(
+        "--set-command",
+        default=None,
+        metavar="CMD",
+        help="run for each station to set the tunnel and turntable, with {speed} (m/s) and {angle} (deg)",
+    )
+    rec.add_argument("--skip-failed", action="store_true", help="with --yes: go on past a station that fails")
+    rec.add_argument("--seed", type=_non_negative_int, default=None, help="--daq sim: noise seed (default 0)")
+    rec.add_argument("--serial", type=_positive_int, default=None, help="--daq sim: MAST unit (default 1)")
+    rec.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rec.set_defaults(func=cmd_record)
+
+
+def _plan_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    from flowdrone_app.sensing.calibration_plan import parse_values_arg
+
+    out: dict[str, Any] = {}
+    if args.speeds is not None:
+        out["speeds_m_s"] = parse_values_arg(args.speeds, "--speeds", "speeds")
+    if args.angles is not None:
+        out["angles_deg"] = parse_values_arg(args.angles, "--angles", "angles")
+    for key in ("settle_s", "speed_settle_s", "record_s", "rows_per_station", "reference_every"):
+        if getattr(args, key) is not None:
+            out[key] = getattr(args, key)
+    if args.max_rerecords is not None:
+        out["checks"] = {"max_rerecords": args.max_rerecords}
+    return out
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from flowdrone_app.sensor_record import RecordOptions, SweepStopped, build_plan, kept, record
+
+    err = Console(stderr=True, highlight=False)
+    plan = build_plan(args.plan, _plan_overrides(args))
+    opts = RecordOptions(
+        out=args.out,
+        daq=args.daq,
+        plan=plan,
+        yes=args.yes,
+        set_command=args.set_command,
+        skip_failed=args.skip_failed,
+        seed=args.seed,
+        serial=args.serial,
+        progress=not args.no_progress,
+    )
+    err.print(
+        f"plan: {len(plan.speeds_m_s)} speeds x {len(plan.angles_deg)} angles = {plan.n_stations} stations, "
+        f"{plan.samples_per_station} samples each after {plan.settle_s:g} s settling "
+        f"({plan.speed_settle_s:g} s after a change of speed), "
+        f"{plan.rows_written_per_station} rows written; about {plan.tunnel_time_s() / 60:.1f} min of tunnel "
+        "time (plus the tunnel's and turntable's moves)",
+        markup=False,
+        soft_wrap=True,
+    )
+    try:
+        result, _ = record(opts, lambda prompt: err.input(prompt, markup=False), err)
+    except SweepStopped as exc:
+        err.print(
+            f"flowdrone: sweep stopped: {exc}\nflowdrone: {kept(args.out)}", markup=False, soft_wrap=True
+        )
+        return 1
+    except KeyboardInterrupt:
+        err.print(f"flowdrone: interrupted; {kept(args.out)}", markup=False, soft_wrap=True)
+        return 130
+    out = Console(highlight=False)
+    if result.recorded == 0 and result.complete:
+        out.print(f"{args.out}: the sweep is already complete ({result.done} stations, {result.rows} rows)")
+    else:
+        out.print(
+            f"recorded {result.recorded} stations in {result.wall_s:.1f} s "
+            f"({result.tunnel_s:.1f} s of tunnel time); {args.out} holds {result.done} of {result.total} "
+            f"stations, {result.rows} rows"
+        )
+    for index, reason in sorted(result.failed.items()):
+        out.print(f"  station {index + 1} failed: {reason}", markup=False)
+    if not result.complete:
+        out.print("the sweep is not complete: run the same command again to record what is missing")
+        return 1
+    out.print(f"next: flowdrone sensor train {args.out} --out MODEL_DIR")
+    return 0
+
+
 def cmd_synth(args: argparse.Namespace) -> int:
     from sim.tunnel import TunnelGrid, grid_sweep, random_sweep
 
@@ -161,7 +314,7 @@ def metrics_table(title: str, result: dict[str, Any], caption: str | None = None
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from flowdrone_app.sensing.training import train_sensor_model
+    from flowdrone_app.sensor_training import train_sensor_model
 
     data = read_calibration_csv(args.csv)
     if args.source:
