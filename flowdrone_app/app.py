@@ -38,7 +38,7 @@ from flowdrone_app.runtime.fault_injection import FaultInjector, FaultyDaq, Faul
 from flowdrone_app.runtime.flight import FlightResult, LoopFault, TickHook, run_flight
 from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.flight_log import FlightLog
-from flowdrone_app.runtime.telemetry import TelemetryHub
+from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 from flowdrone_app.runtime.sensing import SensingPipeline
 from flowdrone_app.sensing.estimator import SpeedAngleModel, WindEstimator
 from missions.hover_gust import HoverGustMission
@@ -222,7 +222,7 @@ def _telemetry_hook(
 ) -> TickHook:
     """The control loop's tick -> one snapshot into ``hub``; never raises into the loop."""
     from flowdrone_app.runtime.flight import axis_label
-    from flowdrone_app.runtime.telemetry import SnapshotBuilder
+    from flowdrone_app.runtime.snapshot_builder import SnapshotBuilder
 
     builder = SnapshotBuilder(
         mission=mission.name,

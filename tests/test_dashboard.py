@@ -28,7 +28,9 @@ from flowdrone_app.core.types import (
     VehicleState,
     WindEstimate,
 )
-from flowdrone_app.runtime.telemetry import SnapshotBuilder, TelemetryHub, TelemetrySnapshot
+from flowdrone_app.core.telemetry_snapshot import TelemetrySnapshot
+from flowdrone_app.runtime.snapshot_builder import SnapshotBuilder
+from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 from flowdrone_app.ui.dashboard import compass_point, render, run_dashboard, should_show, sparkline
 from flowdrone_app.ui.demo import FROZEN_REASON, SyntheticFlight, publish_synthetic
 
@@ -288,7 +290,7 @@ def test_the_snapshot_carries_the_envelope_state_from_the_flight(tmp_path, monke
 
     from flowdrone_app.app import FlightRequest, TelemetryOptions, fly_sync
     from flowdrone_app.config import load_config
-    from flowdrone_app.runtime.telemetry import TelemetryHub
+    from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 
     hostile = write_hostile_policy(tmp_path / "hostile", "wind-unaware")
     seen: list[str] = []

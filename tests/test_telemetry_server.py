@@ -27,14 +27,14 @@ from flowdrone_app.core.controllers import ControlOutput
 from flowdrone_app.core.metrics import axis_metrics
 from flowdrone_app.core.px4_control import Px4Output
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
-from flowdrone_app.runtime.telemetry import (
+from flowdrone_app.core.telemetry_snapshot import (
     SCHEMA_VERSION,
     SNAPSHOT_FIELDS,
-    SnapshotBuilder,
-    TelemetryHub,
     TelemetrySnapshot,
     horizontal_speed_dir,
 )
+from flowdrone_app.runtime.snapshot_builder import SnapshotBuilder
+from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 from flowdrone_app.ui.demo import SyntheticFlight, publish_synthetic
 from flowdrone_app.ui.server import (
     GUARD_KEY,

@@ -26,7 +26,8 @@ from rich.segment import Segment
 from rich.style import Style
 from rich.text import Text
 
-from flowdrone_app.runtime.telemetry import TelemetryHub, TelemetrySnapshot
+from flowdrone_app.core.telemetry_snapshot import TelemetrySnapshot
+from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 
 DASH = "—"
 SPARK_BLOCKS = "▁▂▃▄▅▆▇█"

@@ -24,7 +24,9 @@ from flowdrone_app.core.controllers import ControlOutput
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.px4_control import Px4Output
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
-from flowdrone_app.runtime.telemetry import SnapshotBuilder, TelemetryHub, TelemetrySnapshot
+from flowdrone_app.core.telemetry_snapshot import TelemetrySnapshot
+from flowdrone_app.runtime.snapshot_builder import SnapshotBuilder
+from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 
 FROZEN_REASON = "frozen channel v3 (no change in 100 samples)"
 

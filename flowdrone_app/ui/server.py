@@ -62,7 +62,8 @@ from urllib.parse import urlsplit
 
 from aiohttp import WSCloseCode, WSMsgType, web
 
-from flowdrone_app.runtime.telemetry import SCHEMA_VERSION, Subscription, TelemetryHub
+from flowdrone_app.core.telemetry_snapshot import SCHEMA_VERSION
+from flowdrone_app.runtime.telemetry_hub import Subscription, TelemetryHub
 
 log = logging.getLogger(__name__)
 
