@@ -14,7 +14,7 @@ import timeit
 
 import numpy as np
 
-from flowdrone_app.app import build_envelope, command_limits
+from flowdrone_app.config.builders import build_envelope, command_limits
 from flowdrone_app.config import load_config
 from flowdrone_app.core.safety import limit_command
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState

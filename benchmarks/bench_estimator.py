@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flowdrone_app.app import FlightRequest, fly, load_sensor_models
+from flowdrone_app.app import FlightRequest, fly
+from flowdrone_app.flight_setup import load_sensor_models
 from flowdrone_app.backends.daq import DaqBlock, load_recording
 from flowdrone_app.config import load_config
 from flowdrone_app.core.frames import quat_from_euler

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flowdrone_app.app import build_controller, build_mission, command_limits
+from flowdrone_app.config.builders import command_limits
+from flowdrone_app.flight_setup import build_controller, build_mission
 from flowdrone_app.backends.factory import make_daq
 from flowdrone_app.backends.mavsdk_vehicle import MavsdkVehicle
 from flowdrone_app.config import load_config
@@ -61,7 +62,7 @@ def _vehicle(conn, overrides: list[str], port: int, mast_port: int) -> None:  # 
 
 
 async def _fly(overrides: list[str], port: int, mast_port: int, log_dir: Path) -> tuple[MavsdkVehicle, dict]:
-    from flowdrone_app.app import load_sensor_models
+    from flowdrone_app.flight_setup import load_sensor_models
 
     cfg = load_config([], overrides)
     clock = WallClock()

@@ -1,4 +1,7 @@
-"""Assemble one flight from the configuration: mission, clock, vehicle backend, controller, log."""
+"""Fly one flight: its parts (:mod:`flowdrone_app.flight_setup`) checked before anything is written, the
+flight log opened, the vehicle, the DAQ and the live telemetry brought up, the mission flown, and one
+ending for every outcome: telemetry ended, the DAQ recording and the flight log closed with the result or
+the reason the flight was aborted."""
 
 from __future__ import annotations
 
@@ -14,37 +17,32 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from flowdrone_app.backends.daq import DaqRecorder, DaqSource, load_recording
-from flowdrone_app.backends.factory import check_daq_spec, make_daq, make_vehicle
+from flowdrone_app.backends.factory import make_vehicle
 from flowdrone_app.backends.vehicle import VehicleBackend
-from flowdrone_app.config.builders import (  # re-exported: the application's builders, from below it
-    build_envelope,
-    build_px4,
-    command_limits,
-    hover_rotor_speed_sum_rad_s,
-)
+from flowdrone_app.config.builders import build_envelope, command_limits
 from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.config.models import FlowdroneConfig
-from flowdrone_app.core.aero import DragModel
-from flowdrone_app.core.controllers import (
-    BaselineController,
-    FlightController,
-    ResidualController,
-    WindFeedforwardController,
-)
+from flowdrone_app.core.controllers import FlightController
 from flowdrone_app.core.faults import Fault, faults_for
+from flowdrone_app.flight_setup import (
+    build_controller,
+    build_mission,
+    build_sensing,
+    check_daq,
+    check_faults,
+    fault_injector,
+    fit_controller,
+    load_sensor_models,
+    telemetry_hook,
+)
 from flowdrone_app.runtime.clock import Clock, VirtualClock, WallClock
-from flowdrone_app.runtime.fault_injection import FaultInjector, FaultyDaq, FaultyPolicy
-from flowdrone_app.runtime.flight import FlightResult, LoopFault, TickHook, run_flight
-from flowdrone_app.models.policy import PolicyError
+from flowdrone_app.runtime.fault_injection import FaultInjector
+from flowdrone_app.runtime.flight import FlightResult, LoopFault, run_flight
 from flowdrone_app.runtime.flight_log import FlightLog
-from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 from flowdrone_app.runtime.sensing import SensingPipeline
-from flowdrone_app.sensing.estimator import SpeedAngleModel, WindEstimator
+from flowdrone_app.runtime.telemetry_hub import TelemetryHub
+from flowdrone_app.sensing.estimator import SpeedAngleModel
 from missions.hover_gust import HoverGustMission
-
-CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward")
-MISSIONS = ("hover-gust",)
 
 log = logging.getLogger(__name__)
 
@@ -78,9 +76,6 @@ def _root_cause(exc: BaseException) -> BaseException:
     return exc
 
 
-SENSOR_KERNELS = ("auto", "numpy")
-
-
 @dataclass(frozen=True)
 class FlightRequest:
     backend: str = "sim"
@@ -98,170 +93,12 @@ class FlightRequest:
     fault: LoopFault | None = None  # the control loop's stall drill (also loop:slow in ``faults``)
     faults: tuple[Fault, ...] = ()  # faults injected on purpose (drills): --inject-fault TARGET:TYPE@T:S
 
-
-def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = None) -> FlightController:
-    """The named controller; residual ones load their policy (shipped, or ``policy_dir``)."""
-    from flowdrone_app.models.policy import ResidualPolicy, shipped_policy_dir
-
-    if name == "baseline":
-        return BaselineController(build_px4(cfg))
-    if name == "wind-feedforward":
-        drag = DragModel.from_params(**cfg.vehicle.aero.model_dump())
-        return WindFeedforwardController(
-            build_px4(cfg), drag, cfg.vehicle.mass_kg, hover_rotor_speed_sum_rad_s(cfg)
-        )
-    if name == "wind-unaware":
-        policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name), expect_layout="wind-unaware")
-        return ResidualController(name, build_px4(cfg), policy)
-    if name == "wind-aware":
-        policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name))
-        if not policy.layout.wind_axes:
-            raise PolicyError(
-                f"{policy_dir or shipped_policy_dir(name)}: a wind-aware policy must observe the wind"
-            )
-        px4 = build_px4(cfg)
-        fallback = None
-        unaware_dir = shipped_policy_dir("wind-unaware")
-        if (unaware_dir / "card.json").is_file():
-            fallback = ResidualController(
-                "wind-unaware", px4, ResidualPolicy.load(unaware_dir, "wind-unaware")
-            )
-        return ResidualController(name, px4, policy, fallback)
-    raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
-
-
-def check_faults(req: FlightRequest) -> LoopFault | None:
-    """The faults this flight can inject, or :class:`ConfigError` naming the one it cannot; returns the
-    control loop's stall drill, if any."""
-    loop = [f for f in req.faults if f.target == "loop"]
-    if len(loop) + (req.fault is not None) > 1:
-        raise ConfigError("--inject-fault: at most one loop stall per flight")
-    if faults_for(req.faults, "link") and req.backend != "sim":
-        raise ConfigError(
-            "--inject-fault link:...: over MAVSDK the link is the vehicle's: run flowdrone sim-vehicle "
-            "--inject-fault link:TYPE@T:S (a real PX4: MAV_CMD_INJECT_FAILURE)"
-        )
-    sensor = faults_for(req.faults, "mast", "daq")
-    if sensor and daq_spec(req) == "none":
-        raise ConfigError(f"--inject-fault {sensor[0].text}: there is no DAQ to fail (--daq none)")
-    if loop:
-        return LoopFault(loop[0].at_s, loop[0].for_s)
-    return req.fault
-
-
-def fault_injector(req: FlightRequest, mission: HoverGustMission) -> FaultInjector | None:
-    """The flight's faults on their own random stream: the flight without them is unchanged."""
-    if not req.faults:
-        return None
-    rng = np.random.default_rng(np.random.SeedSequence([req.seed, 0xFA17]))
-    return FaultInjector(tuple(req.faults), rng, mission.gust_axis_enu)
-
-
-def build_mission(name: str, cfg: FlowdroneConfig) -> HoverGustMission:
-    if name == "hover-gust":
-        return HoverGustMission(cfg.mission)
-    raise ValueError(f"unknown mission {name!r}; known: {', '.join(MISSIONS)}")
-
-
-def load_sensor_models(
-    model_dir: Path | None, kernel: str = "auto"
-) -> tuple[SpeedAngleModel, SpeedAngleModel | None]:
-    """The sensor network and the physical inversion fitted with it (its fallback). ``kernel``:
-    "auto" runs the network's per-tick path in the compiled kernel where it is built, "numpy" never."""
-    if kernel not in SENSOR_KERNELS:
-        raise ValueError(f"sensor kernel must be one of {', '.join(SENSOR_KERNELS)}, got {kernel!r}")
-    from flowdrone_app.sensing.mast_model import MastParams
-    from flowdrone_app.sensing.physical import PhysicalInversion
-    from flowdrone_app.sensing.sensor_card import DEFAULT_MODEL_DIR
-    from flowdrone_app.sensing.sensor_model import SensorModel
-
-    model = SensorModel.load(model_dir or DEFAULT_MODEL_DIR, kernel=kernel == "auto")
-    params = model.card.get("physical_params")
-    physical = PhysicalInversion(MastParams.from_dict(params)) if params else None
-    return model, physical
-
-
-def daq_spec(req: FlightRequest) -> str:
-    """The DAQ by default: the synthetic MAST in the simulator; over MAVSDK, the MAST side channel of
-    ``flowdrone sim-vehicle`` (``udp``: nothing arriving there makes the wind invalid, visibly, and the
-    wind-aware controller fall back). On the Pi with the real MAST: ``--daq mcc118``."""
-    return req.daq or ("sim" if req.backend == "sim" else "udp")
-
-
-def build_sensing(
-    req: FlightRequest,
-    cfg: FlowdroneConfig,
-    models: tuple[SpeedAngleModel, SpeedAngleModel | None] | None,
-    vehicle: VehicleBackend,
-    clock: Clock,
-    rng: np.random.Generator,
-    log: FlightLog,
-    injector: FaultInjector | None = None,
-) -> tuple[DaqSource, SensingPipeline] | None:
-    if daq_spec(req) == "none":
-        return None
-    daq = make_daq(daq_spec(req), vehicle, clock, rng, mast_url=cfg.link.mast_url)
-    if injector is not None and faults_for(injector.faults, "mast", "daq"):
-        daq = FaultyDaq(daq, injector)
-    if models is not None:
-        estimator = WindEstimator("sensor", *models)
-    else:
-        estimator = WindEstimator("truth")
-    recorder = DaqRecorder(log.csv_path.with_suffix(".daq.npy"))
-    return daq, SensingPipeline(daq, estimator, recorder)
-
-
-def _telemetry_hook(
-    req: FlightRequest,
-    cfg: FlowdroneConfig,
-    mission: HoverGustMission,
-    clock: Clock,
-    hub: TelemetryHub,
-    vehicle: VehicleBackend,
-    sensing: SensingPipeline | None,
-) -> TickHook:
-    """The control loop's tick -> one snapshot into ``hub``; never raises into the loop."""
-    from flowdrone_app.runtime.flight import axis_label
-    from flowdrone_app.runtime.snapshot_builder import SnapshotBuilder
-
-    builder = SnapshotBuilder(
-        mission=mission.name,
-        controller=req.controller,
-        backend=vehicle.name,
-        duration_s=mission.duration_s,
-        rate_hz=cfg.sim.control_rate_hz,
-        gust_axis_enu=tuple(mission.gust_axis_enu.tolist()),
-        metrics_axis=axis_label(mission.gust_axis_enu),
-        link_lost_after_s=cfg.link.link_lost_s,
-        clock=clock.now if clock.virtual else time.perf_counter,
-    )
-    link_age = getattr(vehicle, "link_age_s", None)
-    failed = [False]
-
-    def on_tick(t_s, state, setpoint, out, command, wind, wind_true, stats) -> None:
-        try:
-            hub.publish(
-                builder.update(
-                    t_s,
-                    mission.phase(t_s),
-                    state,
-                    setpoint,
-                    out,
-                    command,
-                    wind,
-                    wind_true,
-                    sensing.last_volts if sensing is not None else None,
-                    stats,
-                    link_age() if link_age is not None else None,
-                    sensing.stats if sensing is not None else None,
-                )
-            )
-        except Exception as exc:  # telemetry must never stop the flight; said once, not every tick
-            if not failed[0]:
-                failed[0] = True
-                log.warning("live telemetry failed (the flight goes on): %s: %s", type(exc).__name__, exc)
-
-    return on_tick
+    @property
+    def daq_spec(self) -> str:
+        """The DAQ flown: ``daq``, or by default the synthetic MAST in the simulator; over MAVSDK, the MAST
+        side channel of ``flowdrone sim-vehicle`` (``udp``: nothing arriving there makes the wind invalid,
+        visibly, and the wind-aware controller fall back). On the Pi with the real MAST: ``--daq mcc118``."""
+        return self.daq or ("sim" if self.backend == "sim" else "udp")
 
 
 @dataclass
@@ -280,33 +117,51 @@ def _prepare(req: FlightRequest, cfg: FlowdroneConfig) -> _Prepared:
     """Every input checked (faults, policy, sensor model, replay file): bad input raises here, with
     nothing written yet."""
     mission = build_mission(req.mission, cfg)
-    loop_fault = check_faults(req)
+    loop_fault = check_faults(req.faults, req.fault, req.backend, req.daq_spec)
     controller = build_controller(req.controller, cfg, req.policy)
-    needs_model = req.wind_source == "sensor" and daq_spec(req) != "none"
+    needs_model = req.wind_source == "sensor" and req.daq_spec != "none"
     models = load_sensor_models(req.sensor_model, req.sensor_kernel) if needs_model else None
-    if daq_spec(req) != "none":
-        try:
-            kind, arg = check_daq_spec(daq_spec(req), req.backend, cfg.link.mast_url)
-        except ValueError as exc:  # a bad MAST URL raises MastLinkError, a DaqError: exit 2 as well
-            raise ConfigError(str(exc)) from None
-        if kind == "replay":
-            load_recording(Path(arg))  # a bad recording: DaqError, exit 2
+    check_daq(req.daq_spec, req.backend, cfg)
     clock: Clock = WallClock() if (req.realtime or req.backend != "sim") else VirtualClock()
-    if isinstance(controller, ResidualController):
-        # a policy's answer later than its budget is not used: wall time where the clock is the wall's;
-        # in virtual time the thread's CPU time (a busy machine's preemption is no fault of the policy's)
-        controller.timer = time.perf_counter if not clock.virtual else time.thread_time
-    injector = fault_injector(req, mission)
-    if injector is not None and isinstance(controller, ResidualController):
-        controller.policy = FaultyPolicy(controller.policy, injector)
-        if controller.fallback is not None:
-            controller.fallback.policy = FaultyPolicy(controller.fallback.policy, injector)
+    injector = fault_injector(req.faults, req.seed, mission)
+    fit_controller(controller, clock, injector)
     return _Prepared(mission, controller, models, clock, loop_fault, injector)
 
 
-def _storage(log: FlightLog, sensing: SensingPipeline | None) -> dict[str, object]:
+def _open_log(req: FlightRequest, cfg: FlowdroneConfig) -> FlightLog:
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    return FlightLog.create(
+        req.log_dir,
+        f"{stamp}_{req.mission}_{req.controller}_{req.backend}_s{req.seed}",
+        {
+            "mission": req.mission,
+            "controller": req.controller,
+            "backend": req.backend,
+            "seed": req.seed,
+            "wind_source": req.wind_source,
+            "daq": req.daq_spec,
+            "url": (req.url or cfg.link.url) if req.backend == "mavsdk" else None,
+            "faults": [f.text for f in req.faults],
+            "started_utc": stamp,
+            "config": cfg.model_dump(mode="json"),
+        },
+    )
+
+
+def _storage(flight_log: FlightLog, sensing: SensingPipeline | None) -> dict[str, object]:
     recorder = sensing.recorder if sensing is not None else None
-    return {"flight_log": log.storage, "daq_recording": recorder.storage if recorder is not None else None}
+    return {
+        "flight_log": flight_log.storage,
+        "daq_recording": recorder.storage if recorder is not None else None,
+    }
+
+
+def _count_link_effects(result: FlightResult, vehicle: VehicleBackend | None) -> None:
+    """The link's faults act in the vehicle, which counts them."""
+    for f in result.faults or []:
+        if f["target"] == "link":
+            f["effects"] = getattr(vehicle, "setpoints_dropped", 0) + getattr(vehicle, "setpoints_delayed", 0)
+            f["first_active_t_s"] = f["at_s"] if result.sim_time_s > f["at_s"] else None
 
 
 async def fly(
@@ -318,46 +173,20 @@ async def fly(
     prep = _prepare(req, cfg)
     mission, clock = prep.mission, prep.clock
     rng = np.random.default_rng(np.random.SeedSequence(req.seed))
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-    stem = f"{stamp}_{req.mission}_{req.controller}_{req.backend}_s{req.seed}"
-    log = FlightLog.create(
-        req.log_dir,
-        stem,
-        {
-            "mission": req.mission,
-            "controller": req.controller,
-            "backend": req.backend,
-            "seed": req.seed,
-            "wind_source": req.wind_source,
-            "daq": daq_spec(req),
-            "url": (req.url or cfg.link.url) if req.backend == "mavsdk" else None,
-            "faults": [f.text for f in req.faults],
-            "started_utc": stamp,
-            "config": cfg.model_dump(mode="json"),
-        },
-    )
-    result: FlightResult | None = None
+    flight_log = _open_log(req, cfg)
     vehicle_rng, daq_rng = rng.spawn(2)
-    sensing: SensingPipeline | None = None
-    vehicle: VehicleBackend | None = None
-
-    def aborted(error: str) -> dict[str, object]:
-        if sensing is not None:
-            sensing.close()
-        return {
-            "aborted": True,
-            "error": error,
-            "vehicle_events": list(getattr(vehicle, "events", [])),
-            "storage": _storage(log, sensing),
-        }
-
     telemetry = telemetry or TelemetryOptions()
     hub = TelemetryHub() if telemetry.any else None
+    vehicle: VehicleBackend | None = None
+    sensing: SensingPipeline | None = None
     dashboard: asyncio.Task[None] | None = None
+    result: FlightResult | None = None
+    error: str | None = None  # why the flight was aborted
     try:
         async with contextlib.AsyncExitStack() as stack:
             if hub is not None and telemetry.serve is not None:  # a port in use fails before any flying
-                await _start_server(stack, hub, telemetry, {"log_path": str(log.csv_path), "seed": req.seed})
+                info = {"log_path": str(flight_log.csv_path), "seed": req.seed}
+                await _start_server(stack, hub, telemetry, info)
             vehicle = await stack.enter_async_context(
                 make_vehicle(
                     req.backend,
@@ -369,20 +198,22 @@ async def fly(
                     faults=faults_for(req.faults, "link"),
                 )
             )
-            built = build_sensing(req, cfg, prep.models, vehicle, clock, daq_rng, log, prep.injector)
+            built = build_sensing(
+                req.daq_spec, cfg, prep.models, vehicle, clock, daq_rng, flight_log, prep.injector
+            )
             if built is not None:
                 daq, sensing = built
                 await stack.enter_async_context(daq)
             on_tick = None
             if hub is not None:
-                on_tick = _telemetry_hook(req, cfg, mission, clock, hub, vehicle, sensing)
+                on_tick = telemetry_hook(req.controller, cfg, mission, clock, hub, vehicle, sensing)
                 dashboard = _start_dashboard(hub, telemetry)
             result = await run_flight(
                 vehicle=vehicle,
                 controller=prep.controller,
                 mission=mission,
                 clock=clock,
-                log=log,
+                log=flight_log,
                 rate_hz=cfg.sim.control_rate_hz,
                 limits=command_limits(cfg),
                 seed=req.seed,
@@ -395,30 +226,31 @@ async def fly(
             )
         result.wall_time_s = time.perf_counter() - t0
         result.vehicle_events = list(getattr(vehicle, "events", []))  # with what leaving the vehicle did
-        for f in result.faults or []:  # the link's faults act in the vehicle, which counts them
-            if f["target"] == "link":
-                f["effects"] = getattr(vehicle, "setpoints_dropped", 0) + getattr(
-                    vehicle, "setpoints_delayed", 0
-                )
-                f["first_active_t_s"] = f["at_s"] if result.sim_time_s > f["at_s"] else None
-        await _end_telemetry(hub, dashboard)
+        _count_link_effects(result, vehicle)
+        return result
     except (KeyboardInterrupt, asyncio.CancelledError):
-        await _end_telemetry(hub, dashboard)
-        log.close(aborted("interrupted (Ctrl-C)"))
+        error = "interrupted (Ctrl-C)"
         raise
     except Exception as exc:
-        await _end_telemetry(hub, dashboard)
         cause = _root_cause(exc)
-        log.close(aborted(f"{type(cause).__name__}: {cause}"))
+        error = f"{type(cause).__name__}: {cause}"
         if isinstance(cause, ConfigError):  # bad usage found on the way (a port in use): exit 2, not 1
             raise cause from exc
-        raise FlightError(f"flight aborted: {type(cause).__name__}: {cause}", log.csv_path) from exc
-    if sensing is not None:
-        sensing.close()
-    result.storage = _storage(log, sensing)
-    log.close(result.as_dict())
-    result.storage["flight_log"] = log.storage  # after the last rows and the sidecar
-    return result
+        raise FlightError(f"flight aborted: {error}", flight_log.csv_path) from exc
+    finally:  # the one ending, whatever the outcome
+        await _end_telemetry(hub, dashboard)
+        if sensing is not None:
+            sensing.close()
+        storage = _storage(flight_log, sensing)
+        if result is not None and error is None:
+            result.storage = storage
+            flight_log.close(result.as_dict())
+            result.storage["flight_log"] = flight_log.storage  # after the last rows and the sidecar
+        else:
+            vehicle_events = list(getattr(vehicle, "events", []))
+            flight_log.close(
+                {"aborted": True, "error": error, "vehicle_events": vehicle_events, "storage": storage}
+            )
 
 
 async def _start_server(
@@ -447,7 +279,8 @@ def _start_dashboard(hub: TelemetryHub, telemetry: TelemetryOptions) -> asyncio.
 
 
 async def _end_telemetry(hub: TelemetryHub | None, dashboard: asyncio.Task[None] | None) -> None:
-    """The flight is over: the dashboard draws its last frame and stops, stream clients are told."""
+    """The flight is over: the dashboard draws its last frame and stops, stream clients are told. A
+    dashboard failing here is reported, not raised: watching a flight never decides how it ended."""
     if hub is not None:
         hub.close()
     if dashboard is not None and not dashboard.done():
@@ -455,6 +288,8 @@ async def _end_telemetry(hub: TelemetryHub | None, dashboard: asyncio.Task[None]
             await asyncio.wait_for(dashboard, 2.0)
         except (TimeoutError, asyncio.CancelledError):
             dashboard.cancel()
+        except Exception as exc:
+            log.warning("the dashboard failed at the end of the flight: %s: %s", type(exc).__name__, exc)
 
 
 def fly_sync(

@@ -16,15 +16,8 @@ from rich.console import Console
 from rich.table import Table
 
 from flowdrone_app import __version__
-from flowdrone_app.app import (
-    CONTROLLERS,
-    MISSIONS,
-    SENSOR_KERNELS,
-    FlightError,
-    FlightRequest,
-    TelemetryOptions,
-    fly_sync,
-)
+from flowdrone_app.app import FlightError, FlightRequest, TelemetryOptions, fly_sync
+from flowdrone_app.flight_setup import CONTROLLERS, MISSIONS, SENSOR_KERNELS
 from flowdrone_app.backends.factory import BACKENDS
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_config

@@ -90,7 +90,7 @@ def _sensor_kernel() -> tuple[str, str]:
 
 
 def _controllers() -> tuple[str, str]:
-    from flowdrone_app.app import CONTROLLERS, build_controller
+    from flowdrone_app.flight_setup import CONTROLLERS, build_controller
     from flowdrone_app.config import load_config
 
     cfg = load_config()

@@ -21,7 +21,7 @@ def fly_closed_loop(cfg, *, pos, quat=None, seconds=5.0, wind=None, controller=N
 
     Returns (times, positions N x 3, tilts N, final state).
     """
-    from flowdrone_app.app import build_px4
+    from flowdrone_app.config.builders import build_px4
     from flowdrone_app.core.frames import tilt_rad
     from missions.hover_gust import HoverGustMission
     from sim.build import build_quadrotor

@@ -15,11 +15,10 @@ import math
 import numpy as np
 import pytest
 
-from flowdrone_app.app import build_px4
 from flowdrone_app.config import load_config
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
-from flowdrone_app.config.builders import build_batched_px4
+from flowdrone_app.config.builders import build_batched_px4, build_px4
 from flowdrone_app.core.batch import as_mask
 from flowdrone_app.core.px4_control_batched import BatchedPx4Controller
 from sim.px4_onboard_batched import mix_rows

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import write_hostile_policy
 
-from flowdrone_app.app import build_envelope
+from flowdrone_app.config.builders import build_envelope
 from flowdrone_app.cli import main
 from flowdrone_app.config import load_config
 from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope

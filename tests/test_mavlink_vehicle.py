@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flowdrone_app.app import build_px4
+from flowdrone_app.config.builders import build_px4
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.backends.mast_link import (
     HEADER_SIZE,
@@ -221,7 +221,7 @@ def test_keyed_wind_is_calm_until_keyed_then_starts_at_zero():
 
 def test_seeded_rngs_match_the_lockstep_app(cfg):
     """Same seed, same gust and same MAST as ``flowdrone fly --backend sim`` (app.fly + make_vehicle)."""
-    from flowdrone_app.app import build_mission
+    from flowdrone_app.flight_setup import build_mission
     from flowdrone_app.backends.factory import make_vehicle
     from flowdrone_app.runtime.clock import VirtualClock
     from sim.mavlink_mast import MastStreamer

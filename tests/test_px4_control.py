@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import fly_closed_loop
 
-from flowdrone_app.app import build_px4
+from flowdrone_app.config.builders import build_px4
 from flowdrone_app.core.frames import quat_from_euler, tilt_rad
 from flowdrone_app.core.px4_control import attitude_rate_setpoint, body_z_to_quat, limit_tilt
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
@@ -111,7 +111,7 @@ def test_the_paper_profile_applies_the_velocity_gains_as_newtons():
     newtons, so the same gain values are 1/mass as stiff as PX4 v1.15's accelerations."""
     import numpy as np
 
-    from flowdrone_app.app import build_px4
+    from flowdrone_app.config.builders import build_px4
     from flowdrone_app.config import load_config
     from flowdrone_app.core.types import PositionSetpoint, VehicleState
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from flowdrone_app.app import build_px4
+from flowdrone_app.config.builders import build_px4
 from flowdrone_app.core.controllers import ResidualController, WindFeedforwardController
 from flowdrone_app.core.frames import quat_from_euler, quat_to_rotmat
 from flowdrone_app.core.observation import LAYOUTS, build_observation
@@ -155,7 +155,8 @@ def test_feedforward_pushes_into_the_wind(cfg):
 def test_every_controller_says_when_px4_refused_the_input(cfg):
     """A NaN in the state: PX4's port refuses it (NaN command -> the safety limits' level hover thrust),
     and each controller says so instead of a misleading policy error."""
-    from flowdrone_app.app import build_controller, command_limits
+    from flowdrone_app.config.builders import command_limits
+    from flowdrone_app.flight_setup import build_controller
     from flowdrone_app.core.safety import limit_command
 
     bad = VehicleState(0.0, np.array([np.nan, 0.0, 1.0]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))

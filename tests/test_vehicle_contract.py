@@ -6,7 +6,7 @@ import asyncio
 import numpy as np
 import pytest
 
-from flowdrone_app.app import build_mission
+from flowdrone_app.flight_setup import build_mission
 from flowdrone_app.backends.factory import BACKENDS, make_vehicle
 from flowdrone_app.core.types import RateThrustCommand
 from flowdrone_app.runtime.clock import VirtualClock
