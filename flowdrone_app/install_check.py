@@ -106,7 +106,7 @@ def _pybullet() -> tuple[str, str]:
 
 
 def _mavsdk() -> tuple[str, str]:
-    importlib.import_module("mavsdk.cmavsdk_loader")  # loads MAVSDK's C library, or raises
+    importlib.import_module("mavsdk")  # the package loads MAVSDK's C library as it is imported, or raises
     return "ok", f"mavsdk {_version('mavsdk')}, its C library loads"
 
 

@@ -120,19 +120,22 @@ class MavsdkVehicle:
     # --- connection -----------------------------------------------------------------------------
     async def __aenter__(self) -> Self:
         try:
-            from mavsdk.asyncio import Configuration, Mavsdk
-            from mavsdk.component_type import ComponentType
+            from mavsdk import ComponentType, Configuration, Mavsdk
         except ImportError as exc:  # pragma: no cover - mavsdk is a dependency
             raise VehicleError(f"the mavsdk package is not installed: {exc}") from exc
         _route_mavsdk_log()
+        # MAVSDK's native API, not its asyncio wrappers: those offer no public way to the native System the
+        # plugins below take, and their own plugins would send setpoints through the executor and stop the
+        # vehicle only from the event loop (the watchdog's thread must do it while the loop is stuck)
         config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
         self._mavsdk = Mavsdk(config)
         try:
-            await self._mavsdk.add_any_connection(self.url)
+            # raises naming MAVSDK's result; the handle goes with the instance (_destroy)
+            await self._blocking(self._mavsdk.add_any_connection_with_handle, self.url)
         except Exception as exc:
             self._destroy()
             raise VehicleError(f"cannot open {self.url}: {exc}") from exc
-        system = await self._mavsdk.first_autopilot(timeout_s=self.link.connect_timeout_s)
+        system = await self._first_autopilot(self.link.connect_timeout_s)
         if system is None:
             self._destroy()
             raise VehicleError(
@@ -144,18 +147,38 @@ class MavsdkVehicle:
         self._start_plugins()
         return self
 
+    async def _first_autopilot(self, timeout_s: float) -> Any:
+        """The first autopilot heard within ``timeout_s`` (MAVSDK's System), else None; waited for on the
+        event loop, so a Ctrl-C cancels it (and the wait in MAVSDK with it)."""
+        loop = asyncio.get_running_loop()
+        found: asyncio.Future[Any] = loop.create_future()
+
+        def settle(system: Any) -> None:
+            if not found.done():
+                found.set_result(system)
+
+        def on_result(system: Any) -> None:  # MAVSDK's thread, once
+            loop.call_soon_threadsafe(settle, system)
+
+        handle = self._mavsdk.first_autopilot_async(timeout_s, on_result)
+        try:
+            return await found
+        finally:
+            self._mavsdk.cancel_first_autopilot(handle)  # releases the handle; no callback after it
+
     def _start_plugins(self) -> None:
         from mavsdk.plugins.action import Action
         from mavsdk.plugins.offboard import Offboard
         from mavsdk.plugins.telemetry import Telemetry
 
-        # one instance of each plugin (MAVSDK's asyncio wrappers would make their own, and offboard's
-        # "setpoint set" is per instance); blocking calls go to the executor through _blocking()
-        # MAVSDK 4.1's asyncio System wraps the native one and has no public accessor for it, while the
-        # plugins take the native System: this one private attribute is the only way to them
-        raw = self._system._system
-        telemetry = Telemetry(raw)
-        self._plugins = {"action": Action(raw), "offboard": Offboard(raw), "telemetry": telemetry}
+        # one instance of each plugin (offboard's "setpoint set" is per instance); blocking calls go to
+        # the executor through _blocking()
+        telemetry = Telemetry(self._system)
+        self._plugins = {
+            "action": Action(self._system),
+            "offboard": Offboard(self._system),
+            "telemetry": telemetry,
+        }
         for name in (
             "position_velocity_ned",
             "attitude_quaternion",
