@@ -1,10 +1,11 @@
 """The campaign file: a TOML description of many flights, validated and expanded into a flight list.
 
 A campaign names a mission, the controllers (or named groups of one controller with their own
-settings), the seeds and, optionally, gust directions, configuration applied to every flight and
-randomized sweeps. :func:`load_campaign` validates the file (any problem raises :class:`ConfigError`
-naming the file, the field and the value) and :meth:`Campaign.expand` turns it into the same ordered
-list of :class:`FlightSpec` every time, each with a stable id such as ``wind-aware_d000_s03``.
+settings), the seeds and, optionally, gust directions, injected faults, named conditions (each a list
+of overrides), configuration applied to every flight and randomized sweeps. :func:`load_campaign`
+validates the file (any problem raises :class:`ConfigError` naming the file, the field and the value)
+and :func:`expand` turns it into the same ordered list of :class:`FlightSpec` every time, each with a
+stable id such as ``wind-aware_d000_s03`` (``wind-aware_d000_cgust-3_s03`` under a condition).
 
 The format is documented in docs/CAMPAIGNS.md and in missions/campaigns/paper.toml.
 """
@@ -25,16 +26,22 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError
 
 from flowdrone_app.config.loader import PROFILES, ConfigError, load_config, parse_override
+from flowdrone_app.core import controllers as _controllers
 from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.config.models import FlowdroneConfig
 
 FORMAT_VERSION = 1
-# the flight controllers and missions ``flowdrone fly`` knows (flowdrone_app.app; not imported here so that
-# reading a campaign file stays light)
-KNOWN_CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward")
+# the flight controllers ``flowdrone fly`` knows: core.controllers.CONTROLLERS where it is defined (one
+# list for the application and the campaigns), else the four it has flown from the start (the
+# application's own modules are not imported here, so that reading a campaign file stays light)
+KNOWN_CONTROLLERS: tuple[str, ...] = tuple(
+    getattr(_controllers, "CONTROLLERS", ("baseline", "wind-unaware", "wind-aware", "wind-feedforward"))
+)
 KNOWN_MISSIONS = ("hover-gust",)
 SWEPT_DIRECTION_KEY = "mission.direction_deg"
 _NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+_CONDITION_NAME = r"^[A-Za-z0-9._-]+$"
+CONDITION_NAME_MAX = 40  # it is part of every flight id and folder name
 _SHORT_SWEEP_KEYS = {"peak_speed_m_s": "mission.peak_speed_m_s", "direction_deg": SWEPT_DIRECTION_KEY}
 
 
@@ -114,6 +121,11 @@ class CampaignSpec(_Strict):
         min_length=1,
         description='injected faults, each flown by every group: "none" or TARGET:TYPE@T:S',
     )
+    conditions: dict[str, list[str]] | None = Field(
+        None,
+        min_length=1,
+        description="named conditions, each a list of overrides; every group flies every condition",
+    )
     config: list[str] = Field(default_factory=list)
     overrides: list[str] = Field(default_factory=list)
     wind_source: Literal["sensor", "truth"] = "sensor"
@@ -147,12 +159,15 @@ class FlightSpec:
     config_sha256: str = ""  # of the resolved configuration: a resumed flight must match it
     faults: tuple[str, ...] = ()  # injected on purpose (``flowdrone fly --inject-fault``)
     fault_label: str = ""  # "fnone", "fmast2-stuck": in the id when the campaign injects faults
+    condition: str = ""  # the [conditions] name ("" without conditions); its overrides are in overrides
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["config_files"] = list(self.config_files)
         out["overrides"] = list(self.overrides)
         out["faults"] = list(self.faults)
+        if not self.condition:  # a flight of a campaign without conditions is recorded as before
+            del out["condition"]
         return out
 
     @classmethod
@@ -178,10 +193,13 @@ class Campaign:
     flights: tuple[FlightSpec, ...]
 
     def as_dict(self) -> dict[str, Any]:
+        spec = self.spec.model_dump(mode="json")
+        if spec.get("conditions") is None:  # a campaign without conditions is recorded as before
+            spec.pop("conditions", None)
         return {
             "format_version": FORMAT_VERSION,
             "source": str(self.source),
-            "spec": self.spec.model_dump(mode="json"),
+            "spec": spec,
         }
 
 
@@ -313,6 +331,7 @@ def _check_semantics(spec: CampaignSpec, source: str) -> None:
         if label in labels:
             _fail(source, f"faults.{i}", text, f"same target and type as {labels[label]!r}: one per campaign")
         labels[label] = text
+    _check_conditions(spec, source)
     overrides = [("overrides", spec.overrides)]
     overrides += [(f"groups.{n}.overrides", g.overrides) for n, g in spec.groups.items()]
     for where, items in overrides:
@@ -321,6 +340,36 @@ def _check_semantics(spec: CampaignSpec, source: str) -> None:
                 parse_override(text)
             except ConfigError as exc:
                 _fail(source, f"{where}.{i}", text, str(exc))
+
+
+def override_key(text: str) -> str:
+    """The dotted field an override sets: ``"sim.drag_scale = 0.7"`` -> ``sim.drag_scale``."""
+    return ".".join(k.strip() for k in text.split("=", 1)[0].split("."))
+
+
+def _check_conditions(spec: CampaignSpec, source: str) -> None:
+    """Names usable in ids and folders (unique even to a case-blind file system), overrides well formed,
+    and none that a later step would silently overwrite (directions_deg, the sweep)."""
+    folded: dict[str, str] = {}
+    for name, items in (spec.conditions or {}).items():
+        if not re.match(_CONDITION_NAME, name):
+            _fail(source, "conditions", name, "a condition name is letters, digits, '.', '_', '-'")
+        if len(name) > CONDITION_NAME_MAX:
+            _fail(source, "conditions", name, f"a condition name is at most {CONDITION_NAME_MAX} characters")
+        if name.lower() in folded:
+            _fail(source, "conditions", name, f"the same name as {folded[name.lower()]!r} but for case")
+        folded[name.lower()] = name
+        for i, text in enumerate(items):
+            where = f"conditions.{name}.{i}"
+            try:
+                parse_override(text)
+            except ConfigError as exc:
+                _fail(source, where, text, str(exc))
+            key = override_key(text)
+            if key == SWEPT_DIRECTION_KEY and spec.directions_deg is not None:
+                _fail(source, where, text, "a condition sets the direction, or directions_deg does: not both")
+            if key in spec.sweep:
+                _fail(source, where, text, f"sweep.{key} is drawn after the condition and would replace it")
 
 
 def load_campaign(path: str | Path) -> Campaign:
@@ -349,8 +398,21 @@ def direction_label(direction_deg: float) -> str:
     return "d" + f"{d:05.1f}".replace(".", "p").replace("-", "m")
 
 
-def flight_id(group: str, dir_label: str, seed: int, fault: str = "") -> str:
-    return f"{group}_{dir_label}_{fault}_s{seed:02d}" if fault else f"{group}_{dir_label}_s{seed:02d}"
+def flight_id(group: str, dir_label: str, seed: int, fault: str = "", condition: str = "") -> str:
+    """``GROUP_dDDD[_fTARGET-TYPE][_cCONDITION]_sSS``: ``wind-aware_d000_cgust-3_s03``."""
+    parts = [group, dir_label, fault, f"c{condition}" if condition else ""]
+    return "_".join(p for p in parts if p) + f"_s{seed:02d}"
+
+
+# the condition in a flight id, for a folder without its flight.json: what precedes "_sSS" is the direction
+# label, or a fault label, unless the campaign has conditions
+_ID_CONDITION = re.compile(r"_(?:drnd|d[m-]?\d+(?:p\d+)?)(?:_f[a-z0-9-]+)?_c([A-Za-z0-9._-]+)_s\d+$")
+
+
+def condition_of_id(flight_id_: str) -> str:
+    """The condition named in a flight id (``""`` when it names none)."""
+    m = _ID_CONDITION.search(flight_id_)
+    return m.group(1) if m else ""
 
 
 def fault_label(text: str) -> str:
@@ -409,10 +471,15 @@ def _group_settings(spec: CampaignSpec, group: str, base: Path) -> tuple[str, tu
 
 
 def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
-    """Every flight, in order: group, then direction, then fault, then seed. Each configuration is
-    validated."""
+    """Every flight, in order: group, direction, fault, condition, seed. Each configuration is validated.
+
+    A flight's overrides, later wins: the campaign's, the group's, the condition's, the direction, the
+    sweep's draws (a condition may set the direction only without directions_deg: _check_conditions).
+    """
     base = source.parent
     directions: list[float | None] = list(spec.directions_deg) if spec.directions_deg is not None else [None]
+    fault_list: list[str | None] = list(spec.faults) if spec.faults is not None else [None]
+    conditions: list[tuple[str, list[str]]] = list((spec.conditions or {"": []}).items())
     flights: list[FlightSpec] = []
     configs: dict[tuple[tuple[str, ...], tuple[str, ...]], FlowdroneConfig] = {}
     for group in spec.controllers:
@@ -421,12 +488,11 @@ def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
         policy = _resolve_file(g.policy, base) if g.policy else None
         if policy is not None and not Path(policy).is_dir():
             _fail(str(source), f"groups.{group}.policy", g.policy, f"no policy directory {policy}")
-        fault_list: list[str | None] = list(spec.faults) if spec.faults is not None else [None]
-        for direction, fault, seed in (
-            (d, f, s) for d in directions for f in fault_list for s in spec.seed_list
+        for direction, fault, (condition, cond_overrides), seed in (
+            (d, f, c, s) for d in directions for f in fault_list for c in conditions for s in spec.seed_list
         ):
             swept = draw_sweep(spec, seed)
-            ov = list(overrides)
+            ov = [*overrides, *cond_overrides]
             if direction is not None:
                 ov.append(f"mission.direction_deg={direction!r}")
             ov += [f"{k}={_toml_value(v)}" for k, v in swept.items()]
@@ -435,13 +501,14 @@ def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
                 try:
                     configs[key] = load_config(files, ov)
                 except ConfigError as exc:
-                    raise ConfigError(f"{source}: group {group!r}, seed {seed}: {exc}") from None
+                    where = f"conditions.{condition}: " if condition else ""
+                    raise ConfigError(f"{source}: {where}group {group!r}, seed {seed}: {exc}") from None
             cfg = configs[key]
             label = "drnd" if SWEPT_DIRECTION_KEY in swept else direction_label(cfg.mission.direction_deg)
             flabel = fault_label(fault) if fault is not None else ""
             flights.append(
                 FlightSpec(
-                    id=flight_id(group, label, seed, flabel),
+                    id=flight_id(group, label, seed, flabel, condition),
                     group=group,
                     controller=controller,
                     mission=spec.mission,
@@ -456,6 +523,7 @@ def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
                     config_sha256=config_sha256(cfg),
                     faults=() if fault in (None, "none") else (str(fault),),
                     fault_label=flabel,
+                    condition=condition,
                 )
             )
     return tuple(flights)
