@@ -53,12 +53,18 @@ def add_campaign_parsers(subparsers: Any) -> None:
     rep.set_defaults(func=cmd_report)
 
 
-def _rich_tables(stats: list[Any]) -> list[Table]:
-    from flowdrone_app.campaign.tables import TABLE_NOTE, tables_by_direction
+def _rich_tables(stats: list[Any], report: Any = None) -> list[Table]:
+    """Table I per condition and direction; first the conditions' summary of ``report`` when it has
+    conditions."""
+    from flowdrone_app.campaign.tables import CONDITION_NOTE, TABLE_NOTE, condition_table, tables_by_direction
 
     out = []
-    for heading, header, rows in tables_by_direction(stats):
-        table = Table(title=heading, caption=TABLE_NOTE)
+    tables = [(t, TABLE_NOTE) for t in tables_by_direction(stats)]
+    summary = condition_table(report.condition_stats, report.conditions) if report is not None else None
+    if summary is not None:
+        tables.insert(0, (summary, CONDITION_NOTE))
+    for (heading, header, rows), note in tables:
+        table = Table(title=heading, caption=note)
         for i, h in enumerate(header):
             table.add_column(h.replace(" (", "\n("), justify="left" if i == 0 else "right")
         for r in rows:
@@ -69,7 +75,7 @@ def _rich_tables(stats: list[Any]) -> list[Table]:
 
 def cmd_campaign(args: argparse.Namespace) -> int:
     from flowdrone_app.campaign.report import build_report
-    from flowdrone_app.campaign.tables import stats_row
+    from flowdrone_app.campaign.tables import stats_rows
     from flowdrone_app.campaign.runner import run_campaign
     from flowdrone_app.config.loader import ConfigError
 
@@ -104,10 +110,12 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     if report is not None:
         out["report"] = {name: str(path) for name, path in report.files.items()}
     if args.json:
-        out["table"] = [stats_row(s) for s in stats or []]
+        out["table"] = stats_rows(stats or [])
+        if report is not None and "conditions" in (summary := report.as_dict()):
+            out["conditions"] = summary["conditions"]
         print(json.dumps(out))
     else:
-        for table in _rich_tables(stats or []):
+        for table in _rich_tables(stats or [], report):
             console.print(table)
         console.print(
             f"{run.campaign.spec.name}: {out['done']}/{out['total']} flights done "
@@ -133,7 +141,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report.as_dict()))
         return 0
-    for table in _rich_tables(report.stats):
+    for table in _rich_tables(report.stats, report):
         console.print(table)
     for p in report.problems:
         console.print(f"[yellow]skipped or noted:[/yellow] {p.name}: {p.why}")

@@ -1,5 +1,6 @@
-"""``report.html``: one self-contained page of a campaign report: Table I, the figures (embedded as
-PNG data), the settings, what was skipped or failed, and every flight with a link to its log.
+"""``report.html``: one self-contained page of a campaign report: the conditions' summary (when the
+campaign has conditions), Table I, the figures (embedded as PNG data), the settings, what was skipped or
+failed, and every flight with a link to its log.
 
 Imports the report's values (``summary``, ``results``) and the tables of ``tables``; reads only the
 figures it embeds.
@@ -16,7 +17,13 @@ from typing import Any
 
 from flowdrone_app.campaign.results import FlightData
 from flowdrone_app.campaign.summary import Report
-from flowdrone_app.campaign.tables import TABLE_NOTE, tables_by_direction
+from flowdrone_app.campaign.tables import (
+    CONDITION_NOTE,
+    CONDITION_TABLE_TITLE,
+    TABLE_NOTE,
+    condition_table,
+    tables_by_direction,
+)
 
 _CSS = """
 body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
@@ -62,11 +69,12 @@ def _img(path: Path) -> str:
     return f'<p><img alt="{html.escape(path.name)}" src="data:image/png;base64,{data}"></p>'
 
 
-def _flight_rows(flights: Sequence[FlightData]) -> list[list[str]]:
+def _flight_rows(flights: Sequence[FlightData], with_condition: bool = False) -> list[list[str]]:
     return [
         [
             f.id,
             f.group,
+            *([f.condition] if with_condition else []),
             str(f.seed),
             f"{f.direction_deg:g}",
             f"{f.metrics.max_error_m:.3f}",
@@ -87,9 +95,13 @@ def write_html(report: Report, figures: dict[str, Path], path: Path) -> Path:
         f"<style>{_CSS}</style></head><body><h1>Campaign {name}</h1>",
         "<p class='small'>Rebuilt from the flight logs in "
         f"<code>{html.escape(str(report.out_dir))}</code>.</p>",
-        "<h2>Table I</h2>",
-        f"<p class='small'>{html.escape(TABLE_NOTE)}</p>",
     ]
+    summary = condition_table(report.condition_stats, report.conditions)
+    if summary is not None:
+        parts.append(f"<h2>{html.escape(CONDITION_TABLE_TITLE)}</h2>")
+        parts.append(f"<p class='small'>{html.escape(CONDITION_NOTE)}</p>")
+        parts.append(_html_table(summary.header, summary.rows))
+    parts += ["<h2>Table I</h2>", f"<p class='small'>{html.escape(TABLE_NOTE)}</p>"]
     for table in tables_by_direction(report.stats):
         parts.append(f"<h3>{html.escape(table.heading)}</h3>{_html_table(table.header, table.rows)}")
     parts.append("<h2>Figures</h2>")
@@ -99,9 +111,11 @@ def write_html(report: Report, figures: dict[str, Path], path: Path) -> Path:
         probs = [(p.name, p.why) for p in report.problems]
         probs += [(f"flights/{f.get('id')}", f"failed: {f.get('error')}") for f in report.failed]
         parts.append("<h2>Skipped or failed</h2>" + _html_table(["log", "why"], probs))
+    with_condition = any(f.condition for f in report.flights)
     header = [
         "flight",
         "group",
+        *(["condition"] if with_condition else []),
         "seed",
         "direction (deg)",
         "max error (m)",
@@ -110,7 +124,7 @@ def write_html(report: Report, figures: dict[str, Path], path: Path) -> Path:
         "swept",
         "log",
     ]
-    parts.append("<h2>Flights</h2>" + _html_table(header, _flight_rows(report.flights)))
+    parts.append("<h2>Flights</h2>" + _html_table(header, _flight_rows(report.flights, with_condition)))
     parts.append("</body></html>\n")
     path.write_text("".join(parts), encoding="utf-8")
     return path

@@ -1,8 +1,9 @@
 """The figures of a campaign report (PNG, matplotlib with the Agg backend, imported only when one is
-drawn): the X-Y path of every flight, one panel per group (``xy_trajectories[_dNNN].png``); the mean
-position along the gust axis per group with a +-1 std band, the flights aligned at their gust onset
-(``mean_gust_axis.png``); the raw and filtered wind estimate of the representative flight
-(``wind_estimate.png``).
+drawn): the X-Y path of every flight, one panel per group, one figure per condition and direction
+(``xy_trajectories[_cCOND][_dNNN].png``); the mean position along the gust axis per group with a +-1 std
+band, the flights aligned at their gust onset, one panel per condition and direction
+(``mean_gust_axis.png``); the raw and filtered wind estimate of the representative flight of the first
+condition (``wind_estimate.png``).
 
 Imports the flight values of ``results`` and the statistics of ``statistics``; writes only its PNGs.
 """
@@ -53,14 +54,26 @@ def plot_xy(flights: Sequence[FlightData], groups: Sequence[str], path: Path, ti
 
 
 def plot_mean_gust_axis(
-    flights: Sequence[FlightData], groups: Sequence[str], directions: Sequence[str], path: Path
+    flights: Sequence[FlightData],
+    groups: Sequence[str],
+    directions: Sequence[str],
+    path: Path,
+    conditions: Sequence[str] = ("",),
 ) -> Path:
-    """Mean along-gust-axis position per group with a +-1 std band, flights aligned at gust onset."""
+    """Mean along-gust-axis position per group with a +-1 std band, flights aligned at gust onset; one
+    panel per condition and direction (``directions``: those to draw of each condition that flew them)."""
     plt = _pyplot()
-    fig, axes = plt.subplots(len(directions), 1, figsize=(9, 3.8 * len(directions)), squeeze=False)
-    for ax, label in zip(axes[:, 0], directions, strict=True):
+    panels = [
+        (condition, label)
+        for condition in conditions
+        for label in directions
+        if any(f.condition == condition and f.direction_label == label for f in flights)
+    ]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 3.8 * len(panels)), squeeze=False)
+    for ax, (condition, label) in zip(axes[:, 0], panels, strict=True):
+        in_panel = [f for f in flights if f.condition == condition and f.direction_label == label]
         for group in groups:
-            members = [f for f in flights if f.group == group and f.direction_label == label]
+            members = [f for f in in_panel if f.group == group]
             if not members:
                 continue
             curve = aligned_mean(members)
@@ -77,8 +90,9 @@ def plot_mean_gust_axis(
         ax.axhline(0.0, color="k", lw=0.6)
         axis_name = "X" if label == "d000" else "along-gust"
         ax.set_ylabel(f"{axis_name} error from setpoint [m]")
-        deg = next(f.direction_deg for f in flights if f.direction_label == label)
-        ax.set_title("gust direction swept" if label == "drnd" else f"gust toward {deg:g} deg from +X")
+        deg = in_panel[0].direction_deg
+        title = "gust direction swept" if label == "drnd" else f"gust toward {deg:g} deg from +X"
+        ax.set_title(f"condition {condition}: {title}" if condition else title)
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("time from gust onset [s]")
@@ -113,20 +127,31 @@ def plot_wind(flight: FlightData, path: Path) -> Path:
     return path
 
 
-def write_figures(flights: Sequence[FlightData], groups: Sequence[str], report_dir: Path) -> dict[str, Path]:
-    """Every figure of the report into ``report_dir``, by file name, in the order the page shows them."""
+def write_figures(
+    flights: Sequence[FlightData],
+    groups: Sequence[str],
+    report_dir: Path,
+    conditions: Sequence[str] = ("",),
+) -> dict[str, Path]:
+    """Every figure of the report into ``report_dir``, by file name, in the order the page shows them;
+    ``conditions`` in their order (``("",)`` for a campaign without conditions)."""
     directions = direction_order(flights)
     out: dict[str, Path] = {}
-    for label in directions:
-        name = "xy_trajectories.png" if len(directions) == 1 else f"xy_trajectories_{label}.png"
-        members = [f for f in flights if f.direction_label == label]
-        title = "X-Y trajectories" + ("" if len(directions) == 1 else f", {label}")
-        present = [g for g in groups if any(f.group == g for f in members)]
-        out[name] = plot_xy(members, present, report_dir / name, title)
+    for condition in conditions:
+        in_condition = [f for f in flights if f.condition == condition]
+        labels = direction_order(in_condition)
+        for label in labels:
+            stem = f"xy_trajectories_c{condition}" if condition else "xy_trajectories"
+            name = f"{stem}.png" if len(labels) == 1 else f"{stem}_{label}.png"
+            title = f"X-Y trajectories, condition {condition}" if condition else "X-Y trajectories"
+            title += "" if len(labels) == 1 else f", {label}"
+            members = [f for f in in_condition if f.direction_label == label]
+            present = [g for g in groups if any(f.group == g for f in members)]
+            out[name] = plot_xy(members, present, report_dir / name, title)
     out["mean_gust_axis.png"] = plot_mean_gust_axis(
-        flights, groups, directions, report_dir / "mean_gust_axis.png"
+        flights, groups, directions, report_dir / "mean_gust_axis.png", conditions
     )
-    rep = representative_flight(flights)
+    rep = representative_flight([f for f in flights if f.condition == conditions[0]] or flights)
     if rep is not None:
         out["wind_estimate.png"] = plot_wind(rep, report_dir / "wind_estimate.png")
     return out

@@ -5,10 +5,10 @@ For each flight: the outcome (``ok``; ``left the envelope``; ``ended by the enve
 when the vehicle left offboard for its own failsafe; ``crashed`` when the app itself failed), the ticks
 from the fault's start to the first fallback, whether every tick with an invalid wind estimate was flown
 by a fallback (the fallback on the tick of detection), the maximum error along the gust and its change
-against the same flight (group, direction, seed) without the fault, and the data kept (complete log rows
-against the ticks flown, and whether logging was lost). Per cell the seeds are summarized; the goal is
-no crash, no flyaway, fallback on detection, and a maximum error no worse than the baseline's unfaulted
-flight plus 0.2 m.
+against the same flight (group, condition, direction, seed) without the fault, and the data kept
+(complete log rows against the ticks flown, and whether logging was lost). Per cell the seeds are
+summarized; the goal is no crash, no flyaway, fallback on detection, and a maximum error no worse than
+the baseline's unfaulted flight (of the same condition) plus 0.2 m.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ class FaultFlight:
     direction: str
     fault_label: str
     fault: str  # "" for the unfaulted flight
+    condition: str  # "" without [conditions]
     outcome: str
     crashed: bool
     flyaway: bool
@@ -141,6 +142,7 @@ def _flight(out_dir: Path, spec: dict[str, Any]) -> FaultFlight:
         direction=str(spec.get("direction_label", "")),
         fault_label=str(spec.get("fault_label") or "fnone"),
         fault=fault.text if fault else "",
+        condition=str(spec.get("condition") or ""),
         outcome=outcome,
         crashed=crashed,
         flyaway=data["flyaway"],
@@ -168,15 +170,22 @@ def _cell(values: list[float]) -> str:
 
 
 def reliability_table(flights: list[FaultFlight]) -> tuple[list[str], list[list[str]]]:
-    """One row per (fault, group): the columns of docs/RELIABILITY.md."""
-    unfaulted = {(f.group, f.direction, f.seed): f.max_error_m for f in flights if f.fault_label == "fnone"}
+    """One row per (fault, group), and condition when the campaign has conditions (a column after the
+    fault's): the columns of docs/RELIABILITY.md."""
+    unfaulted = {
+        (f.group, f.condition, f.direction, f.seed): f.max_error_m
+        for f in flights
+        if f.fault_label == "fnone"
+    }
     base = {
-        (f.direction, f.seed): f.max_error_m
+        (f.condition, f.direction, f.seed): f.max_error_m
         for f in flights
         if f.fault_label == "fnone" and f.controller == "baseline" and f.group == "baseline"
     }
+    with_condition = any(f.condition for f in flights)
     header = [
         "fault",
+        *(["condition"] if with_condition else []),
         "controller",
         "flights",
         "outcomes",
@@ -190,22 +199,23 @@ def reliability_table(flights: list[FaultFlight]) -> tuple[list[str], list[list[
         "goal",
     ]
     rows = []
-    cells: dict[tuple[str, str], list[FaultFlight]] = {}
+    cells: dict[tuple[str, str, str], list[FaultFlight]] = {}
     for f in flights:
-        cells.setdefault((f.fault or "none", f.group), []).append(f)
-    for (fault, group), members in cells.items():
+        cells.setdefault((f.fault or "none", f.condition, f.group), []).append(f)
+    for (fault, condition, group), members in cells.items():
         outcomes: dict[str, int] = {}
         for m in members:
             outcomes[m.outcome] = outcomes.get(m.outcome, 0) + 1
         ttf = [m.ticks_to_fallback for m in members if m.ticks_to_fallback is not None]
         fod = [m.fallback_on_detection for m in members if m.fallback_on_detection is not None]
         deltas = [
-            m.max_error_m - unfaulted.get((m.group, m.direction, m.seed), float("nan")) for m in members
+            m.max_error_m - unfaulted.get((m.group, m.condition, m.direction, m.seed), float("nan"))
+            for m in members
         ]
         kept = sum(m.rows for m in members)
         ticks = sum(m.ticks or m.rows for m in members)
         lost = any(m.logging_lost for m in members)
-        bounds = [base.get((m.direction, m.seed), float("nan")) + GOAL_MARGIN_M for m in members]
+        bounds = [base.get((m.condition, m.direction, m.seed), float("nan")) + GOAL_MARGIN_M for m in members]
         met = all(
             not m.crashed
             and not m.flyaway
@@ -222,6 +232,7 @@ def reliability_table(flights: list[FaultFlight]) -> tuple[list[str], list[list[
         rows.append(
             [
                 fault,
+                *([condition] if with_condition else []),
                 group,
                 str(len(members)),
                 ", ".join(f"{k} x{v}" for k, v in outcomes.items()),

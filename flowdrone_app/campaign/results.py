@@ -20,7 +20,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from flowdrone_app.campaign import logs
-from flowdrone_app.campaign.spec import direction_label
+from flowdrone_app.campaign.spec import condition_of_id, direction_label
 from flowdrone_app.core.metrics import AxisMetrics, axis_metrics
 from flowdrone_app.runtime.flight_log import read_log
 
@@ -51,6 +51,7 @@ class FlightData:
     metrics: AxisMetrics
     mission: dict[str, Any]
     sweep: dict[str, Any] = field(default_factory=dict)
+    condition: str = ""  # the campaign's [conditions] name; "" without conditions
 
     def along_axis_error_m(self) -> np.ndarray:
         return self.pos_enu_m @ self.axis_enu - float(self.setpoint_enu_m @ self.axis_enu)
@@ -111,7 +112,8 @@ def _columns(cols: dict[str, list[float]], prefix: str, unit: str) -> np.ndarray
 
 
 def _identity(flight_dir: Path, meta: dict[str, Any]) -> dict[str, Any]:
-    """Group, controller, seed, direction: from flight.json, else from the log's own sidecar."""
+    """Group, controller, seed, direction, condition: from flight.json, else from the log's own sidecar
+    (and the condition from the folder's name)."""
     rec = logs.read_json(flight_dir / logs.FLIGHT_JSON)
     mission = meta.get("config", {}).get("mission", {})
     direction = float(mission.get("direction_deg", 0.0))
@@ -123,6 +125,7 @@ def _identity(flight_dir: Path, meta: dict[str, Any]) -> dict[str, Any]:
             "seed": int(rec.get("seed", meta.get("seed", 0))),
             "direction_label": str(rec.get("direction_label", direction_label(direction))),
             "sweep": dict(rec.get("sweep") or {}),
+            "condition": str(rec.get("condition") or ""),
         }
     controller = str(meta.get("controller", "unknown"))
     return {
@@ -132,6 +135,7 @@ def _identity(flight_dir: Path, meta: dict[str, Any]) -> dict[str, Any]:
         "seed": int(meta.get("seed", 0)),
         "direction_label": direction_label(direction),
         "sweep": {},
+        "condition": condition_of_id(flight_dir.name),
     }
 
 

@@ -1,6 +1,7 @@
-"""Statistics across a campaign's flights: the groups and their order, mean and sample std of each
-metric per group and gust direction (:class:`GroupStats`), the paper's hardware Table I to set beside
-them, the gust-aligned mean trajectory, and the representative flight.
+"""Statistics across a campaign's flights: the groups, conditions and their order, mean and sample std of
+each metric per condition, gust direction and group (:class:`GroupStats`), per condition and group across
+its directions with the divergences from the baseline (:class:`ConditionStats`), the paper's hardware
+Table I to set beside them, the gust-aligned mean trajectory, and the representative flight.
 
 Imports numpy and the flight values of ``results``; reads and writes nothing.
 """
@@ -51,6 +52,7 @@ class GroupStats:
     flights: int
     mean: dict[str, float]
     std: dict[str, float]
+    condition: str = ""  # "" in a campaign without conditions
 
     @property
     def paper(self) -> dict[str, MeanStd] | None:
@@ -75,6 +77,18 @@ def group_order(flights: Sequence[FlightData], campaign: dict[str, Any] | None) 
     return known + rest
 
 
+def condition_order(flights: Sequence[FlightData], campaign: dict[str, Any] | None) -> list[str]:
+    """The conditions present (``[""]`` without conditions): the campaign file's order, then by name."""
+    listed = list(((campaign or {}).get("spec") or {}).get("conditions") or {})
+    seen = {f.condition for f in flights}
+    return [c for c in listed if c in seen] + sorted(seen - set(listed))
+
+
+def is_baseline(group: str, controller: str) -> bool:
+    """The group the others are measured against: the plain PX4 baseline, by its own name."""
+    return group == "baseline" and controller == "baseline"
+
+
 def direction_order(flights: Sequence[FlightData]) -> list[str]:
     """The direction labels present, by direction; a swept direction last."""
     labels = {f.direction_label: f.direction_deg for f in flights}
@@ -86,23 +100,102 @@ def _std(values: Sequence[float]) -> float:
 
 
 def group_stats(flights: Sequence[FlightData], campaign: dict[str, Any] | None = None) -> list[GroupStats]:
-    """Mean and sample std of each metric, per direction (sorted) and group (the campaign's order)."""
+    """Mean and sample std of each metric, per condition (the campaign's order), direction (sorted) and
+    group (the campaign's order)."""
     out = []
-    for label in direction_order(flights):
-        for group in group_order(flights, campaign):
-            members = [f for f in flights if f.group == group and f.direction_label == label]
+    groups = group_order(flights, campaign)
+    for condition in condition_order(flights, campaign):
+        in_condition = [f for f in flights if f.condition == condition]
+        for label in direction_order(in_condition):
+            for group in groups:
+                members = [f for f in in_condition if f.group == group and f.direction_label == label]
+                if not members:
+                    continue
+                values = {m: [getattr(f.metrics, m) for f in members] for m in METRICS}
+                out.append(
+                    GroupStats(
+                        group=group,
+                        controller=members[0].controller,
+                        direction_label=label,
+                        direction_deg=None if label == "drnd" else members[0].direction_deg,
+                        flights=len(members),
+                        mean={m: float(np.mean(v)) for m, v in values.items()},
+                        std={m: _std(v) for m, v in values.items()},
+                        condition=condition,
+                    )
+                )
+    return out
+
+
+@dataclass
+class ConditionStats:
+    """One group under one condition, over all its flights (every direction of the condition)."""
+
+    condition: str
+    group: str
+    controller: str
+    directions: list[str]  # the direction labels flown
+    values: dict[str, list[float]]  # metric -> one value per flight
+    vs_baseline_pct: float | None  # mean max error against the baseline's, in %; None without a baseline
+    divergences: int | None  # flights whose max error exceeds the baseline's same-seed flight's
+    paired: int  # flights that had a baseline flight of the same seed (and direction) to compare with
+
+    @property
+    def flights(self) -> int:
+        return len(self.values[METRICS[0]])
+
+    def mean(self, metric: str) -> float:
+        return float(np.mean(self.values[metric]))
+
+    def std(self, metric: str) -> float:
+        return _std(self.values[metric])
+
+
+def condition_stats(
+    flights: Sequence[FlightData], campaign: dict[str, Any] | None = None
+) -> list[ConditionStats]:
+    """Per condition (the campaign's order) and group (the campaign's order): each metric over the
+    condition's flights, the mean max error against the baseline's in %, and the divergences: the flights
+    whose max error exceeds that of the baseline's flight with the same seed and direction.
+
+    Empty for a campaign without conditions."""
+    conditions = condition_order(flights, campaign)
+    if conditions == [""]:
+        return []
+    out = []
+    groups = group_order(flights, campaign)
+    for condition in conditions:
+        in_condition = [f for f in flights if f.condition == condition]
+        base = {
+            (f.direction_label, f.seed): f.metrics.max_error_m
+            for f in in_condition
+            if is_baseline(f.group, f.controller)
+        }
+        base_mean = float(np.mean(list(base.values()))) if base else None
+        for group in groups:
+            members = [f for f in in_condition if f.group == group]
             if not members:
                 continue
-            values = {m: [getattr(f.metrics, m) for f in members] for m in METRICS}
+            controller = members[0].controller
+            mean_max = float(np.mean([f.metrics.max_error_m for f in members]))
+            pairs = [
+                (f.metrics.max_error_m, base[(f.direction_label, f.seed)])
+                for f in members
+                if (f.direction_label, f.seed) in base
+            ]
+            own = is_baseline(group, controller)
             out.append(
-                GroupStats(
+                ConditionStats(
+                    condition=condition,
                     group=group,
-                    controller=members[0].controller,
-                    direction_label=label,
-                    direction_deg=None if label == "drnd" else members[0].direction_deg,
-                    flights=len(members),
-                    mean={m: float(np.mean(v)) for m, v in values.items()},
-                    std={m: _std(v) for m, v in values.items()},
+                    controller=controller,
+                    directions=direction_order(members),
+                    values={m: [float(getattr(f.metrics, m)) for f in members] for m in METRICS},
+                    vs_baseline_pct=(
+                        100 * (mean_max / base_mean - 1) if base_mean is not None and base_mean > 0 else None
+                    ),
+                    divergences=None if own or not base else sum(e > b for e, b in pairs),
+                    paired=0 if own else len(pairs),
                 )
             )
     return out

@@ -1,5 +1,6 @@
-"""What a campaign's report says, as values (:class:`Report`): its flights, the statistics per group,
-what was skipped and which flights failed, computed from the campaign folder by :func:`compute`.
+"""What a campaign's report says, as values (:class:`Report`): its flights, the statistics per group (and
+per condition), what was skipped and which flights failed, computed from the campaign folder by
+:func:`compute`.
 
 Imports ``results`` (the reading), ``statistics`` and ``tables`` (the rows of ``report.json``); writes
 nothing: ``report`` writes the folder.
@@ -13,8 +14,8 @@ from typing import Any
 
 from flowdrone_app.campaign import logs
 from flowdrone_app.campaign.results import FlightData, Problem, load_flights, read_campaign_json
-from flowdrone_app.campaign.statistics import GroupStats, group_stats
-from flowdrone_app.campaign.tables import stats_row
+from flowdrone_app.campaign.statistics import ConditionStats, GroupStats, condition_stats, group_stats
+from flowdrone_app.campaign.tables import condition_rows, stats_rows
 from flowdrone_app.config.loader import ConfigError
 
 
@@ -28,21 +29,30 @@ class Report:
     failed: list[dict[str, Any]]
     campaign: dict[str, Any] | None
     files: dict[str, str] = field(default_factory=dict)  # file name -> path, once written
+    condition_stats: list[ConditionStats] = field(default_factory=list)  # [] without conditions
 
     @property
     def name(self) -> str:
         """The campaign's name (its spec's, else the folder's)."""
         return str(((self.campaign or {}).get("spec") or {}).get("name", self.out_dir.name))
 
+    @property
+    def conditions(self) -> dict[str, list[str]]:
+        """The campaign's conditions and their overrides, from campaign.json ({} when it has none)."""
+        return dict(((self.campaign or {}).get("spec") or {}).get("conditions") or {})
+
     def as_dict(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "dir": str(self.out_dir),
             "files": self.files,
             "flights": len(self.flights),
-            "table": [stats_row(s) for s in self.stats],
-            "skipped": [{"name": p.name, "why": p.why} for p in self.problems],
-            "failed": self.failed,
+            "table": stats_rows(self.stats),
         }
+        if self.condition_stats:
+            out["conditions"] = condition_rows(self.condition_stats, self.conditions)
+        out["skipped"] = [{"name": p.name, "why": p.why} for p in self.problems]
+        out["failed"] = self.failed
+        return out
 
 
 def compute(out_dir: str | Path) -> Report:
@@ -67,4 +77,5 @@ def compute(out_dir: str | Path) -> Report:
         problems=problems,
         failed=failed,
         campaign=campaign,
+        condition_stats=condition_stats(flights, campaign),
     )

@@ -1,19 +1,20 @@
-"""Table I of a campaign as text: one table per gust direction (:func:`tables_by_direction`, which the
-markdown, the HTML page and the terminal share), ``table.md``, and the flat rows of ``table.csv`` and
-``report.json`` (:func:`stats_row`).
+"""Table I of a campaign as text: one table per condition and gust direction (:func:`tables_by_direction`,
+which the markdown, the HTML page and the terminal share), the conditions' summary table
+(:func:`condition_table`), ``table.md``, and the flat rows of ``table.csv`` and ``report.json``
+(:func:`stats_rows`, :func:`condition_rows`).
 
-Imports the group statistics of ``statistics`` (and the metric names of ``results``); no figures.
+Imports the statistics of ``statistics`` (and the metric names of ``results``); no figures.
 """
 
 from __future__ import annotations
 
 import csv
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 from flowdrone_app.campaign.results import METRICS
-from flowdrone_app.campaign.statistics import PAPER_TABLE_I, GroupStats
+from flowdrone_app.campaign.statistics import PAPER_TABLE_I, ConditionStats, GroupStats, is_baseline
 
 METRIC_LABELS = {"max_error_m": "max error (m)", "mse_m2": "MSE (m²)", "range_m": "range (m)"}
 TABLE_NOTE = (
@@ -21,21 +22,31 @@ TABLE_NOTE = (
     "from the positions in each flight log; bold: the best simulated value of the row. 'paper, hardware': "
     "the paper's Table I (10 hardware flights per controller)."
 )
+CONDITION_TABLE_TITLE = "condition x controller: mean max error (std)"
+CONDITION_NOTE = (
+    "Mean (sample std) of the max error along the gust axis (m) over each group's flights under each "
+    "condition (all its directions); bold: the lowest of the row. 'vs baseline': the change of the mean "
+    "max error against the baseline's under the same condition, and in parentheses the flights whose max "
+    "error exceeds that of the baseline's flight with the same seed and direction, of those compared."
+)
 
 
 class DirectionTable(NamedTuple):
-    """One gust direction's Table I: a heading, the column headers and the rows of cells (the best
-    simulated value of a row in ``**bold**``)."""
+    """One gust direction's (of one condition's) Table I, or the conditions' summary: a heading, the
+    column headers and the rows of cells (the best simulated value of a row in ``**bold**``)."""
 
     heading: str
     header: list[str]
     rows: list[list[str]]
 
 
-def stats_row(s: GroupStats) -> dict[str, Any]:
+def stats_row(s: GroupStats, condition: bool | None = None) -> dict[str, Any]:
     """One group's numbers as a flat row (``table.csv``, ``report.json``); the paper's cells blank for a
-    group it has no numbers for."""
-    row: dict[str, Any] = {
+    group it has no numbers for. A ``condition`` column first when ``condition`` (default: when the row
+    has one)."""
+    with_condition = bool(s.condition) if condition is None else condition
+    row: dict[str, Any] = {"condition": s.condition} if with_condition else {}
+    row |= {
         "direction": s.direction_label,
         "direction_deg": "swept" if s.direction_deg is None else f"{s.direction_deg:g}",
         "group": s.group,
@@ -52,15 +63,24 @@ def stats_row(s: GroupStats) -> dict[str, Any]:
     return row
 
 
+def stats_rows(stats: Sequence[GroupStats]) -> list[dict[str, Any]]:
+    """Every group's row; all with a ``condition`` column when any has a condition."""
+    with_condition = any(s.condition for s in stats)
+    return [stats_row(s, with_condition) for s in stats]
+
+
 def _direction_title(label: str, stats: Sequence[GroupStats]) -> str:
     if label == "drnd":
-        return "gust direction swept"
-    deg = next(s.direction_deg for s in stats if s.direction_label == label)
-    return f"gust toward {deg:g} deg from +X ({label})"
+        title = "gust direction swept"
+    else:
+        deg = next(s.direction_deg for s in stats if s.direction_label == label)
+        title = f"gust toward {deg:g} deg from +X ({label})"
+    condition = stats[0].condition if stats else ""
+    return f"condition {condition}: {title}" if condition else title
 
 
 def _vs_baseline(stats: Sequence[GroupStats], s: GroupStats) -> str:
-    base = next((b for b in stats if b.controller == "baseline" and b.group == "baseline"), None)
+    base = next((b for b in stats if is_baseline(b.group, b.controller)), None)
     if base is None or base.mean["max_error_m"] <= 0:
         return ""
     return f"{100 * (s.mean['max_error_m'] / base.mean['max_error_m'] - 1):+.0f} %"
@@ -95,27 +115,114 @@ def _table_cells(stats: Sequence[GroupStats]) -> tuple[list[str], list[list[str]
 
 
 def tables_by_direction(stats: Sequence[GroupStats]) -> list[DirectionTable]:
-    """One table per gust direction, in the order of ``stats``."""
+    """One table per condition and gust direction, in the order of ``stats``."""
     out = []
-    for label in dict.fromkeys(s.direction_label for s in stats):
-        members = [s for s in stats if s.direction_label == label]
+    for key in dict.fromkeys((s.condition, s.direction_label) for s in stats):
+        members = [s for s in stats if (s.condition, s.direction_label) == key]
         header, rows = _table_cells(members)
-        out.append(DirectionTable(_direction_title(label, stats), header, rows))
+        out.append(DirectionTable(_direction_title(key[1], members), header, rows))
     return out
 
 
-def table_markdown(stats: Sequence[GroupStats], title: str = "") -> str:
-    parts = [f"# {title}\n\n" if title else "", TABLE_NOTE + "\n"]
-    for table in tables_by_direction(stats):
-        header = table.header
-        parts.append(f"\n## {table.heading}\n\n| " + " | ".join(header) + " |\n|" + " --- |" * len(header))
-        parts.extend("\n| " + " | ".join(r) + " |" for r in table.rows)
+def _pct(value: float | None) -> str:
+    return "" if value is None else f"{value:+.0f} %"
+
+
+def condition_table(
+    cstats: Sequence[ConditionStats], conditions: Mapping[str, Sequence[str]] | None = None
+) -> DirectionTable | None:
+    """The summary: one row per condition, each group's mean (std) max error (the lowest in bold), then
+    each other group's change against the baseline. ``conditions``: the overrides of each, to show them.
+    None for a campaign without conditions."""
+    if not cstats:
+        return None
+    groups = list(dict.fromkeys(c.group for c in cstats))
+    has_base = any(is_baseline(c.group, c.controller) for c in cstats)
+    compared = [g for g in groups if g != "baseline"] if has_base else []
+    header = ["condition", "overrides", *groups, *(f"{g} vs baseline" for g in compared)]
+    rows = []
+    for condition in dict.fromkeys(c.condition for c in cstats):
+        cells = {c.group: c for c in cstats if c.condition == condition}
+        best = min(c.mean("max_error_m") for c in cells.values())
+        row = [condition, "; ".join((conditions or {}).get(condition, [])) or "(none)"]
+        for g in groups:
+            c = cells.get(g)
+            if c is None:
+                row.append("")
+                continue
+            text = f"{c.mean('max_error_m'):.3f} ({c.std('max_error_m'):.3f})"
+            row.append(f"**{text}**" if len(cells) > 1 and c.mean("max_error_m") == best else text)
+        for g in compared:
+            c = cells.get(g)
+            if c is None or c.vs_baseline_pct is None:
+                row.append("")
+                continue
+            worse = f" ({c.divergences}/{c.paired} worse)" if c.divergences is not None and c.paired else ""
+            row.append(_pct(c.vs_baseline_pct) + worse)
+        rows.append(row)
+    return DirectionTable(CONDITION_TABLE_TITLE, header, rows)
+
+
+def condition_rows(
+    cstats: Sequence[ConditionStats], conditions: Mapping[str, Sequence[str]] | None = None
+) -> list[dict[str, Any]]:
+    """``report.json``'s ``conditions``: per condition (the file's order), its overrides and directions and
+    per group each metric's mean, sample std and n, the max error against the baseline's (%) and the
+    divergences (flights worse than the baseline's same-seed flight; None for the baseline itself)."""
+    out: list[dict[str, Any]] = []
+    for condition in dict.fromkeys(c.condition for c in cstats):
+        members = [c for c in cstats if c.condition == condition]
+        groups = []
+        for c in members:
+            entry: dict[str, Any] = {"group": c.group, "controller": c.controller, "flights": c.flights}
+            for m in METRICS:
+                entry[m] = {"mean": round(c.mean(m), 6), "std": round(c.std(m), 6), "n": c.flights}
+            pct = c.vs_baseline_pct
+            entry["max_error_vs_baseline_pct"] = None if pct is None else round(pct, 3)
+            entry["divergences"] = c.divergences
+            entry["paired"] = c.paired
+            groups.append(entry)
+        out.append(
+            {
+                "condition": condition,
+                "overrides": list((conditions or {}).get(condition, [])),
+                "directions": list(dict.fromkeys(d for c in members for d in c.directions)),
+                "groups": groups,
+            }
+        )
+    return out
+
+
+def _markdown_table(table: DirectionTable) -> list[str]:
+    header = table.header
+    parts = [f"\n## {table.heading}\n\n| " + " | ".join(header) + " |\n|" + " --- |" * len(header)]
+    parts.extend("\n| " + " | ".join(r) + " |" for r in table.rows)
+    parts.append("\n")
+    return parts
+
+
+def table_markdown(
+    stats: Sequence[GroupStats],
+    title: str = "",
+    cstats: Sequence[ConditionStats] = (),
+    conditions: Mapping[str, Sequence[str]] | None = None,
+) -> str:
+    """``table.md``: the conditions' summary first (when there are conditions), then Table I per
+    condition and direction."""
+    parts = [f"# {title}\n\n" if title else ""]
+    summary = condition_table(cstats, conditions)
+    if summary is not None:
+        parts.append(CONDITION_NOTE + "\n")
+        parts.extend(_markdown_table(summary))
         parts.append("\n")
+    parts.append(TABLE_NOTE + "\n")
+    for table in tables_by_direction(stats):
+        parts.extend(_markdown_table(table))
     return "".join(parts)
 
 
 def write_table_csv(stats: Sequence[GroupStats], path: Path) -> None:
-    rows = [stats_row(s) for s in stats]
+    rows = stats_rows(stats)
     with path.open("w", encoding="utf-8", newline="") as fh:
         if not rows:
             return
