@@ -344,7 +344,7 @@ def test_record_train_evaluate_reaches_the_papers_accuracy_on_held_out_stations(
     assert result["n_samples"] == 1440 and result["in_range_fraction"] == 1.0
     assert result["meets_paper_targets"], result["network"]
     net = result["network"]
-    assert net["angle_mean_deg"] < 1.0 and net["speed_mean_m_s"] < 0.05  # measured 0.66 deg, 0.027 m/s
+    assert net["angle_mean_deg"] < 1.0 and net["speed_mean_m_s"] < 0.05  # measured 0.70 deg, 0.025 m/s
     print(f"recorded the 720-station training sweep in {record_s:.1f} s")
 
 
