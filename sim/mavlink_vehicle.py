@@ -19,7 +19,9 @@ Parts, each in its own module:
   and failsafe;
 * :mod:`sim.mavlink_protocol`: the MAVLink conversation (commands and ACKs, setpoints, parameters);
 * :mod:`sim.mavlink_telemetry`: the streams; :mod:`sim.mavlink_params`: the parameters;
-* :mod:`sim.mavlink_link`: the UDP links; :mod:`sim.mavlink_mast`: the MAST side channel
+* :mod:`sim.mavlink_link`: the UDP links, bound to ``--bind`` (loopback unless asked; a warning when
+  not), each datagram parsed on its own so that bad data costs only itself (counted in
+  :attr:`MavlinkSimVehicle.link_stats`); :mod:`sim.mavlink_mast`: the MAST side channel
   (:mod:`flowdrone_app.backends.mast_link`), 1 kHz voltages sent every 5 ms;
 * :mod:`sim.mavlink_wind`: the wind, keyed to the first OFFBOARD entry.
 
@@ -70,13 +72,21 @@ from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.core.frames import quat_from_euler, quat_to_euler
 from flowdrone_app.core.types import VehicleState
 from sim.mavlink_commander import SEVERITY_WARNING, Commander, Event, LandedState
-from sim.mavlink_link import Fanout, LinkUrl, MavlinkLink, parse_link_url
+from sim.mavlink_link import (
+    Fanout,
+    LinkStats,
+    LinkUrl,
+    MavlinkLink,
+    check_bind,
+    exposure_warning,
+    parse_link_url,
+)
 from sim.mavlink_params import OBL_ACT_HOLD, OBL_ACT_LAND, OBL_ACT_RETURN, ParamError, ParamTable
 from sim.mavlink_protocol import AUTOPILOT_COMPONENT, LinkFaultRecord, Px4Protocol
 from sim.mavlink_px4 import FlightMode
 from sim.mavlink_telemetry import PX4_SITL_ORIGIN, Snapshot, Telemetry
 from sim.mavlink_wind import KeyedWind
-from sim.vehicle_cli import DEFAULT_URL, OF_LOSS_ACTION_NAMES, add_sim_vehicle_parser
+from sim.vehicle_cli import DEFAULT_BIND, DEFAULT_URL, OF_LOSS_ACTION_NAMES, add_sim_vehicle_parser
 
 if TYPE_CHECKING:  # pybullet is imported when a vehicle is built, not with this module (the CLI)
     from sim.mavlink_mast import MastStreamer
@@ -110,6 +120,7 @@ class SimVehicleOptions:
     """How the vehicle runs; PX4 parameter names where PX4 has one (defaults are PX4's)."""
 
     urls: tuple[str, ...] = (DEFAULT_URL,)
+    bind: str = DEFAULT_BIND  # the MAVLink sockets' local address (--bind); loopback unless asked
     mast_url: str | None = DEFAULT_MAST_URL  # None: no MAST side channel
     mast_truth: bool = True  # send the true wind and relative air with the voltages
     seed: int = 0
@@ -129,8 +140,7 @@ class SimVehicleOptions:
         """Check every option; :class:`ConfigError` names the bad one."""
         if not self.urls:
             raise ConfigError("the vehicle needs at least one --url")
-        for url in self.urls:
-            parse_link_url(url)
+        check_bind([parse_link_url(url) for url in self.urls], self.bind)
         if self.mast_url is not None:
             try:
                 parse_mast_url(self.mast_url)
@@ -239,7 +249,7 @@ class MavlinkSimVehicle:
             ready_after_s=o.ready_after_s,
             nav_rate_hz=self.cfg.sim.control_rate_hz,
         )
-        self.links = [MavlinkLink(url, self._on_message) for url in self.link_urls]
+        self.links = [MavlinkLink(url, self._on_message, o.bind, self._say) for url in self.link_urls]
         mav = mavlink2.MAVLink(Fanout(self.links), srcSystem=o.sysid, srcComponent=AUTOPILOT_COMPONENT)
         self._telemetry = Telemetry(mav, o.origin)
         self._protocol = Px4Protocol(self, mav)
@@ -348,6 +358,21 @@ class MavlinkSimVehicle:
         """Each ``--inject-fault`` and what it did (``seen``, ``dropped``, ``delayed``, started, ended)."""
         faults = self._protocol.link_faults if self._protocol is not None else None
         return faults.records if faults is not None else []
+
+    @property
+    def link_stats(self) -> LinkStats:
+        """What arrived on all links together, and what of it was dropped as bad data."""
+        total = LinkStats()
+        for link in self.links:
+            s = link.stats
+            total.datagrams += s.datagrams
+            total.bytes_in += s.bytes_in
+            total.frames += s.frames
+            total.bad_datagrams += s.bad_datagrams
+            total.bad_frames += s.bad_frames
+            total.junk_bytes += s.junk_bytes
+            total.last_error = s.last_error or total.last_error
+        return total
 
     @property
     def local_ports(self) -> list[int]:
@@ -470,6 +495,10 @@ class MavlinkSimVehicle:
             self._home_announced = home
             telemetry.send(_M.MAVLINK_MSG_ID_HOME_POSITION, self.snapshot())
 
+    def _say(self, text: str) -> None:
+        if self.on_event is not None:
+            self.on_event(f"[{self.now_s():8.3f} s] {text}")
+
     def _on_message(self, msg: Any, arrival_s: float) -> None:
         self.protocol.on_message(msg, arrival_s)
         self._after_change()
@@ -487,6 +516,7 @@ def options_from_args(args: argparse.Namespace, cfg: FlowdroneConfig) -> SimVehi
         raise ConfigError(str(exc)) from None
     return SimVehicleOptions(
         urls=tuple(args.url or (DEFAULT_URL,)),
+        bind=args.bind,
         mast_url=mast_url,
         mast_truth=not args.no_mast_truth,
         seed=seed,
@@ -505,13 +535,22 @@ def _say(line: str) -> None:
     print(f"sim-vehicle: {line}", flush=True)
 
 
+def _warn(line: str) -> None:
+    print(f"sim-vehicle: warning: {line}", file=sys.stderr, flush=True)
+
+
 async def serve(
     cfg: FlowdroneConfig,
     options: SimVehicleOptions,
     duration_s: float | None = None,
     say: Callable[[str], None] = _say,
+    warn: Callable[[str], None] = _warn,
 ) -> None:
-    """Run one vehicle until SIGINT / SIGTERM or ``duration_s``; says when it is ready and what happens."""
+    """Run one vehicle until SIGINT / SIGTERM or ``duration_s``; says when it is ready and what happens,
+    and warns when its MAVLink links can be reached from beyond this machine."""
+    exposed = exposure_warning([parse_link_url(u) for u in options.urls], options.bind)
+    if exposed is not None:
+        warn(exposed)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -526,7 +565,7 @@ async def serve(
             mast = f"{options.mast_url} (1 kHz, every 5 ms)" if options.mast_url else "off"
             p = vehicle.params
             say(
-                f"ready: MAVLink {links}, sysid {options.sysid}; MAST {mast}; "
+                f"ready: MAVLink {links}, bound to {options.bind}, sysid {options.sysid}; MAST {mast}; "
                 f"seed {options.seed}; takeoff {p['MIS_TAKEOFF_ALT']:g} m; offboard loss "
                 f"{p['COM_OF_LOSS_T']:g} s -> {options.of_loss_action}"
                 + ("; IGNORING SETPOINTS (fault injection)" if options.ignore_setpoints else "")
@@ -548,8 +587,18 @@ async def serve(
                 if options.faults
                 else ""
             )
+            ls = vehicle.link_stats
+            bad = (
+                f"; {ls.bad_datagrams} bad datagrams dropped ({ls.bad_frames} bad frames, "
+                f"{ls.junk_bytes} bytes; last: {ls.last_error})"
+                if ls.bad_datagrams
+                else ""
+            )
+            arrivals = np.array(vehicle.setpoint_arrivals)
+            gap = f", longest gap {1000 * float(np.diff(arrivals).max()):.0f} ms" if arrivals.size > 1 else ""
             say(
-                f"stopped after {vehicle.now_s():.1f} s ({vehicle.setpoint_count} setpoints received{faults})"
+                f"stopped after {vehicle.now_s():.1f} s ({vehicle.setpoint_count} setpoints received{gap}"
+                f"{faults}{bad}; {ls.frames} frames in {ls.datagrams} datagrams)"
             )
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -16,6 +16,7 @@ from flowdrone_app.config.loader import add_config_arguments, load_config
 DEFAULT_URL = (
     "udpout://127.0.0.1:14540"  # the vehicle's MAVLink link: what MAVSDK's udpin://0.0.0.0:14540 hears
 )
+DEFAULT_BIND = "127.0.0.1"  # every MAVLink socket's local address: loopback, nothing beyond this machine
 OF_LOSS_ACTION_NAMES = ("hold", "land", "return")  # COM_OBL_RC_ACT's offboard-loss failsafes
 
 
@@ -37,6 +38,14 @@ def add_sim_vehicle_parser(subparsers: Any) -> argparse.ArgumentParser:
         metavar="URL",
         help=f"MAVLink link, udpout://HOST:PORT or udpin://HOST:PORT; repeatable (default {DEFAULT_URL}, "
         "which MAVSDK's udpin://0.0.0.0:14540 hears)",
+    )
+    p.add_argument(
+        "--bind",
+        default=DEFAULT_BIND,
+        metavar="HOST",
+        help=f"the IPv4 address the MAVLink sockets bind to (default {DEFAULT_BIND}: reachable from this "
+        "machine only); 0.0.0.0 or a LAN address lets other hosts (QGC on a laptop, a companion computer) "
+        "command the vehicle, with a warning: see docs/SIM_VEHICLE.md",
     )
     p.add_argument(
         "--mast-url",
