@@ -8,7 +8,10 @@ has, reduced to what a companion computer can observe:
   without a setpoint stream; a forced arm (param2 = 21196) skips the checks. Disarming in the air is
   DENIED unless forced. Landed vehicles disarm themselves after COM_DISARM_LAND s, and armed ones that
   never took off after COM_DISARM_PRFLT s.
-* Takeoff climbs at MPC_TKO_SPEED to MIS_TAKEOFF_ALT above home, then holds there (AUTO_LOITER);
+* Takeoff climbs at MPC_TKO_SPEED to the altitude asked for (MIS_TAKEOFF_ALT above home when none was),
+  then holds there (AUTO_LOITER); an altitude below the current one is raised to it ("Already higher
+  than takeoff altitude", PX4 v1.15's navigator), and a target less than 0.2 m above the ground does not
+  spool the rotors up (PX4's takeoff trigger): the vehicle stays landed until it disarms itself.
   Hold keeps the position where it was entered (so does Position mode, POSCTL, flown as a pilot with the
   sticks centred would: the stand-in for an RC takeover); Land descends at MPC_LAND_SPEED until touchdown. The
   climb and the descent follow trapezoidal velocity profiles (MPC_ACC_UP_MAX / MPC_ACC_DOWN_MAX), as
@@ -18,6 +21,10 @@ has, reduced to what a companion computer can observe:
   already higher, flies straight home (MPC_XY_CRUISE, MPC_ACC_HOR), descends to RTL_DESCEND_ALT
   (MPC_Z_V_AUTO_DN) and lands as Land does; closer than RTL_MIN_DIST it flies home at its altitude and
   lands. Each leg is a rest-to-rest trapezoidal profile.
+  A reposition (MAV_CMD_DO_REPOSITION: QGC's Pause and "go to location") is Hold at another place: the
+  vehicle flies a straight rest-to-rest line there (MPC_XY_CRUISE or the speed asked for, at most
+  MPC_XY_VEL_MAX; MPC_Z_V_AUTO_UP / DN; the acceleration limits above) and holds; a target outside the
+  geofence (GF_MAX_HOR_DIST from home, GF_MAX_VER_DIST above it) is not flown: it holds where it is.
   All of them are flown by the PX4 position/attitude controller port (``flowdrone_app.core.px4_control``)
   at ``nav_rate_hz``, as PX4 itself would fly them; its rate+thrust output goes to the simulated
   Pixhawk's rate loop like an offboard setpoint.
@@ -62,6 +69,7 @@ SEVERITY_INFO = 6
 OFFBOARD_SIGNAL_TIMEOUT_S = 0.5  # PX4: a valid offboard signal is a setpoint within 0.5 s, at > 2 Hz
 TAKEOFF_ALT_ACCEPTANCE_M = 0.05  # takeoff is complete this close to the takeoff altitude
 TAKEOFF_TIMEOUT_S = 5.0  # ... or this long after the climb's trajectory ended
+TAKEOFF_TRIGGER_M = 0.2  # PX4 FlightTask::_checkTakeoff: a setpoint this far above spools up for takeoff
 IDLE = OnboardCommand((0.0, 0.0, 0.0), 0.0)
 
 
@@ -198,6 +206,7 @@ class Commander:
         self._last_nav_s = -math.inf
         self._nav_cmd = IDLE
         self._return: ReturnPlan | None = None  # the path of the last Return
+        self._goto: GotoPlan | None = None  # Hold elsewhere (a reposition): the way there
         self._t_now = 0.0
 
     # --- status --------------------------------------------------------------------------------
@@ -233,6 +242,7 @@ class Commander:
         return CommandResult(result, text)
 
     def _set_mode(self, t_s: float, mode: FlightMode, why: str = "") -> None:
+        self._goto = None  # a reposition's way ends with any mode entry (a reposition sets it after)
         if mode is not self.mode:
             old, self.mode = self.mode, mode
             self._event(
@@ -303,12 +313,21 @@ class Commander:
         return ACCEPTED
 
     def takeoff(self, t_s: float, state: VehicleState, alt_above_home_m: float | None) -> CommandResult:
+        """Takeoff to ``alt_above_home_m`` (None or non-finite: MIS_TAKEOFF_ALT), as PX4 v1.15's navigator
+        sets it (takeoff.cpp): never below the current altitude."""
         if not self.armed:
             return self._refuse(t_s, MAV_RESULT_TEMPORARILY_REJECTED, "Takeoff denied: disarmed")
-        alt = self.params["MIS_TAKEOFF_ALT"] if alt_above_home_m is None else alt_above_home_m
-        if not (math.isfinite(alt) and alt > 0.0):
-            return self._refuse(t_s, MAV_RESULT_DENIED, f"Takeoff denied: altitude {alt} m above home")
-        self._start_takeoff(t_s, state, max(self.home_enu_m[2] + alt, float(state.pos_enu_m[2])))
+        z_now = float(state.pos_enu_m[2])
+        if alt_above_home_m is None or not math.isfinite(alt_above_home_m):
+            alt = self.params["MIS_TAKEOFF_ALT"]
+            self._event(t_s, SEVERITY_INFO, f"Using default takeoff altitude: {alt:.1f} m")
+            target = float(self.home_enu_m[2]) + alt
+        else:
+            target = float(self.home_enu_m[2]) + alt_above_home_m
+        if target < z_now:
+            self._event(t_s, SEVERITY_CRITICAL, "Already higher than takeoff altitude")
+            target = z_now
+        self._start_takeoff(t_s, state, target)
         return ACCEPTED
 
     def land(self, t_s: float, state: VehicleState) -> CommandResult:
@@ -323,6 +342,71 @@ class Commander:
         self._return = ReturnPlan.plan(t_s, state, self.home_enu_m, self.params)
         self._set_mode(t_s, FlightMode.RETURN, why)
         return ACCEPTED
+
+    def reposition(
+        self,
+        t_s: float,
+        state: VehicleState,
+        xy_enu_m: tuple[float, float] | None,
+        z_enu_m: float | None,
+        yaw_rad: float | None = None,
+        speed_m_s: float | None = None,
+        invalid: str = "",
+    ) -> CommandResult:
+        """MAV_CMD_DO_REPOSITION with the mode change flag: Hold (AUTO_LOITER), at the target when armed.
+
+        None keeps the current value: ``xy_enu_m`` None holds over the current hold point (or where it
+        is), ``z_enu_m`` None at the current altitude; all None pauses where it is. ``invalid`` (target
+        coordinates that make no sense) and a target outside the geofence hold where it is, with a
+        message: PX4's Commander has already accepted the mode change, its Navigator ignores the target.
+        Disarmed, only the mode changes (PX4's Navigator applies a reposition only when armed).
+        """
+        if self.armed and not self.ready(t_s):
+            return self._refuse(
+                t_s, MAV_RESULT_TEMPORARILY_REJECTED, "Switching to Hold denied: no position estimate"
+            )
+        here = state.pos_enu_m
+        if not self.armed or self.on_ground:
+            self._enter_hold(t_s, state, "reposition")
+            return ACCEPTED
+        if invalid:
+            self._event(t_s, SEVERITY_CRITICAL, f"Reposition is outside geofence: {invalid}")
+            self._enter_hold(t_s, state, "reposition refused")
+            return ACCEPTED
+        if xy_enu_m is None and z_enu_m is None and yaw_rad is None:
+            self._enter_hold(t_s, state, "paused")
+            return ACCEPTED
+        if xy_enu_m is None:  # only the altitude (or the heading): keep the hold point, else where it is
+            keep = self._goto.target_enu_m if self._goto is not None else self._hold_sp.pos_enu_m
+            base = keep if self.mode is FlightMode.HOLD else here
+            xy_enu_m = (float(base[0]), float(base[1]))
+        z = float(here[2]) if z_enu_m is None else z_enu_m
+        target = np.array([xy_enu_m[0], xy_enu_m[1], z])
+        outside = self._outside_geofence(target)
+        if outside:
+            self._event(t_s, SEVERITY_CRITICAL, f"Reposition is outside geofence: {outside}")
+            self._enter_hold(t_s, state, "reposition refused")
+            return ACCEPTED
+        yaw = _yaw_of(state) if yaw_rad is None else yaw_rad
+        p = self.params
+        speed = p["MPC_XY_CRUISE"] if speed_m_s is None else speed_m_s
+        if p["MPC_XY_VEL_MAX"] > 0.0:
+            speed = min(speed, p["MPC_XY_VEL_MAX"])
+        self._hold_sp = PositionSetpoint(target, yaw_rad=yaw)
+        self._set_mode(t_s, FlightMode.HOLD, "reposition")
+        self._goto = GotoPlan.plan(t_s, here, target, yaw, speed, p)
+        return ACCEPTED
+
+    def _outside_geofence(self, target_enu_m: np.ndarray) -> str:
+        """Why ``target_enu_m`` is outside PX4's distance geofence (GF_MAX_*, 0: off); "" if inside."""
+        p = self.params
+        d = target_enu_m - self.home_enu_m
+        hor, up = float(math.hypot(d[0], d[1])), float(d[2])
+        if p["GF_MAX_HOR_DIST"] > 0.0 and hor > p["GF_MAX_HOR_DIST"]:
+            return f"{hor:.0f} m from home, GF_MAX_HOR_DIST {p['GF_MAX_HOR_DIST']:g} m"
+        if p["GF_MAX_VER_DIST"] > 0.0 and up > p["GF_MAX_VER_DIST"]:
+            return f"{up:.0f} m above home, GF_MAX_VER_DIST {p['GF_MAX_VER_DIST']:g} m"
+        return ""
 
     def on_setpoint(self, t_s: float, setpoint: OffboardSetpoint) -> None:
         """An offboard setpoint arrived (its arrival time, s since boot)."""
@@ -378,6 +462,8 @@ class Commander:
             return self._offboard_command(t_s, state)
         if on_ground and mode is not FlightMode.TAKEOFF:
             return IDLE  # landed in Hold or Land: motors at idle
+        if on_ground and self._takeoff_z - float(state.pos_enu_m[2]) < TAKEOFF_TRIGGER_M:
+            return IDLE  # a takeoff to (nearly) where it is: PX4 never spools up, it stays landed
         if mode is FlightMode.TAKEOFF and not on_ground:
             self._check_takeoff_done(t_s, state)
         if t_s >= self._next_nav_s - 1e-9:
@@ -447,6 +533,8 @@ class Commander:
     def _mode_setpoint(self, t_s: float, state: VehicleState) -> PositionSetpoint:
         if self.mode is FlightMode.RETURN and self._return is not None:
             return self._return.setpoint(t_s)
+        if self.mode is FlightMode.HOLD and self._goto is not None:
+            return self._goto.setpoint(t_s)
         if self.mode in (FlightMode.TAKEOFF, FlightMode.LAND):
             x, y = self._ramp_xy
             z, vz, az = self._vertical_profile(t_s - self._ramp_t0)
@@ -572,6 +660,57 @@ class ReturnPlan:
             z, vel[2], acc[2] = self.return_z_m - d, -v, -a
         return PositionSetpoint(
             np.array([x, y, z]), self.yaw_rad, vel_ff_enu_m_s=np.array(vel), acc_ff_enu_m_s2=np.array(acc)
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class GotoPlan:
+    """A reposition's way: a straight rest-to-rest line from where Hold was asked for to the target,
+    as fast as the horizontal and vertical speed and acceleration limits allow along it."""
+
+    t0_s: float
+    start_enu_m: np.ndarray
+    target_enu_m: np.ndarray
+    yaw_rad: float
+    distance_m: float
+    v_max: float
+    a_max: float
+
+    @classmethod
+    def plan(
+        cls,
+        t_s: float,
+        start_enu_m: np.ndarray,
+        target_enu_m: np.ndarray,
+        yaw_rad: float,
+        speed_xy_m_s: float,
+        params: ParamTable,
+    ) -> GotoPlan:
+        start = np.asarray(start_enu_m, dtype=float).copy()
+        target = np.asarray(target_enu_m, dtype=float).copy()
+        d = target - start
+        dist = float(np.linalg.norm(d))
+        u = d / dist if dist > 0.0 else np.zeros(3)
+        hor, vert = math.hypot(float(u[0]), float(u[1])), float(u[2])
+        up = vert >= 0.0
+        v_z = params["MPC_Z_V_AUTO_UP"] if up else params["MPC_Z_V_AUTO_DN"]
+        a_z = params["MPC_ACC_UP_MAX"] if up else params["MPC_ACC_DOWN_MAX"]
+        v_max, a_max = math.inf, math.inf
+        if hor > 1e-9:
+            v_max, a_max = speed_xy_m_s / hor, params["MPC_ACC_HOR"] / hor
+        if abs(vert) > 1e-9:
+            v_max, a_max = min(v_max, v_z / abs(vert)), min(a_max, a_z / abs(vert))
+        if not math.isfinite(v_max):  # nowhere to go
+            v_max, a_max = 1.0, 1.0
+        return cls(t_s, start, target, yaw_rad, dist, max(v_max, 1e-3), max(a_max, 1e-3))
+
+    def setpoint(self, t_s: float) -> PositionSetpoint:
+        if self.distance_m <= 0.0:
+            return PositionSetpoint(self.target_enu_m.copy(), self.yaw_rad)
+        u = (self.target_enu_m - self.start_enu_m) / self.distance_m
+        d, v, a = trapezoid(self.distance_m, self.v_max, self.a_max, t_s - self.t0_s)
+        return PositionSetpoint(
+            self.start_enu_m + u * d, self.yaw_rad, vel_ff_enu_m_s=u * v, acc_ff_enu_m_s2=u * a
         )
 
 

@@ -63,6 +63,7 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     ),
     ParamDef("MPC_XY_CRUISE", 5.0, False, 1.0, 20.0, "m/s: horizontal speed in Return"),
     ParamDef("MPC_ACC_HOR", 3.0, False, 2.0, 15.0, "m/s^2: horizontal acceleration limit in Return"),
+    ParamDef("MPC_XY_VEL_MAX", 12.0, False, 0.0, 20.0, "m/s: horizontal speed limit (caps DO_REPOSITION's)"),
     ParamDef("RTL_RETURN_ALT", 60.0, False, 0.0, 150.0, "m above home: lowest altitude Return flies home at"),
     ParamDef("RTL_DESCEND_ALT", 30.0, False, 2.0, 100.0, "m above home: Return lands slowly from here"),
     ParamDef("RTL_MIN_DIST", 5.0, False, 0.5, 100.0, "m: closer to home, Return lands without climbing"),
@@ -70,6 +71,10 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     ParamDef(
         "COM_DISARM_PRFLT", 10.0, False, -1.0, 60.0, "s armed without takeoff before disarm (< 0: never)"
     ),
+    # PX4's defaults are 0 (off); here a geofence is on, so that a reposition to nonsense coordinates
+    # is refused as PX4 refuses one outside its geofence (docs/SIM_VEHICLE.md)
+    ParamDef("GF_MAX_HOR_DIST", 100.0, False, 0.0, 10000.0, "m from home: geofence radius (0: off)"),
+    ParamDef("GF_MAX_VER_DIST", 100.0, False, 0.0, 10000.0, "m above home: geofence ceiling (0: off)"),
     ParamDef("MAV_SYS_ID", 1, True, 1, 254, "MAVLink system id", read_only=True),
 )
 

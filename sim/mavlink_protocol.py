@@ -3,14 +3,22 @@
 Each incoming message is handled as it arrives (the physics runs in the same event loop, so nothing
 is shared across threads). What PX4 answers, as far as a companion computer or ground station sees:
 
-* COMMAND_LONG / COMMAND_INT, each answered with a COMMAND_ACK to its sender:
-  COMPONENT_ARM_DISARM (param2 21196 forces), DO_SET_MODE (PX4 custom modes: Hold, Takeoff, Land,
-  Return, Offboard, Position; others DENIED), NAV_TAKEOFF (param7 = altitude AMSL, NaN: MIS_TAKEOFF_ALT),
-  NAV_LAND, NAV_RETURN_TO_LAUNCH,
+* COMMAND_LONG / COMMAND_INT, each answered with exactly one COMMAND_ACK to its sender:
+  COMPONENT_ARM_DISARM (param2 21196 forces), DO_SET_MODE (PX4 custom modes, decoded as PX4's Commander
+  does by :func:`decode_mode_request`: Hold, Takeoff, Land, Return, Offboard, Position are flown; other
+  modes TEMPORARILY_REJECTED), NAV_TAKEOFF (param7 = altitude AMSL; NaN: MIS_TAKEOFF_ALT; never below
+  the current altitude), NAV_LAND, NAV_RETURN_TO_LAUNCH, DO_REPOSITION (with the change-mode flag: Hold
+  at the position given, NaN keeps the current; without it UNSUPPORTED, as PX4),
   REQUEST_MESSAGE / GET_HOME_POSITION / REQUEST_AUTOPILOT_CAPABILITIES (ACK, then the message; an
   unknown message DENIED; HOME_POSITION TEMPORARILY_REJECTED before the estimator is ready),
-  SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL; anything else UNSUPPORTED. A refusal also goes out as
-  a STATUSTEXT saying why.
+  SET_MESSAGE_INTERVAL (FAILED for the heartbeat and unknown messages, as PX4) / GET_MESSAGE_INTERVAL
+  (and REQUEST_MESSAGE of MESSAGE_INTERVAL); anything else UNSUPPORTED. A refusal also goes out as a
+  STATUSTEXT saying why. As PX4's mavlink_receiver: COMMAND_INT carries latitude and longitude as
+  degrees * 1e7 in x, y (both INT32_MAX: not given, NaN) and is DENIED when x and y both hold NaN's bit
+  pattern; a COMMAND_LONG whose param5 and param6 are both INT32_MAX as floats is DENIED.
+* SET_MODE (message #11, what QGroundControl sends on PX4 for Land, Return, Hold): decoded and applied
+  as DO_SET_MODE is; PX4 turns it into a DO_SET_MODE command, so its Commander's answer goes out as a
+  COMMAND_ACK for MAV_CMD_DO_SET_MODE (176), and the heartbeat shows the new mode at once.
 * SET_ATTITUDE_TARGET (body rates FRD rad/s + thrust 0..1 with the attitude ignored, as MAVSDK's
   AttitudeRate sends with type_mask 128; or an attitude quaternion NED/FRD + thrust) and
   SET_POSITION_TARGET_LOCAL_NED (position, position + velocity, or velocity, in MAV_FRAME_LOCAL_NED):
@@ -54,7 +62,7 @@ from sim.mavlink_commander import (
     RateSetpoint,
 )
 from sim.mavlink_params import ParamError, ParamTable
-from sim.mavlink_px4 import FlightMode, flight_mode_of, px4_mode_name
+from sim.mavlink_px4 import FlightMode, Px4MainMode, decode_custom_mode, px4_mode_name
 from sim.mavlink_telemetry import REQUESTABLE, Snapshot, Telemetry
 from sim.mavlink_wind import KeyedWind
 
@@ -94,6 +102,12 @@ class ProtocolHost(Protocol):
 _M = mavlink2
 AUTOPILOT_COMPONENT = _M.MAV_COMP_ID_AUTOPILOT1
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: arm/disarm without checks
+INT32_MAX = 2**31 - 1  # COMMAND_INT x, y: not given
+NAN_AS_INT = 0x7FF80000  # a float NaN's bits sent as an int32 (PX4: DENIED)
+# COMMAND_LONG param5 and param6 this close to float32(INT32_MAX): a COMMAND_INT's "not given" sent in a
+# COMMAND_LONG (PX4: DENIED); float32's neighbours of 2**31
+_INT32_MAX_AS_FLOAT = (2147483520.0, 2147483904.0)
+REPOSITION_CHANGE_MODE = 1  # MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, the only flag PX4 takes
 # a command's reply: the COMMAND_ACK's result, and what to send after the ACK (a requested message)
 CommandReply = tuple[CommandResult, Callable[[], None] | None]
 
@@ -105,6 +119,8 @@ class ProtocolStats:
     unsupported_commands: list[int] = field(default_factory=list)
     invalid_setpoints: int = 0
     handler_errors: int = 0
+    set_mode_messages: int = 0
+    acks: int = 0
 
 
 _LINK_EFFECT = {
@@ -247,10 +263,11 @@ class Px4Protocol:
         try:
             handler(self, msg, arrival_s)
         except Exception as exc:  # a message the vehicle cannot digest must not stop it
-            self.stats.handler_errors += 1
-            self._event(SEVERITY_CRITICAL, f"Internal error on {msg.get_type()}: {type(exc).__name__}: {exc}")
-            if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
-                self._ack(msg, MAV_RESULT_FAILED)
+            self._internal_error(msg, exc)  # a command's FAILED (if it had no ACK yet) is _on_command's
+
+    def _internal_error(self, msg: Any, exc: Exception) -> None:
+        self.stats.handler_errors += 1
+        self._event(SEVERITY_CRITICAL, f"Internal error on {msg.get_type()}: {type(exc).__name__}: {exc}")
 
     def _for_me(self, msg: Any) -> bool:
         return msg.target_system in (0, self.sysid) and msg.target_component in (0, AUTOPILOT_COMPONENT)
@@ -265,8 +282,16 @@ class Px4Protocol:
         self._event(SEVERITY_CRITICAL, text)
         return CommandResult(result, text)
 
-    def _ack(self, msg: Any, result: int) -> None:
-        self.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+    def _ack(self, msg: Any, result: int, command: int | None = None) -> None:
+        self.stats.acks += 1
+        self.mav.command_ack_send(
+            msg.command if command is None else command,
+            result,
+            0,
+            0,
+            msg.get_srcSystem(),
+            msg.get_srcComponent(),
+        )
 
     # --- setpoints -----------------------------------------------------------------------------
     def _on_setpoint(self, msg: Any, arrival_s: float) -> None:
@@ -311,18 +336,35 @@ class Px4Protocol:
 
     # --- commands ------------------------------------------------------------------------------
     def _on_command_long(self, msg: Any, arrival_s: float) -> None:
+        if not self._for_me(msg):
+            return
+        lo, hi = _INT32_MAX_AS_FLOAT
+        if lo <= msg.param5 <= hi and lo <= msg.param6 <= hi:
+            self.stats.commands += 1
+            self._event(SEVERITY_CRITICAL, f"Command {msg.command} denied: param5/param6 are INT32_MAX")
+            self._ack(msg, MAV_RESULT_DENIED)  # PX4: a COMMAND_INT's "not given" in a COMMAND_LONG
+            return
         self._on_command(
             msg, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         )
 
     def _on_command_int(self, msg: Any, arrival_s: float) -> None:
-        self._on_command(
-            msg, (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
-        )
-
-    def _on_command(self, msg: Any, params: tuple[float, ...]) -> None:
         if not self._for_me(msg):
             return
+        if msg.x == NAN_AS_INT and msg.y == NAN_AS_INT:
+            self.stats.commands += 1
+            self._event(SEVERITY_CRITICAL, f"Command {msg.command} denied: x/y hold a NaN sent as an int")
+            self._ack(msg, MAV_RESULT_DENIED)
+            return
+        if msg.x == INT32_MAX and msg.y == INT32_MAX:
+            lat, lon = math.nan, math.nan
+        else:
+            lat, lon = msg.x / 1e7, msg.y / 1e7
+        self._on_command(msg, (msg.param1, msg.param2, msg.param3, msg.param4, lat, lon, float(msg.z)))
+
+    def _on_command(self, msg: Any, params: tuple[float, ...]) -> None:
+        """Exactly one COMMAND_ACK: the handler's result, or FAILED if it raised; a failure in what is
+        sent after the ACK (a requested message) is counted and reported, never ACKed again."""
         self.stats.commands += 1
         handler = self._commands.get(msg.command)
         after: Callable[[], None] | None = None
@@ -330,10 +372,17 @@ class Px4Protocol:
             self.stats.unsupported_commands.append(msg.command)
             result = CommandResult(MAV_RESULT_UNSUPPORTED)
         else:
-            result, after = handler(self, params)
+            try:
+                result, after = handler(self, params)
+            except Exception as exc:
+                self._internal_error(msg, exc)
+                result, after = CommandResult(MAV_RESULT_FAILED), None
         self._ack(msg, result.result)
         if after is not None:
-            after()  # the message a request asked for, after its ACK (as PX4 does)
+            try:
+                after()  # the message a request asked for, after its ACK (as PX4 does)
+            except Exception as exc:
+                self._internal_error(msg, exc)
 
     def _cmd_arm_disarm(self, p: tuple[float, ...]) -> CommandReply:
         force = math.isfinite(p[1]) and round(p[1]) == FORCE_MAGIC
@@ -345,28 +394,41 @@ class Px4Protocol:
         return self._refuse(MAV_RESULT_DENIED, f"ARM_DISARM param1 {p[0]}: expected 0 or 1"), None
 
     def _cmd_set_mode(self, p: tuple[float, ...]) -> CommandReply:
-        if not (math.isfinite(p[0]) and math.isfinite(p[1])):
-            return self._refuse(MAV_RESULT_DENIED, "Mode change denied: no mode given"), None
-        base, main = int(p[0]), round(p[1])
-        sub = round(p[2]) if math.isfinite(p[2]) else 0
-        if not base & _M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return self._refuse(MAV_RESULT_DENIED, f"Mode change denied: base mode {base}, not custom"), None
-        mode = flight_mode_of(main, sub)
-        if mode is None:
-            return self._refuse(MAV_RESULT_DENIED, f"Mode {px4_mode_name(main, sub)} unavailable here"), None
+        return self.apply_mode(_uint8(p[0]), _uint8(p[1]), _uint8(p[2])), None
+
+    def _on_set_mode(self, msg: Any, arrival_s: float) -> None:
+        """SET_MODE, the message: PX4's mavlink_receiver makes it a DO_SET_MODE command (to any component
+        of the target system) and its Commander ACKs that command."""
+        if msg.target_system not in (0, self.sysid):
+            return
+        self.stats.set_mode_messages += 1
+        main, sub = decode_custom_mode(msg.custom_mode)
+        result = self.apply_mode(msg.base_mode, main, sub)
+        self._ack(msg, result.result, command=_M.MAV_CMD_DO_SET_MODE)
+
+    def apply_mode(self, base_mode: int, main: int, sub: int) -> CommandResult:
+        """A mode change, from DO_SET_MODE or SET_MODE alike (:func:`decode_mode_request`)."""
+        req = decode_mode_request(base_mode, main, sub)
+        if req.unavailable:
+            return self._refuse(MAV_RESULT_TEMPORARILY_REJECTED, f"Mode {req.unavailable} unavailable here")
+        if req.mode is None:
+            return CommandResult(MAV_RESULT_ACCEPTED)  # PX4: no mode asked for, nothing changes
         v = self.vehicle
         now = v.now_s()
-        result = v.commander.set_mode(now, v.state, mode)
-        if result.accepted and mode is FlightMode.OFFBOARD and v.wind.key(now):
+        result = v.commander.set_mode(now, v.state, req.mode)
+        if result.accepted and req.mode is FlightMode.OFFBOARD and v.wind.key(now):
             self._event(SEVERITY_INFO, f"Wind time 0: offboard start, {now:.3f} s after boot")
             if self.link_faults is not None:
                 self.link_faults.t0_s = now  # the faults' mission time 0 too
-        return result, None
+        return result
+
+    def _home_amsl_m(self) -> float:
+        v = self.vehicle
+        return v.options.origin[2] + float(v.commander.home_enu_m[2])
 
     def _cmd_takeoff(self, p: tuple[float, ...]) -> CommandReply:
         v = self.vehicle
-        home_amsl_m = v.options.origin[2] + float(v.commander.home_enu_m[2])
-        alt = p[6] - home_amsl_m if math.isfinite(p[6]) else None
+        alt = p[6] - self._home_amsl_m() if math.isfinite(p[6]) else None
         return v.commander.takeoff(v.now_s(), v.state, alt), None
 
     def _cmd_land(self, p: tuple[float, ...]) -> CommandReply:
@@ -377,10 +439,34 @@ class Px4Protocol:
         v = self.vehicle
         return v.commander.return_home(v.now_s(), v.state), None
 
+    def _cmd_reposition(self, p: tuple[float, ...]) -> CommandReply:
+        """MAV_CMD_DO_REPOSITION as PX4 v1.15: Commander switches to Hold when param2 has the change-mode
+        flag (and nothing else: UNSUPPORTED), Navigator then holds at param5/6/7 (lat, lon deg, alt m
+        AMSL; NaN: the current one) at param1 m/s (<= 0 or NaN: MPC_XY_CRUISE), heading param4 (rad,
+        NED; NaN: kept). Non-finite coordinates count as not given, as PX4_ISFINITE makes them."""
+        flags = _uint32(p[1])
+        if not flags & REPOSITION_CHANGE_MODE or flags & ~REPOSITION_CHANGE_MODE:
+            return CommandResult(MAV_RESULT_UNSUPPORTED), None
+        v = self.vehicle
+        lat, lon, alt = p[4], p[5], p[6]
+        xy, invalid = None, ""
+        if math.isfinite(lat) and math.isfinite(lon):
+            if -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0:
+                xy = v.telemetry.enu_of_global(lat, lon)
+            else:
+                invalid = f"latitude {lat:g}, longitude {lon:g} deg are not on Earth"
+        z = alt - v.options.origin[2] if math.isfinite(alt) else None
+        yaw = math.pi / 2 - p[3] if math.isfinite(p[3]) else None
+        speed = p[0] if math.isfinite(p[0]) and p[0] > 0.0 else None
+        return v.commander.reposition(v.now_s(), v.state, xy, z, yaw, speed, invalid), None
+
     def _cmd_request_message(self, p: tuple[float, ...]) -> CommandReply:
         if not math.isfinite(p[0]):
             return CommandResult(MAV_RESULT_DENIED), None
-        return self._request(round(p[0]))
+        msg_id = round(p[0])
+        if msg_id == _M.MAVLINK_MSG_ID_MESSAGE_INTERVAL:  # PX4: the interval of the message in param2
+            return self._cmd_get_interval(p[1:])
+        return self._request(msg_id)
 
     def _cmd_home(self, p: tuple[float, ...]) -> CommandReply:
         return self._request(_M.MAVLINK_MSG_ID_HOME_POSITION)
@@ -397,16 +483,22 @@ class Px4Protocol:
         return CommandResult(MAV_RESULT_ACCEPTED), lambda: v.telemetry.send(msg_id, v.snapshot())
 
     def _cmd_set_interval(self, p: tuple[float, ...]) -> CommandReply:
+        """PX4 answers FAILED when the stream cannot be set (the heartbeat, a message it does not stream,
+        a NaN id); the interval itself is never refused (:meth:`Telemetry.set_interval`)."""
         v = self.vehicle
         ok = math.isfinite(p[0]) and v.telemetry.set_interval(round(p[0]), p[1], v.now_s())
-        return CommandResult(MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED), None
+        return CommandResult(MAV_RESULT_ACCEPTED if ok else MAV_RESULT_FAILED), None
 
     def _cmd_get_interval(self, p: tuple[float, ...]) -> CommandReply:
+        """ACCEPTED, then MESSAGE_INTERVAL (0: not streamed), as PX4 answers even an unknown id; its
+        uint16 message_id field carries the id as C truncates it. A non-finite id is DENIED here."""
         if not math.isfinite(p[0]):
             return CommandResult(MAV_RESULT_DENIED), None
         msg_id = round(p[0])
         interval = self.vehicle.telemetry.interval_us(msg_id)
-        return CommandResult(MAV_RESULT_ACCEPTED), lambda: self.mav.message_interval_send(msg_id, interval)
+        return CommandResult(MAV_RESULT_ACCEPTED), lambda: self.mav.message_interval_send(
+            msg_id & 0xFFFF, interval
+        )
 
     _commands: ClassVar[dict[int, Callable[[Px4Protocol, tuple[float, ...]], CommandReply]]] = {
         _M.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm_disarm,
@@ -414,6 +506,7 @@ class Px4Protocol:
         _M.MAV_CMD_NAV_TAKEOFF: _cmd_takeoff,
         _M.MAV_CMD_NAV_LAND: _cmd_land,
         _M.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_return,
+        _M.MAV_CMD_DO_REPOSITION: _cmd_reposition,
         _M.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
         _M.MAV_CMD_GET_HOME_POSITION: _cmd_home,
         _M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_capabilities,
@@ -472,6 +565,7 @@ class Px4Protocol:
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
+        "SET_MODE": _on_set_mode,
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
@@ -479,6 +573,62 @@ class Px4Protocol:
         "TIMESYNC": _on_timesync,
         "MISSION_REQUEST_LIST": _on_mission_request_list,
     }
+
+
+# the main modes PX4's Commander decodes besides those flown here: none of them is (no RC, no pilot)
+_OTHER_MAIN_MODES = (Px4MainMode.MANUAL, Px4MainMode.ALTCTL, Px4MainMode.ACRO, Px4MainMode.STABILIZED)
+
+
+@dataclass(frozen=True, slots=True)
+class ModeRequest:
+    """What a mode change asks for: the mode to fly, or PX4's name of one this vehicle lacks; neither:
+    nothing to change (PX4 answers ACCEPTED and stays)."""
+
+    mode: FlightMode | None
+    unavailable: str = ""
+
+
+def decode_mode_request(base_mode: int, main: int, sub: int) -> ModeRequest:
+    """DO_SET_MODE (param1..3) and SET_MODE (base_mode, custom_mode's main and sub mode) alike, as PX4
+    v1.15's Commander decodes them (VEHICLE_CMD_DO_SET_MODE).
+
+    With MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: PX4's main mode, and for AUTO its sub mode (0: Mission; one
+    PX4 does not know: "Unsupported auto mode"); POSCTL's sub mode 1 is Position Slow, any other is
+    Position; OFFBOARD ignores the sub mode; an unknown main mode asks for nothing. Without it, the base
+    mode's flags: AUTO -> Mission, MANUAL_INPUT with GUIDED -> Position, with STABILIZE -> Stabilized,
+    alone -> Manual; no flag asks for nothing.
+    """
+    if base_mode & _M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if main == Px4MainMode.OFFBOARD:
+            return ModeRequest(FlightMode.OFFBOARD)
+        if main == Px4MainMode.POSCTL:
+            return ModeRequest(None, "POSITION_SLOW") if sub == 1 else ModeRequest(FlightMode.POSITION)
+        if main == Px4MainMode.AUTO:
+            if sub == 0:
+                return ModeRequest(None, "AUTO_MISSION")
+            for mode in FlightMode:
+                if mode.value == (Px4MainMode.AUTO, sub):
+                    return ModeRequest(mode)
+            return ModeRequest(None, px4_mode_name(main, sub))  # Mission, Follow, ..., or unsupported
+        if main in _OTHER_MAIN_MODES:
+            return ModeRequest(None, px4_mode_name(main, sub))
+        return ModeRequest(None)  # a main mode PX4's Commander does not decode (Rattitude, ...)
+    if base_mode & _M.MAV_MODE_FLAG_AUTO_ENABLED:
+        return ModeRequest(None, "AUTO_MISSION")
+    if base_mode & _M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED:
+        if base_mode & _M.MAV_MODE_FLAG_GUIDED_ENABLED:
+            return ModeRequest(FlightMode.POSITION)
+        return ModeRequest(None, "STABILIZED" if base_mode & _M.MAV_MODE_FLAG_STABILIZE_ENABLED else "MANUAL")
+    return ModeRequest(None)
+
+
+def _uint8(v: float) -> int:
+    """A command parameter as PX4 casts it to uint8_t (non-finite: 0, as ARM's conversion gives)."""
+    return int(v) & 0xFF if math.isfinite(v) else 0
+
+
+def _uint32(v: float) -> int:
+    return int(v) & 0xFFFFFFFF if math.isfinite(v) else 0
 
 
 def _name(raw: str | bytes) -> str:

@@ -75,6 +75,9 @@ DEFAULT_RATES_HZ: dict[int, float] = {
     _M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
 }
 REQUESTABLE = frozenset([*DEFAULT_RATES_HZ, _M.MAVLINK_MSG_ID_AUTOPILOT_VERSION])
+# the shortest stream interval: PX4's MAVLink main loop runs at most every 1.5 ms (MAVLINK_MIN_INTERVAL)
+# and sends a stream at most once a loop
+MIN_INTERVAL_S = 0.0015
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,14 +137,23 @@ class Telemetry:
 
     # --- rates ---------------------------------------------------------------------------------
     def set_interval(self, msg_id: int, interval_us: float, now_s: float) -> bool:
-        """MAV_CMD_SET_MESSAGE_INTERVAL: -1 stops a stream, 0 restores its default; False if unknown."""
-        if msg_id not in DEFAULT_RATES_HZ:
+        """MAV_CMD_SET_MESSAGE_INTERVAL as PX4's mavlink_receiver takes it; False (PX4: FAILED) for the
+        heartbeat, whose rate is fixed, and for a message that is not streamed.
+
+        Below -1e-5 us (-1, -inf) stops the stream, and so does +inf (PX4's rate 1e6 / inf = 0); above
+        1e-5 us it is the interval, at least :data:`MIN_INTERVAL_S`; anything else (0, NaN) restores the
+        default rate (PX4's ``else`` branch, where NaN also lands).
+        """
+        if msg_id == _M.MAVLINK_MSG_ID_HEARTBEAT or msg_id not in DEFAULT_RATES_HZ:
             return False
-        if interval_us < 0:
+        if interval_us < -1e-5 or interval_us == math.inf:
             self._interval_s.pop(msg_id, None)
             self._next_s.pop(msg_id, None)
             return True
-        interval = 1.0 / DEFAULT_RATES_HZ[msg_id] if interval_us == 0 else interval_us * 1e-6
+        if interval_us > 1e-5:
+            interval = max(interval_us * 1e-6, MIN_INTERVAL_S)
+        else:
+            interval = 1.0 / DEFAULT_RATES_HZ[msg_id]
         self._interval_s[msg_id] = interval
         self._next_s[msg_id] = now_s
         return True
@@ -180,6 +192,12 @@ class Telemetry:
         return True
 
     # --- geodesy -------------------------------------------------------------------------------
+    def enu_of_global(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        """(east, north) m of a latitude and longitude, on the same flat Earth as the telemetry."""
+        north = math.radians(lat_deg - self.lat0_deg) * EARTH_RADIUS_M
+        east = math.radians(lon_deg - self.lon0_deg) * EARTH_RADIUS_M * math.cos(math.radians(self.lat0_deg))
+        return east, north
+
     def _geo(self, north_m: float, east_m: float) -> tuple[int, int]:
         lat = self.lat0_deg + math.degrees(north_m / EARTH_RADIUS_M)
         lon = self.lon0_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(self.lat0_deg))))
