@@ -27,11 +27,19 @@ from flowdrone_app.campaign.executors import make_executor
 from flowdrone_app.campaign.report import build_report
 from flowdrone_app.campaign.results import FlightData
 from flowdrone_app.campaign.runner import config_differences, run_campaign
-from flowdrone_app.campaign.spec import direction_label, draw_sweep, load_campaign, parse_campaign
+from flowdrone_app.campaign.spec import (
+    KNOWN_CONTROLLERS,
+    condition_of_id,
+    direction_label,
+    draw_sweep,
+    flight_id,
+    load_campaign,
+    parse_campaign,
+)
 from flowdrone_app.campaign.statistics import PAPER_TABLE_I, aligned_mean, group_stats, representative_flight
 from flowdrone_app.campaign.summary import compute
 from flowdrone_app.campaign.tables import stats_row, tables_by_direction
-from flowdrone_app.config.loader import ConfigError
+from flowdrone_app.config.loader import ConfigError, load_config
 from flowdrone_app.core.metrics import AxisMetrics
 
 REPO = Path(__file__).resolve().parents[1]
@@ -129,6 +137,44 @@ BAD_SPECS = [
         "not both",
     ),
     ('controllers = ["baseline"]\nseeds = [1', "not valid TOML", "bad.toml"),
+    # conditions
+    ('controllers = ["baseline"]\nseeds = [1]\n[conditions]\n"gust 3" = []', "conditions", "'gust 3'"),
+    ('controllers = ["baseline"]\nseeds = [1]\n[conditions]\n"gust/3" = []', "conditions", "'gust/3'"),
+    (f'controllers = ["baseline"]\nseeds = [1]\n[conditions]\n{"c" * 41} = []', "conditions", "at most 40"),
+    (
+        'controllers = ["baseline"]\nseeds = [1]\n[conditions]\nGust = []\ngust = []',
+        "conditions",
+        "'gust': the same name as 'Gust' but for case",
+    ),
+    ('controllers = ["baseline"]\nseeds = [1]\nconditions = {}', "conditions", "at least 1"),
+    ('controllers = ["baseline"]\nseeds = [1]\n[conditions]\ngust = "x=1"', "conditions.gust", "'x=1'"),
+    (
+        'controllers = ["baseline"]\nseeds = [1]\n[conditions]\ngust = ["nonsense"]',
+        "conditions.gust.0",
+        "'nonsense'",
+    ),
+    (
+        'controllers = ["baseline"]\nseeds = [1]\n[conditions]\ngust = ["mission.peak_speed_m_s=99"]',
+        "conditions.gust: group 'baseline', seed 1",
+        "99",
+    ),
+    (
+        'controllers = ["baseline"]\nseeds = [1]\n[conditions]\ndrag = ["sim.drag_scal=0.7"]',
+        "conditions.drag",
+        "drag_scal",
+    ),
+    (
+        'controllers = ["baseline"]\nseeds = [1]\ndirections_deg = [0, 90]\n'
+        '[conditions]\nside = ["mission.direction_deg=45"]',
+        "conditions.side.0",
+        "not both",
+    ),
+    (
+        'controllers = ["baseline"]\nseeds = [1]\n[conditions]\ndrag = ["sim.drag_scale=0.7"]\n'
+        "[sweep]\nsim.drag_scale = [0.8, 1.2]",
+        "conditions.drag.0",
+        "would replace it",
+    ),
 ]
 
 
@@ -195,6 +241,139 @@ def test_seed_count_equals_seed_list(tmp_path: Path) -> None:
     )
     b = _write(tmp_path / "b.toml", 'name = "a"\ncontrollers = ["baseline"]\nseeds = [7, 8, 9]\n')
     assert [f.id for f in load_campaign(a).flights] == [f.id for f in load_campaign(b).flights]
+
+
+CONDITIONS = """
+[conditions]
+nominal = []
+"gust-3" = ["mission.peak_speed_m_s=3"]
+"""
+
+
+def test_condition_ids_and_order(tmp_path: Path) -> None:
+    """group x direction x fault x condition x seed; ids without conditions as they always were."""
+    body = SHORT.replace("seeds = [1, 2]", "seeds = [1, 2]\ndirections_deg = [0, 90]")
+    body += 'faults = ["none", "policy:off@1.5:1"]\n' + CONDITIONS
+    campaign = load_campaign(_write(tmp_path / "c.toml", body))
+    ids = [f.id for f in campaign.flights]
+    assert len(ids) == 2 * 2 * 2 * 2 * 2 == len(set(ids))
+    assert ids[:5] == [
+        "wind-aware_d000_fnone_cnominal_s01",
+        "wind-aware_d000_fnone_cnominal_s02",
+        "wind-aware_d000_fnone_cgust-3_s01",
+        "wind-aware_d000_fnone_cgust-3_s02",
+        "wind-aware_d000_fpolicy-off_cnominal_s01",
+    ]
+    assert (
+        ids[8] == "wind-aware_d090_fnone_cnominal_s01" and ids[-1] == "baseline_d090_fpolicy-off_cgust-3_s02"
+    )
+    assert [f.condition for f in campaign.flights[:4]] == ["nominal", "nominal", "gust-3", "gust-3"]
+    assert flight_id("wind-aware", "d000", 3, condition="gust-3") == "wind-aware_d000_cgust-3_s03"
+    assert flight_id("wind-aware", "d000", 3) == "wind-aware_d000_s03"
+    assert flight_id("b", "d022p5", 101, "fnone") == "b_d022p5_fnone_s101"
+    for f in campaign.flights:
+        assert condition_of_id(f.id) == f.condition
+    assert condition_of_id("wind-aware_d000_s03") == "" and condition_of_id("x_d000_fnone_s01") == ""
+    # recorded only where there is one: a campaign without conditions writes what it always did
+    plain = load_campaign(_write(tmp_path / "p.toml", SHORT))
+    assert "condition" not in plain.flights[0].as_dict() and "conditions" not in plain.as_dict()["spec"]
+    assert campaign.flights[0].as_dict()["condition"] == "nominal"
+    assert list(campaign.as_dict()["spec"]["conditions"]) == ["nominal", "gust-3"]  # the file's order
+
+
+def test_condition_overrides_precedence(tmp_path: Path) -> None:
+    """campaign overrides < group overrides < the condition's < the direction < the sweep."""
+    body = """
+name = "order"
+controllers = ["heavy", "baseline"]
+seeds = [4]
+overrides = ["mission.peak_speed_m_s=4", "mission.direction_deg=45", "sim.drag_scale=1.1"]
+[groups.heavy]
+controller = "wind-aware"
+overrides = ["mission.peak_speed_m_s=5", "vehicle.mass_kg=2.0"]
+[conditions]
+plain = []
+strong = ["mission.peak_speed_m_s=7", "sim.mass_scale=0.8"]
+side = ["mission.direction_deg=90", "vehicle.mass_kg=1.9"]
+[sweep]
+mission.gust_time_s = [2.0, 3.0]
+"""
+    campaign = load_campaign(_write(tmp_path / "order.toml", body))
+    by_id = {f.id: f for f in campaign.flights}
+    assert list(by_id) == [
+        "heavy_d045_cplain_s04",
+        "heavy_d045_cstrong_s04",
+        "heavy_d090_cside_s04",
+        "baseline_d045_cplain_s04",
+        "baseline_d045_cstrong_s04",
+        "baseline_d090_cside_s04",
+    ]
+    strong = by_id["heavy_d045_cstrong_s04"]
+    assert strong.overrides[:7] == (
+        "mission.peak_speed_m_s=4",
+        "mission.direction_deg=45",
+        "sim.drag_scale=1.1",
+        "mission.peak_speed_m_s=5",
+        "vehicle.mass_kg=2.0",
+        "mission.peak_speed_m_s=7",
+        "sim.mass_scale=0.8",
+    )
+    assert strong.overrides[-1].startswith("mission.gust_time_s=")  # the sweep's draw last
+    cfg = strong.load_config()
+    assert (cfg.mission.peak_speed_m_s, cfg.sim.mass_scale, cfg.vehicle.mass_kg) == (7.0, 0.8, 2.0)
+    assert cfg.sim.drag_scale == 1.1 and 2.0 <= cfg.mission.gust_time_s <= 3.0
+    plain = by_id["heavy_d045_cplain_s04"].load_config()
+    assert (plain.mission.peak_speed_m_s, plain.mission.direction_deg) == (5.0, 45.0)
+    side = by_id["heavy_d090_cside_s04"]
+    assert side.direction_deg == 90.0 and side.load_config().vehicle.mass_kg == 1.9  # the condition wins
+    base = by_id["baseline_d045_cstrong_s04"].load_config()
+    assert (base.mission.peak_speed_m_s, base.vehicle.mass_kg) == (7.0, load_config().vehicle.mass_kg)
+    # every flight of a seed draws the same sweep, whatever its condition
+    assert len({f.sweep["mission.gust_time_s"] for f in campaign.flights}) == 1
+    # conditions without a direction of their own fly every listed direction
+    body = SHORT + "directions_deg = [0, 225]\n" + CONDITIONS
+    ids = [f.id for f in load_campaign(_write(tmp_path / "dirs.toml", body)).flights]
+    assert ids[:4] == [
+        "wind-aware_d000_cnominal_s01",
+        "wind-aware_d000_cnominal_s02",
+        "wind-aware_d000_cgust-3_s01",
+        "wind-aware_d000_cgust-3_s02",
+    ]
+    assert "baseline_d225_cgust-3_s02" in ids and len(ids) == 16
+
+
+def test_a_bad_condition_exits_2_naming_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from flowdrone_app.campaign.__main__ import main
+
+    path = _write(tmp_path / "bad.toml", SHORT + '[conditions]\n"drag!" = ["sim.drag_scale=0.7"]\n')
+    assert main(["campaign", str(path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "conditions" in err and "'drag!'" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_known_controllers_are_those_flowdrone_flies() -> None:
+    """The campaign's list is the application's (core.controllers.CONTROLLERS once it is there)."""
+    from flowdrone_app.cli import build_parser
+
+    parser = build_parser()
+    fly = parser._subparsers._group_actions[0].choices["fly"]  # type: ignore[union-attr]
+    (action,) = [a for a in fly._actions if "--controller" in a.option_strings]
+    assert set(action.choices) == set(KNOWN_CONTROLLERS)
+
+
+def test_the_robustness_campaign() -> None:
+    if "disturbance-observer" not in KNOWN_CONTROLLERS:
+        pytest.skip("the disturbance-observer controller is not in core.controllers.CONTROLLERS yet")
+    camp = load_campaign(CAMPAIGNS / "robustness.toml")
+    assert len(camp.flights) == 4 * 12 * 10 == len({f.id for f in camp.flights})
+    assert list(camp.spec.conditions or {})[:3] == ["nominal", "nominal-090", "nominal-225"]
+    by_id = {f.id: f for f in camp.flights}
+    assert by_id["wind-aware_d090_cnominal-090_s03"].direction_deg == 90.0
+    assert by_id["baseline_d225_cnominal-225_s09"].direction_deg == 225.0
+    cfg = by_id["disturbance-observer_d000_call-mismatch_s00"].load_config()
+    assert (cfg.sim.drag_scale, cfg.sim.mass_scale, cfg.sim.thrust_scale) == (1.3, 1.2, 0.9)
+    assert (cfg.mission.gust.turbulence_m_s, cfg.mission.peak_speed_m_s) == (1.0, 7.0)
 
 
 def test_paper_table_matches_the_cli() -> None:
@@ -426,6 +605,50 @@ def test_a_fault_campaign_flies_each_fault_and_writes_the_reliability_table(tmp_
     assert "fallback on detection" in table and "| yes |" in rows[("mast2:stuck@1.2:1", "wind-aware")]
 
 
+def test_the_reliability_table_compares_within_a_condition() -> None:
+    from flowdrone_app.campaign.reliability import FaultFlight, reliability_table
+
+    def flight(fault: str, condition: str, error: float) -> FaultFlight:
+        label = "fnone" if not fault else "fpolicy-off"
+        return FaultFlight(
+            id=flight_id("wind-aware", "d000", 1, label, condition),
+            group="wind-aware",
+            controller="wind-aware",
+            seed=1,
+            direction="d000",
+            fault_label=label,
+            fault=fault,
+            condition=condition,
+            outcome="ok",
+            crashed=False,
+            flyaway=False,
+            max_error_m=error,
+            ticks_to_fallback=0 if fault else None,
+            fallback_on_detection=None,
+            rows=10,
+            ticks=10,
+            logging_lost=False,
+        )
+
+    flights = [
+        flight("", "calm", 0.1),
+        flight("", "gusty", 0.5),
+        flight("policy:off@1.5:1", "calm", 0.3),
+        flight("policy:off@1.5:1", "gusty", 0.6),
+    ]
+    header, rows = reliability_table(flights)
+    assert header[:3] == ["fault", "condition", "controller"]
+    deltas = {(r[0], r[1]): r[header.index("vs unfaulted (m)")] for r in rows}
+    assert deltas == {
+        ("none", "calm"): "-",
+        ("none", "gusty"): "-",
+        ("policy:off@1.5:1", "calm"): "0.200",
+        ("policy:off@1.5:1", "gusty"): "0.100",
+    }
+    header, _ = reliability_table([flight("", "", 0.1), flight("policy:off@1.5:1", "", 0.3)])
+    assert header[:2] == ["fault", "controller"]  # no conditions: the table as it was
+
+
 # --- the report -------------------------------------------------------------------------------------
 
 
@@ -559,6 +782,126 @@ def test_corrupt_and_partial_logs_are_named_and_skipped(reference: tuple[Path, s
     md = (out / logs.REPORT_DIR / "table.md").read_text()
     assert bad_name in md and "n=1" in md
     assert bad_name in (out / logs.REPORT_DIR / "report.html").read_text()
+
+
+@pytest.fixture(scope="module")
+def conditioned(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """2 conditions x 2 controllers x 2 seeds of the short mission, flown and reported."""
+    body = SHORT.replace('name = "short"', 'name = "conditioned"')
+    body += (
+        '[conditions]\nnominal = []\n"side-3" = ["mission.peak_speed_m_s=3", "mission.direction_deg=90"]\n'
+    )
+    tmp = tmp_path_factory.mktemp("conditions")
+    out = tmp / "run"
+    run = run_campaign(_write(tmp / "conditioned.toml", body), out, jobs=2, show_progress=False)
+    assert run.state == "complete" and run.flown == 8
+    return out
+
+
+def _mean_std_n(values: list[float]) -> dict[str, float]:
+    return {"mean": round(float(np.mean(values)), 6), "std": round(float(np.std(values, ddof=1)), 6), "n": 2}
+
+
+def test_a_campaign_with_conditions_reports_each_and_their_summary(conditioned: Path) -> None:
+    report = build_report(conditioned)
+    assert not report.problems and len(report.flights) == 8
+    flights = {f.id: f for f in report.flights}
+    assert set(flights) == {
+        f"{g}_{d}_c{c}_s0{s}"
+        for g in ("wind-aware", "baseline")
+        for d, c in (("d000", "nominal"), ("d090", "side-3"))
+        for s in (1, 2)
+    }
+    assert flights["baseline_d090_cside-3_s02"].mission["peak_speed_m_s"] == 3.0
+    # one Table I per condition, in the file's order, after the summary
+    md = (report.report_dir / "table.md").read_text()
+    headings = [line for line in md.splitlines() if line.startswith("## ")]
+    assert headings == [
+        "## condition x controller: mean max error (std)",
+        "## condition nominal: gust toward 0 deg from +X (d000)",
+        "## condition side-3: gust toward 90 deg from +X (d090)",
+    ]
+    assert [(t.heading.split(":")[0], t.header[1]) for t in tables_by_direction(report.stats)] == [
+        ("condition nominal", "wind-aware (sim, n=2)"),
+        ("condition side-3", "wind-aware (sim, n=2)"),
+    ]
+    csv_rows = (report.report_dir / "table.csv").read_text().splitlines()
+    assert csv_rows[0].startswith("condition,direction,direction_deg,group")
+    assert [r.split(",")[:4] for r in csv_rows[1:]] == [
+        ["nominal", "d000", "0", "wind-aware"],
+        ["nominal", "d000", "0", "baseline"],
+        ["side-3", "d090", "90", "wind-aware"],
+        ["side-3", "d090", "90", "baseline"],
+    ]
+    # report.json: per condition and group, each metric's mean, std and n, and the divergences
+    data = json.loads((report.report_dir / "report.json").read_text())
+    assert [c["condition"] for c in data["conditions"]] == ["nominal", "side-3"]
+    assert data["conditions"][1]["overrides"] == ["mission.peak_speed_m_s=3", "mission.direction_deg=90"]
+    assert data["conditions"][1]["directions"] == ["d090"]
+    summary_rows = {}
+    for cond, dlabel in (("nominal", "d000"), ("side-3", "d090")):
+        entry = next(c for c in data["conditions"] if c["condition"] == cond)
+        groups = {g["group"]: g for g in entry["groups"]}
+        assert list(groups) == ["wind-aware", "baseline"]
+        base = {s: flights[f"baseline_{dlabel}_c{cond}_s0{s}"].metrics.max_error_m for s in (1, 2)}
+        for group, g in groups.items():
+            members = [flights[f"{group}_{dlabel}_c{cond}_s0{s}"] for s in (1, 2)]
+            for m in ("max_error_m", "mse_m2", "range_m"):
+                assert g[m] == _mean_std_n([getattr(f.metrics, m) for f in members]), (cond, group, m)
+            mean_max = np.mean([f.metrics.max_error_m for f in members])
+            assert g["max_error_vs_baseline_pct"] == round(
+                100 * (mean_max / np.mean(list(base.values())) - 1), 3
+            )
+        wa = groups["wind-aware"]
+        worse = sum(
+            flights[f"wind-aware_{dlabel}_c{cond}_s0{s}"].metrics.max_error_m > base[s] for s in (1, 2)
+        )
+        assert (wa["divergences"], wa["paired"]) == (worse, 2)
+        assert (groups["baseline"]["divergences"], groups["baseline"]["max_error_vs_baseline_pct"]) == (
+            None,
+            0.0,
+        )
+        summary_rows[cond] = (groups, worse)
+    # the summary table: the lowest of each row in bold, the change against the baseline
+    start = md.index("| condition | overrides |")
+    lines = md[start:].splitlines()
+    assert lines[0] == "| condition | overrides | wind-aware | baseline | wind-aware vs baseline |"
+    for line, cond in zip(lines[2:4], ("nominal", "side-3"), strict=True):
+        groups, worse = summary_rows[cond]
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        wa, ba = groups["wind-aware"]["max_error_m"], groups["baseline"]["max_error_m"]
+        expect = [f"{wa['mean']:.3f} ({wa['std']:.3f})", f"{ba['mean']:.3f} ({ba['std']:.3f})"]
+        lowest = 0 if wa["mean"] <= ba["mean"] else 1
+        expect[lowest] = f"**{expect[lowest]}**"
+        pct = f"{groups['wind-aware']['max_error_vs_baseline_pct']:+.0f} %"
+        overrides = "(none)" if cond == "nominal" else "mission.peak_speed_m_s=3; mission.direction_deg=90"
+        assert cells == [cond, overrides, *expect, f"{pct} ({worse}/2 worse)"]
+    # the page and the figures, per condition
+    html = (report.report_dir / "report.html").read_text()
+    assert "condition x controller: mean max error (std)" in html and "<th>condition</th>" in html
+    assert "condition side-3: gust toward 90 deg from +X (d090)" in html
+    for name in ("xy_trajectories_cnominal.png", "xy_trajectories_cside-3.png", "mean_gust_axis.png"):
+        assert name in report.files and (report.report_dir / name).stat().st_size > 0, name
+    assert html.count("data:image/png;base64,") == 4
+
+
+def test_conditions_from_the_logs_alone(conditioned: Path, tmp_path: Path) -> None:
+    """Without campaign.json and flight.json the condition comes from each folder's name."""
+    out = tmp_path / "copy"
+    shutil.copytree(conditioned, out)
+    shutil.rmtree(out / logs.REPORT_DIR, ignore_errors=True)
+    expected = compute(conditioned)
+    (out / logs.CAMPAIGN_JSON).unlink()
+    for fj in out.glob("flights/*/flight.json"):
+        fj.unlink()
+    report = compute(out)
+    assert {f.id: f.condition for f in report.flights} == {f.id: f.condition for f in expected.flights}
+    by_key = {(s.condition, s.group): s.mean for s in expected.stats}
+    assert {(s.condition, s.group): s.mean for s in report.stats} == by_key
+    # no campaign file to give the order: the conditions by name
+    assert [(c.condition, c.divergences) for c in report.condition_stats] == [
+        (c.condition, c.divergences) for c in expected.condition_stats
+    ]
 
 
 # --- Ray --------------------------------------------------------------------------------------------
