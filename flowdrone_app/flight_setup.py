@@ -16,12 +16,14 @@ import numpy as np
 from flowdrone_app.backends.daq import DaqRecorder, DaqSource, load_recording
 from flowdrone_app.backends.factory import check_daq_spec, make_daq
 from flowdrone_app.backends.vehicle import VehicleBackend
-from flowdrone_app.config.builders import build_px4, hover_rotor_speed_sum_rad_s
+from flowdrone_app.config.builders import build_observer, build_px4, hover_rotor_speed_sum_rad_s
 from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.core.aero import DragModel
 from flowdrone_app.core.controllers import (
+    CONTROLLERS,
     BaselineController,
+    DisturbanceObserverController,
     FlightController,
     ResidualController,
     WindFeedforwardController,
@@ -37,7 +39,6 @@ from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 from flowdrone_app.sensing.estimator import SpeedAngleModel, WindEstimator
 from missions.hover_gust import HoverGustMission
 
-CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward")
 MISSIONS = ("hover-gust",)
 SENSOR_KERNELS = ("auto", "numpy")
 
@@ -55,6 +56,8 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
         return WindFeedforwardController(
             build_px4(cfg), drag, cfg.vehicle.mass_kg, hover_rotor_speed_sum_rad_s(cfg)
         )
+    if name == "disturbance-observer":
+        return DisturbanceObserverController(build_px4(cfg), build_observer(cfg))
     if name == "wind-unaware":
         policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name), expect_layout="wind-unaware")
         return ResidualController(name, build_px4(cfg), policy)

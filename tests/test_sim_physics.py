@@ -130,3 +130,30 @@ def test_a_nan_rate_setpoint_never_reaches_the_rate_integrator(cfg):
     before = list(rc.integral)
     rc.step((float("nan"), 0.0, 0.0), (0.0, 0.0, 0.0), 1 / 240, saturated=False)
     assert rc.integral[0] == before[0] and all(math.isfinite(v) for v in rc.integral)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "expect_acc_z"),
+    [
+        (["sim.mass_scale=1.25"], -GRAVITY_M_S2 * (1 - 1 / 1.25)),  # heavier: the nominal hover thrust sinks
+        (["sim.mass_scale=0.8"], GRAVITY_M_S2 * (1 / 0.8 - 1)),  # lighter: it climbs
+        (["sim.thrust_scale=0.9"], -GRAVITY_M_S2 * 0.1),  # weak rotors
+    ],
+)
+def test_sim_only_airframe_errors_change_the_vehicle_not_the_controllers(overrides, expect_acc_z):
+    """sim.mass_scale / sim.thrust_scale: the simulated airframe differs, the controllers' model does not
+    (their hover thrust and mass stay vehicle.*), so the nominal hover command no longer hovers."""
+    from flowdrone_app.config.builders import build_px4
+
+    cfg = load_config(overrides=[*overrides, "sim.drag=false"])  # no drag on the climb or the sink
+    nominal = load_config()
+    assert build_px4(cfg).hover_thrust_n == build_px4(nominal).hover_thrust_n
+    with build_quadrotor(cfg) as sim:
+        sim.reset(pos_enu_m=np.array([0.0, 0.0, 50.0]), rotors_at_hover=False)
+        hover = cfg.vehicle.hover_thrust  # the controllers' (nominal) calibration
+        sim.set_command(OnboardCommand((0.0, 0.0, 0.0), hover))
+        sim.step(240)  # 1 s: the motors settle within ~0.1 s
+        v0 = sim.state().vel_enu_m_s[2]
+        sim.step(120)
+        acc = (sim.state().vel_enu_m_s[2] - v0) / 0.5
+    assert acc == pytest.approx(expect_acc_z, abs=0.02)

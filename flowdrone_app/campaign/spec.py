@@ -26,17 +26,13 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError
 
 from flowdrone_app.config.loader import PROFILES, ConfigError, load_config, parse_override
-from flowdrone_app.core import controllers as _controllers
+from flowdrone_app.core.controllers import CONTROLLERS
 from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.config.models import FlowdroneConfig
 
 FORMAT_VERSION = 1
-# the flight controllers ``flowdrone fly`` knows: core.controllers.CONTROLLERS where it is defined (one
-# list for the application and the campaigns), else the four it has flown from the start (the
-# application's own modules are not imported here, so that reading a campaign file stays light)
-KNOWN_CONTROLLERS: tuple[str, ...] = tuple(
-    getattr(_controllers, "CONTROLLERS", ("baseline", "wind-unaware", "wind-aware", "wind-feedforward"))
-)
+# the flight controllers ``flowdrone fly`` knows: one list for the application and the campaigns
+KNOWN_CONTROLLERS: tuple[str, ...] = CONTROLLERS
 KNOWN_MISSIONS = ("hover-gust",)
 SWEPT_DIRECTION_KEY = "mission.direction_deg"
 _NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"

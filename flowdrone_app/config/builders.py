@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
+from flowdrone_app.core.disturbance_observer import DisturbanceObserver, ObserverGains
 from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
 from flowdrone_app.core.px4_control_batched import BatchedPx4Controller
@@ -24,6 +25,22 @@ def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
         cfg.vehicle.mass_kg,
         cfg.vehicle.hover_thrust,
         cfg.controller.profile,
+    )
+
+
+def build_observer(cfg: FlowdroneConfig) -> DisturbanceObserver:
+    """The disturbance observer of the controllers that use one, tuned by ``controller.observer``."""
+    o = cfg.controller.observer
+    return DisturbanceObserver(
+        cfg.vehicle.mass_kg,
+        1.0 / cfg.sim.control_rate_hz,
+        cfg.vehicle.motor_time_constant_s,
+        ObserverGains(
+            cutoff_hz=o.cutoff_hz,
+            max_accel_m_s2=o.max_accel_m_s2,
+            kappa_cutoff_hz=o.kappa_cutoff_hz,
+            kappa_range=(o.kappa_min, o.kappa_max),
+        ),
     )
 
 

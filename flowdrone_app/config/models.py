@@ -127,6 +127,30 @@ class VehicleConfig(_Strict):
         return thrust_n / (self.mass_kg * GRAVITY_M_S2) * self.hover_thrust
 
 
+class ObserverConfig(_Strict):
+    """The disturbance observer (``core.disturbance_observer``) of the controllers that use one."""
+
+    cutoff_hz: Annotated[float, In(0.1, 20.0)] = Field(
+        8.0, description="low-pass of the external-force estimate (docs/RESULTS.md: how it was chosen)"
+    )
+    max_accel_m_s2: Annotated[float, In(0.0, 30.0, open_lo=True)] = Field(
+        8.0, description="bound of the estimate: beyond any wind the vehicle can hover in"
+    )
+    kappa_cutoff_hz: Annotated[float, In(0.01, 20.0)] = Field(
+        0.5, description="low-pass of the thrust effectiveness (true / commanded acceleration)"
+    )
+    kappa_min: Annotated[float, In(0.1, 1.0, open_hi=True)] = 0.5
+    kappa_max: Annotated[float, In(1.0, 10.0, open_lo=True)] = 2.0
+
+    @model_validator(mode="after")
+    def _check(self) -> ObserverConfig:
+        if self.kappa_cutoff_hz > self.cutoff_hz:
+            raise ValueError(
+                f"kappa_cutoff_hz ({self.kappa_cutoff_hz}) must not exceed cutoff_hz ({self.cutoff_hz})"
+            )
+        return self
+
+
 class ControllerConfig(_Strict):
     """PX4 position and attitude controller (runs on the companion computer), PX4 parameter names."""
 
@@ -161,6 +185,7 @@ class ControllerConfig(_Strict):
     MC_ROLLRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(220.0, description="deg/s")
     MC_PITCHRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(220.0, description="deg/s")
     MC_YAWRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(200.0, description="deg/s")
+    observer: ObserverConfig = Field(default_factory=ObserverConfig)
 
     @model_validator(mode="after")
     def _check(self) -> ControllerConfig:
@@ -198,6 +223,16 @@ class SimConfig(_Strict):
     drag_scale: Annotated[float, In(0.1, 5.0)] = Field(
         1.0,
         description="the simulated vehicle's true drag / the nominal model (controllers keep the nominal)",
+    )
+    mass_scale: Annotated[float, In(0.5, 2.0)] = Field(
+        1.0,
+        description="the simulated vehicle's true mass / vehicle.mass_kg (inertia kept; controllers keep "
+        "the nominal mass and hover thrust): a payload, a different battery",
+    )
+    thrust_scale: Annotated[float, In(0.5, 1.5)] = Field(
+        1.0,
+        description="the simulated rotors' true thrust per command / nominal (vehicle.thrust_coeff_n_s2; "
+        "controllers keep the nominal): worn propellers, a sagging battery",
     )
     rate_loop: RateLoopConfig = Field(default_factory=RateLoopConfig)
 

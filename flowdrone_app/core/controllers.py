@@ -15,10 +15,15 @@ from typing import Protocol
 import numpy as np
 
 from flowdrone_app.core.aero import DragModel
+from flowdrone_app.core.disturbance_observer import DisturbanceObserver
 from flowdrone_app.core.observation import ObservationLayout, assemble_observation
 from flowdrone_app.core.px4_control import Px4Controller, Px4Output
 from flowdrone_app.core.residual import ResidualSpec, compose, residual_from_action
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
+
+
+# every controller a flight can fly, by the name ``flowdrone fly --controller`` and campaign files take
+CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward", "disturbance-observer")
 
 
 @dataclass(frozen=True, slots=True)
@@ -268,5 +273,123 @@ class WindFeedforwardController:
             np.zeros(3),
             0.0,
             self.name if not reason else "baseline",
+            reason,
+        )
+
+
+class DisturbanceObserverController:
+    """PX4 with the observed external force cancelled: no wind sensor (``core.disturbance_observer``).
+
+    Each tick the observer turns the measured acceleration and the thrust commanded on the previous tick
+    into the external acceleration ``d`` (drag, and the vehicle's own model errors), and ``acc_ff = -d``
+    goes into PX4's acceleration setpoint, as the feedforward does with the measured wind's drag. After
+    :meth:`hand_back` the PX4 baseline flies alone; the observer keeps observing (its estimate is logged as
+    the residual's place holder: none here).
+    """
+
+    name = "disturbance-observer"
+
+    def __init__(self, px4: Px4Controller, observer: DisturbanceObserver) -> None:
+        self.px4 = px4
+        self.observer = observer
+        self.handed_back = ""
+        self._last_thrust_n = px4.hover_thrust_n
+
+    def reset(self) -> None:
+        self.px4.reset()
+        self.observer.reset()
+        self.handed_back = ""
+        self._last_thrust_n = self.px4.hover_thrust_n
+
+    def hand_back(self, reason: str) -> None:
+        if not self.handed_back:
+            self.handed_back = f"flight envelope left ({reason}): baseline in charge, no observer"
+
+    def step(
+        self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
+    ) -> ControlOutput:
+        self.observer.update(state, self._last_thrust_n)
+        reason = self.handed_back
+        if not reason:
+            self.px4.update_hover_thrust(self.observer.hover_thrust_norm(self.px4.nominal_hover_thrust_norm))
+        acc = self.observer.feedforward()
+        sp = setpoint if reason else replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + acc)
+        out = self.px4.step(state, sp, dt_s)
+        if not out.valid:
+            reason = f"PX4 refused the input: {out.reason}"
+        else:
+            self._last_thrust_n = out.thrust_n
+        return ControlOutput(
+            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),
+            out,
+            np.zeros(3),
+            0.0,
+            self.name if not reason else "baseline",
+            reason,
+        )
+
+
+class WindModelObserverController:
+    """The measured wind's drag fed forward, and a disturbance observer on what that model misses.
+
+    ``acc_ff = -F_drag(w_est)/m - e``: the feedforward acts the tick the wind is measured (no lag), and
+    the observer (``core.disturbance_observer``, told the drag the model predicted) estimates ``e``, the
+    external acceleration the model did not predict: its drag error, the vehicle's mass or thrust off
+    nominal. An unusable wind estimate drops the feedforward and the observer then sees, and cancels,
+    the whole disturbance: the wind sensor's failure leaves a disturbance observer, not the bare baseline.
+    """
+
+    name = "wind-model-observer"
+
+    def __init__(self, feedforward: WindFeedforwardController, observer: DisturbanceObserver) -> None:
+        self.feedforward = feedforward
+        self.px4 = feedforward.px4
+        self.observer = observer
+        self.handed_back = ""
+        self.reset()
+
+    def reset(self) -> None:
+        self.px4.reset()
+        self.observer.reset()
+        self.handed_back = ""
+        self._last_thrust_n = self.px4.hover_thrust_n
+        self._last_ff = (0.0, 0.0, 0.0)
+
+    def hand_back(self, reason: str) -> None:
+        if not self.handed_back:
+            self.handed_back = f"flight envelope left ({reason}): baseline in charge, no feedforward"
+
+    def prior_acc(self, state: VehicleState, wind: WindEstimate) -> tuple[np.ndarray, str]:
+        """This tick's acceleration feedforward (m/s^2, ENU) and why the wind was not used ("" if it was)."""
+        last = self._last_ff
+        self.observer.update(state, self._last_thrust_n, (-last[0], -last[1], -last[2]))
+        if not self.handed_back:
+            self.px4.update_hover_thrust(self.observer.hover_thrust_norm(self.px4.nominal_hover_thrust_norm))
+        unusable = wind_unusable(wind)
+        ff = np.zeros(3) if unusable else self.feedforward.feedforward_acc(state, wind.wind_enu_m_s)
+        self._last_ff = tuple(ff.tolist())  # type: ignore[assignment]
+        return ff + self.observer.feedforward(), unusable
+
+    def step(
+        self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
+    ) -> ControlOutput:
+        acc, unusable = self.prior_acc(state, wind)
+        reason = self.handed_back or (f"{unusable}: observer only" if unusable else "")
+        sp = (
+            setpoint
+            if self.handed_back
+            else replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + acc)
+        )
+        out = self.px4.step(state, sp, dt_s)
+        if not out.valid:
+            reason = f"PX4 refused the input: {out.reason}"
+        else:
+            self._last_thrust_n = out.thrust_n
+        return ControlOutput(
+            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),
+            out,
+            np.zeros(3),
+            0.0,
+            self.name if not (reason and not unusable) else "baseline",
             reason,
         )

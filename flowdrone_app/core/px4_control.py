@@ -335,6 +335,8 @@ class Px4Controller:
         vel_scale = velocity_gain_scale(profile, mass_kg)
         self.hover_thrust_n = mass_kg * GRAVITY_M_S2
         self.max_thrust_n = self.hover_thrust_n / hover_thrust_norm
+        self.nominal_hover_thrust_norm = hover_thrust_norm
+        self._nominal_hover_thrust_n = self.hover_thrust_n
         self.thr_min_n = g.MPC_THR_MIN * self.max_thrust_n
         self.thr_max_n = g.MPC_THR_MAX * self.max_thrust_n
         self.thr_xy_margin_n = g.MPC_THR_XY_MARG * self.max_thrust_n
@@ -359,6 +361,25 @@ class Px4Controller:
         self.vel_int = [0.0, 0.0, 0.0]
         self._vel_prev: V3 | None = None
         self._vel_dot = [0.0, 0.0, 0.0]
+        self._acc_sp_z = 0.0
+        self.hover_thrust_n = self._nominal_hover_thrust_n
+
+    @property
+    def hover_thrust_norm(self) -> float:
+        return self.hover_thrust_n / self.max_thrust_n
+
+    def update_hover_thrust(self, hover_thrust_norm: float) -> None:
+        """A new hover thrust (normalized) from an estimator, without a bump in the thrust: PX4's
+        PositionControl::updateHoverThrust (v1.15), what mc_pos_control does with the hover-thrust
+        estimate (MPC_USE_HTE): the vertical integrator absorbs the change so that the last acceleration
+        setpoint gives the same thrust under the new hover thrust. Out of (0, 1) or not finite: ignored."""
+        if not (math.isfinite(hover_thrust_norm) and 0.0 < hover_thrust_norm < 1.0):
+            return
+        previous = self.hover_thrust_n
+        self.hover_thrust_n = self.max_thrust_n * hover_thrust_norm
+        # ENU: T = Th (1 + a_z / g), so a_z' = (a_z + g) Th / Th' - g keeps T
+        a = self._acc_sp_z
+        self.vel_int[2] += (a + GRAVITY_M_S2) * previous / self.hover_thrust_n - GRAVITY_M_S2 - a
 
     def thrust_vector(self, acc_sp: V3) -> V3:
         """Acceleration setpoint (ENU) -> tilt-limited thrust vector (N, ENU), before saturation
@@ -459,6 +480,7 @@ class Px4Controller:
         self.vel_int = vel_int
         self._vel_dot = vel_dot
         self._vel_prev = (vel[0], vel[1], vel[2])
+        self._acc_sp_z = acc_sp[2]
         return Px4Output(
             rate_sp_flu_rad_s=np.array(rate_sp),
             thrust_n=thrust_n,

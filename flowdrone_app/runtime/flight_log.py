@@ -42,7 +42,13 @@ SIDECAR_RESERVE_BYTES = 64 << 10  # blank room in the sidecar for its final rewr
 _logger = logging.getLogger(__name__)
 
 PHASE_CODES = {"calm": 0, "gust": 1}
-CONTROLLER_CODES = {"baseline": 0, "wind-unaware": 1, "wind-aware": 2, "wind-feedforward": 3}
+CONTROLLER_CODES = {
+    "baseline": 0,
+    "wind-unaware": 1,
+    "wind-aware": 2,
+    "wind-feedforward": 3,
+    "disturbance-observer": 4,
+}
 
 
 def _xyz(prefix: str, unit: str) -> list[tuple[str, str]]:

@@ -1,0 +1,129 @@
+"""The disturbance observer (core.disturbance_observer) and the controllers built on it: physical checks
+in the simulator (a constant push, a wrong mass, weak rotors), its bounds and its restart on bad input."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import numpy as np
+import pytest
+
+from flowdrone_app.app import FlightRequest, fly
+from flowdrone_app.config import load_config
+from flowdrone_app.config.builders import build_px4
+from flowdrone_app.core.disturbance_observer import GRAVITY_M_S2, DisturbanceObserver, ObserverGains
+from flowdrone_app.core.frames import quat_from_euler
+from flowdrone_app.core.types import VehicleState
+
+DT = 0.025
+
+
+def _state(t, vel, euler=(0.0, 0.0, 0.0)):
+    return VehicleState(t, np.zeros(3), np.asarray(vel, float), quat_from_euler(*euler), np.zeros(3))
+
+
+def _observer(**gains) -> DisturbanceObserver:
+    return DisturbanceObserver(mass_kg=2.0, dt_s=DT, motor_time_constant_s=0.02, gains=ObserverGains(**gains))
+
+
+def test_it_reads_a_constant_push_from_the_acceleration_it_causes():
+    """Level, thrust = weight, an external 1 N pushing +x on 2 kg: d -> (0.5, 0, 0) m/s^2, kappa stays 1."""
+    obs = _observer()
+    v = np.zeros(3)
+    for k in range(200):
+        obs.update(_state(k * DT, v), 2.0 * GRAVITY_M_S2)
+        v = v + DT * np.array([0.5, 0.0, 0.0])
+    assert obs.estimate == pytest.approx([0.5, 0.0, 0.0], abs=1e-6)
+    assert obs.kappa == pytest.approx(1.0, abs=1e-9)
+    assert obs.feedforward() == pytest.approx([-0.5, 0.0, 0.0], abs=1e-6)
+
+
+def test_a_lighter_vehicle_is_read_as_thrust_effectiveness_not_as_a_force():
+    """The same thrust lifts 1.6 kg instead of 2: kappa -> 1.25, the hover thrust PX4 should use drops by
+    as much, and a horizontal push is measured per true kilogram."""
+    obs = _observer()
+    v = np.zeros(3)
+    thrust = 1.6 * GRAVITY_M_S2  # what holds the true 1.6 kg up
+    for k in range(800):
+        obs.update(_state(k * DT, v), thrust)
+        v = v + DT * np.array([0.4, 0.0, 0.0])  # 0.64 N on 1.6 kg
+    assert obs.kappa == pytest.approx(1.25, rel=1e-6)
+    assert obs.hover_thrust_norm(0.5) == pytest.approx(0.4, rel=1e-6)
+    assert obs.estimate == pytest.approx([0.4, 0.0, 0.0], abs=1e-6)
+
+
+def test_the_estimate_is_bounded_and_bad_input_restarts_it():
+    obs = _observer(max_accel_m_s2=3.0)
+    v = np.zeros(3)
+    for k in range(100):
+        obs.update(_state(k * DT, v), 2.0 * GRAVITY_M_S2)
+        v = v + DT * np.array([50.0, 0.0, 0.0])  # no wind does this
+    assert float(np.linalg.norm(obs.estimate)) == pytest.approx(3.0)
+    obs.update(_state(3.0, [math.nan, 0.0, 0.0]), 2.0 * GRAVITY_M_S2)
+    assert obs.estimate.tolist() == [0.0, 0.0, 0.0] and obs.kappa == 1.0
+    obs.update(_state(3.1, [0.0, 0.0, 0.0]), math.inf)
+    assert np.isfinite(obs.estimate).all()
+
+
+@pytest.mark.parametrize(
+    "gains",
+    [{"cutoff_hz": 0.0}, {"cutoff_hz": math.nan}, {"max_accel_m_s2": -1.0}, {"kappa_range": (1.2, 2.0)}],
+)
+def test_gains_out_of_range_are_refused(gains):
+    with pytest.raises(ValueError):
+        ObserverGains(**gains)
+
+
+def test_observer_settings_are_checked_like_every_other_number():
+    from flowdrone_app.config.loader import ConfigError
+
+    for bad in (
+        "controller.observer.cutoff_hz=nan",
+        "controller.observer.cutoff_hz=100",
+        "controller.observer.kappa_cutoff_hz=10",
+        "controller.observer.kappa_min=0",
+    ):
+        with pytest.raises(ConfigError, match=r"controller\.observer"):
+            load_config(overrides=[bad])
+
+
+def _max_error(controller: str, tmp_path, *overrides: str) -> float:
+    cfg = load_config(overrides=list(overrides))
+    res = asyncio.run(fly(FlightRequest(controller=controller, seed=1, log_dir=tmp_path, daq="none"), cfg))
+    assert res.success, res.outcome
+    return res.metrics.max_error_m
+
+
+@pytest.mark.parametrize(
+    "mismatch",
+    [(), ("sim.drag_scale=1.3",), ("sim.mass_scale=0.8",), ("sim.mass_scale=1.2", "sim.thrust_scale=0.9")],
+)
+def test_it_rejects_the_gust_better_than_px4_alone_whatever_the_airframe(tmp_path, mismatch):
+    """Closed loop, no wind sensor: the mission's 5 m/s gust on a vehicle the controllers do not know."""
+    base = _max_error("baseline", tmp_path, *mismatch)
+    dob = _max_error("disturbance-observer", tmp_path, *mismatch)
+    assert dob < 0.3 * base, (mismatch, dob, base)
+
+
+def test_hover_thrust_updates_without_a_bump(cfg):
+    """PX4's updateHoverThrust: the vertical integrator absorbs the change, so the last acceleration
+    setpoint gives the same thrust under the new hover thrust."""
+    from flowdrone_app.core.types import PositionSetpoint
+
+    b = build_px4(cfg)
+    sp = PositionSetpoint(np.array([0.5, 0.0, 1.2]))
+    for k in range(5):
+        out = b.step(_state(k * DT, [0.1, 0.0, 0.3 - 0.05 * k]), sp, DT)
+    acc = out.acc_sp_enu_m_s2.tolist()
+    thrust_before = b.thrust_vector(tuple(acc))
+    int_before = b.vel_int[2]
+    b.update_hover_thrust(0.8 * b.nominal_hover_thrust_norm)
+    absorbed = (acc[0], acc[1], acc[2] + b.vel_int[2] - int_before)  # the same setpoint, integrator moved
+    assert b.thrust_vector(absorbed) == pytest.approx(thrust_before, rel=1e-12)
+    assert b.hover_thrust_norm == pytest.approx(0.8 * b.nominal_hover_thrust_norm)
+    b.update_hover_thrust(math.nan)  # ignored, as are values PX4 could not hover with
+    b.update_hover_thrust(1.5)
+    assert b.hover_thrust_norm == pytest.approx(0.8 * b.nominal_hover_thrust_norm)
+    b.reset()
+    assert b.hover_thrust_norm == b.nominal_hover_thrust_norm
