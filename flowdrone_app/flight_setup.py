@@ -16,7 +16,12 @@ import numpy as np
 from flowdrone_app.backends.daq import DaqRecorder, DaqSource, load_recording
 from flowdrone_app.backends.factory import check_daq_spec, make_daq
 from flowdrone_app.backends.vehicle import VehicleBackend
-from flowdrone_app.config.builders import build_observer, build_px4, hover_rotor_speed_sum_rad_s
+from flowdrone_app.config.builders import (
+    build_observer,
+    build_prior,
+    build_px4,
+    hover_rotor_speed_sum_rad_s,
+)
 from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.core.aero import DragModel
@@ -29,6 +34,7 @@ from flowdrone_app.core.controllers import (
     WindFeedforwardController,
 )
 from flowdrone_app.core.faults import Fault, faults_for
+from flowdrone_app.core.wind_prior import PRIOR_NAME
 from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.clock import Clock
 from flowdrone_app.runtime.fault_injection import FaultInjector, FaultyDaq, FaultyPolicy
@@ -68,6 +74,8 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
                 f"{policy_dir or shipped_policy_dir(name)}: a wind-aware policy must observe the wind"
             )
         px4 = build_px4(cfg)
+        if policy.prior == PRIOR_NAME:  # over the model prior, whose observer flies when the wind is lost
+            return ResidualController(name, px4, policy, prior=build_prior(cfg))
         fallback = None
         unaware_dir = shipped_policy_dir("wind-unaware")
         if (unaware_dir / "card.json").is_file():

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from flowdrone_app.config import FlowdroneConfig, load_config
-from flowdrone_app.config.builders import build_batched_px4
+from flowdrone_app.config.builders import build_batched_prior, build_batched_px4
 from flowdrone_app.core.px4_units import px4_rate_thrust_rows
 from flowdrone_app.core.frames import quat_from_euler_batch
 from flowdrone_app.core.observation import LAYOUTS, build_observation
@@ -57,6 +57,8 @@ class BatchedHoverEnv:
         self.dt_s = 1.0 / self.cfg.sim.control_rate_hz
         self.steps_per_tick = self.cfg.sim.physics_steps_per_tick
         self.norm_per_n = self.cfg.vehicle.thrust_n_to_norm(1.0)
+        self.prior = build_batched_prior(self.cfg, n) if sc.prior != "none" else None
+        self._last_thrust_n = np.full(n, self.px4._nominal_hover_thrust_n)
         self.k = np.zeros(n, dtype=int)
         self._tick_max = np.zeros((n, WINDOW_TICKS))  # per-tick max horizontal speed
         self._tick_mean = np.zeros((n, WINDOW_TICKS, 3))  # per-tick mean wind vector
@@ -70,6 +72,10 @@ class BatchedHoverEnv:
         sc, rng = self.scenario, self.rng
         lo, hi = sc.drag_scale
         self.sim.set_scales(mask, drag_scale=rng.uniform(lo, hi, m) if hi > lo else np.full(m, lo))
+        for name in ("mass_scale", "thrust_scale"):  # no draw for a fixed (1, 1): old runs replay alike
+            lo, hi = getattr(sc, name)
+            if hi > lo or lo != 1.0:
+                self.sim.set_scales(mask, **{name: rng.uniform(lo, hi, m) if hi > lo else np.full(m, lo)})
         pos = self.target + rng.uniform(-sc.init_pos_m, sc.init_pos_m, (m, 3))
         rp = sc.init_roll_pitch_rad
         quat = quat_from_euler_batch(
@@ -79,6 +85,9 @@ class BatchedHoverEnv:
         )
         self.sim.reset(mask, pos_enu_m=pos, quat_enu_flu=quat)
         self.px4.reset(mask)
+        self._last_thrust_n[mask] = self.px4._nominal_hover_thrust_n
+        if self.prior is not None:
+            self.prior.reset(mask)
         self.gusts.resample(mask, rng, self.ranges)
         self.k[mask] = 0
         self._fill_wind(mask)
@@ -134,10 +143,29 @@ class BatchedHoverEnv:
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
         sim = self.sim
-        out = self.px4.step(sim.pos_enu_m, sim.vel_enu_m_s, sim.quat_enu_flu, self.target, 0.0, self.dt_s)
+        acc_ff = None
+        if self.prior is not None:  # ResidualController with a prior: the wind filter's newest value
+            acc_ff, hover = self.prior.step(
+                sim.quat_enu_flu,
+                sim.vel_enu_m_s,
+                self._hist[:, -1],
+                self._last_thrust_n,
+                self.px4.nominal_hover_thrust_norm,
+            )
+            self.px4.update_hover_thrust(hover)
+        out = self.px4.step(
+            sim.pos_enu_m,
+            sim.vel_enu_m_s,
+            sim.quat_enu_flu,
+            self.target,
+            0.0,
+            self.dt_s,
+            acc_ff_enu_m_s2=acc_ff,
+        )
         rate, thrust = compose(
             out.rate_sp_flu_rad_s, out.thrust_n, *scale_residual(a, self.residual), self.residual
         )
+        self._last_thrust_n = np.asarray(thrust, dtype=float)
         sim.set_command(*px4_rate_thrust_rows(rate, thrust, self.norm_per_n))
         t0 = sim.t_s.copy()
         sim.step(self.steps_per_tick, wind_fn=self.gusts.velocities_enu_m_s)

@@ -41,8 +41,9 @@ WindFn = Callable[[np.ndarray], np.ndarray]  # times t_s (N,) -> wind ENU (N, 3)
 class BatchedQuadSim:
     """N simulated vehicles: ``QuadrotorSim`` + ``Px4Onboard``, vectorized in numpy (float64).
 
-    Per vehicle, two parameters can be randomized: ``mass_scale`` (true mass = nominal * scale; the
-    inertia stays nominal) and ``drag_scale`` (multiplies both drag terms). Set them with
+    Per vehicle, three parameters can be randomized: ``mass_scale`` (true mass = nominal * scale; the
+    inertia stays nominal), ``thrust_scale`` (the rotors' thrust coefficient, as ``sim.thrust_scale``)
+    and ``drag_scale`` (multiplies both drag terms). Set them with
     :meth:`set_scales` before :meth:`reset`, which spins the rotors at the vehicle's own hover speed.
 
     State arrays (N, ...) are views of the internal component-first storage, updated in place by
@@ -77,6 +78,7 @@ class BatchedQuadSim:
             (kf * rotor_pos_flu[:, 1], -kf * rotor_pos_flu[:, 0], -km * MOTOR_SPIN_CCW, np.full(4, kf))
         )
         self.mass_scale = np.ones(n)
+        self.thrust_scale = np.ones(n)
         self.drag_scale = np.ones(n)
         self._pos = np.zeros((3, n))
         self._vel = np.zeros((3, n))
@@ -116,8 +118,8 @@ class BatchedQuadSim:
 
     @property
     def hover_thrust_norm(self) -> np.ndarray:
-        """Each vehicle's normalized hover thrust (its own mass over the four rotors' full thrust)."""
-        return self.mass_kg * GRAVITY_M_S2 / (4 * self.params.rotor_max_thrust_n)
+        """Each vehicle's normalized hover thrust (its own mass over its four rotors' full thrust)."""
+        return self.mass_kg * GRAVITY_M_S2 / (4 * self.params.rotor_max_thrust_n * self.thrust_scale)
 
     @property
     def crashed(self) -> np.ndarray:
@@ -132,6 +134,7 @@ class BatchedQuadSim:
         *,
         mass_scale: np.ndarray | float | None = None,
         drag_scale: np.ndarray | float | None = None,
+        thrust_scale: np.ndarray | float | None = None,
     ) -> None:
         """Per-vehicle parameter randomization of the masked vehicles (call before :meth:`reset`)."""
         m = as_mask(mask, self.n)
@@ -139,6 +142,8 @@ class BatchedQuadSim:
             self.mass_scale[m] = mass_scale
         if drag_scale is not None:
             self.drag_scale[m] = drag_scale
+        if thrust_scale is not None:
+            self.thrust_scale[m] = thrust_scale
 
     def reset(
         self,
@@ -193,6 +198,7 @@ class BatchedQuadSim:
             k_bluff_kg_m = drag.bluff_coeff_kg_m * self.drag_scale
             k_ind_kg_rad = drag.induced_coeff_kg_rad * self.drag_scale
         frd = column((1.0, -1.0, -1.0))
+        weak_rotors = bool((self.thrust_scale != 1.0).any())
         pos, vel, quat, rate, omega, t_s = self._pos, self._vel, self._quat, self._rate, self._omega, self.t_s
         rot = np.empty((3, 3, self.n))  # body FLU -> world ENU
         force_b = np.empty((3, self.n))  # body FLU, N
@@ -202,6 +208,8 @@ class BatchedQuadSim:
             u = self.onboard.step(self._cmd_rate_frd, rate * frd, thrust_cmd)
             omega += self._motor_alpha * (np.minimum(np.maximum(w_max * np.sqrt(u), w_min), w_max) - omega)
             wrench = np.einsum("ij,jn->in", self._allocation, omega * omega)  # torque FLU, N m; thrust, N
+            if weak_rotors:  # the thrust coefficient's rows (roll, pitch torque and thrust); yaw is k_m's
+                wrench[[0, 1, 3]] *= self.thrust_scale
             force_b[0] = 0.0
             force_b[1] = 0.0
             force_b[2] = wrench[3]

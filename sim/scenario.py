@@ -34,10 +34,13 @@ class Scenario:
     dip_start_after_high_s: tuple[float, float] = (0.5, 3.0)
     dip_depth_m_s: tuple[float, float] = (0.5, 1.5)
     dip_duration_s: tuple[float, float] = (0.3, 1.0)
-    turbulence_m_s: float = 0.25
+    turbulence_m_s: float | tuple[float, float] = 0.25  # a pair: each episode draws its own
     turbulence_time_s: float = 0.5
     random_direction: bool = True  # False: the paper's +X gusts only
     drag_scale: tuple[float, float] = (0.7, 1.3)  # +-30 % around the nominal drag model
+    mass_scale: tuple[float, float] = (1.0, 1.0)  # the true mass / the controllers' (sim.mass_scale)
+    thrust_scale: tuple[float, float] = (1.0, 1.0)  # the rotors' true thrust / nominal (sim.thrust_scale)
+    prior: str = "none"  # the residual's model prior: "none" (PX4 alone) or core.wind_prior's name
     max_distance_m: float = 3.0  # episode ends (terminated) beyond this
     wind_noise_m_s: float = 0.1  # white noise per 1 kHz wind sample: the sensor model's error
     yaw_weight_m_per_rad: float = 0.5
@@ -84,6 +87,16 @@ class Scenario:
 
 
 PAPER_X_ONLY = Scenario(random_direction=False)
+# the shipped wind-aware policy's (docs/TRAINING.md): a residual over the model prior, trained on wider
+# gusts, turbulence and airframes the controllers do not know, so that it is best outside the nominal too
+ROBUST = Scenario(
+    top_m_s=(2.0, 8.0),
+    turbulence_m_s=(0.0, 1.0),
+    drag_scale=(0.6, 1.4),
+    mass_scale=(0.75, 1.25),
+    thrust_scale=(0.85, 1.1),
+    prior="wind-model-observer",
+)
 
 
 def hover_reward(

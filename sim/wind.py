@@ -211,7 +211,9 @@ class StepGust:
             dip_depth_m_s=dip_depth,
             dip_duration_s=dip_duration,
             end_s=pick(rng, ranges.end_s),
-            turbulence=Turbulence.sample(rng, ranges.turbulence_m_s, ranges.turbulence_time_s, duration_s),
+            turbulence=Turbulence.sample(
+                rng, pick(rng, ranges.turbulence_m_s), ranges.turbulence_time_s, duration_s
+            ),
         )
 
 
@@ -239,7 +241,7 @@ class GustRanges:
     dip_duration_s: Range = 0.0
     dip_start_after_high_s: Range = math.inf
     end_s: Range = math.inf
-    turbulence_m_s: float = 0.0
+    turbulence_m_s: Range = 0.0
     turbulence_time_s: float = 0.5
 
     @classmethod
@@ -355,15 +357,9 @@ class BatchedGusts:
         }
         if (values["slope_m_s2"] <= 0.0).any():  # type: ignore[operator]
             raise ValueError(f"slope_m_s2 must be positive, got range {ranges.slope_m_s2}")
-        self._set(
-            m,
-            {
-                **values,
-                "turbulence_std_m_s": ranges.turbulence_m_s,
-                "turbulence_time_s": ranges.turbulence_time_s,
-            },
-        )
-        self.turbulence_m_s[m] = rng.standard_normal(k) * ranges.turbulence_m_s  # stationary start
+        std = _draw(rng, ranges.turbulence_m_s, k)
+        self._set(m, {**values, "turbulence_std_m_s": std, "turbulence_time_s": ranges.turbulence_time_s})
+        self.turbulence_m_s[m] = rng.standard_normal(k) * std  # stationary start
 
     def advance_turbulence(self, dt_s: float, rng: np.random.Generator) -> None:
         """One exact Ornstein-Uhlenbeck step of ``dt_s`` for every vehicle."""

@@ -13,7 +13,10 @@ import numpy as np
 
 from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
 from flowdrone_app.core.disturbance_observer import DisturbanceObserver, ObserverGains
+from flowdrone_app.core.aero import DragModel
 from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
+from flowdrone_app.core.wind_prior import WindModelPrior
+from flowdrone_app.core.wind_prior_batched import BatchedDisturbanceObserver, BatchedWindModelPrior
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
 from flowdrone_app.core.px4_control_batched import BatchedPx4Controller
 from flowdrone_app.core.safety import CommandLimits
@@ -42,6 +45,26 @@ def build_observer(cfg: FlowdroneConfig) -> DisturbanceObserver:
             kappa_range=(o.kappa_min, o.kappa_max),
         ),
     )
+
+
+def build_batched_prior(cfg: FlowdroneConfig, n: int) -> BatchedWindModelPrior:
+    """The wind-aware controller's model prior (``flight_setup``'s), for N vehicles at once."""
+    o = cfg.controller.observer
+    observer = BatchedDisturbanceObserver(
+        n,
+        cfg.vehicle.mass_kg,
+        1.0 / cfg.sim.control_rate_hz,
+        cfg.vehicle.motor_time_constant_s,
+        ObserverGains(o.cutoff_hz, o.max_accel_m_s2, o.kappa_cutoff_hz, (o.kappa_min, o.kappa_max)),
+    )
+    drag = DragModel.from_params(**cfg.vehicle.aero.model_dump())
+    return BatchedWindModelPrior(drag, cfg.vehicle.mass_kg, hover_rotor_speed_sum_rad_s(cfg), observer)
+
+
+def build_prior(cfg: FlowdroneConfig) -> WindModelPrior:
+    """The wind-aware controller's model prior: the nominal drag model and the observer."""
+    drag = DragModel.from_params(**cfg.vehicle.aero.model_dump())
+    return WindModelPrior(drag, cfg.vehicle.mass_kg, hover_rotor_speed_sum_rad_s(cfg), build_observer(cfg))
 
 
 def hover_rotor_speed_sum_rad_s(cfg: FlowdroneConfig) -> float:

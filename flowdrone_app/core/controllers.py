@@ -20,6 +20,7 @@ from flowdrone_app.core.observation import ObservationLayout, assemble_observati
 from flowdrone_app.core.px4_control import Px4Controller, Px4Output
 from flowdrone_app.core.residual import ResidualSpec, compose, residual_from_action
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
+from flowdrone_app.core.wind_prior import PRIOR_NAME, WindModelPrior, drag_feedforward
 
 
 # every controller a flight can fly, by the name ``flowdrone fly --controller`` and campaign files take
@@ -142,6 +143,7 @@ class ResidualController:
         *,
         timer: Callable[[], float] | None = None,
         budget_s: float = 0.010,
+        prior: WindModelPrior | None = None,
     ):
         self.name = name
         self.px4 = px4
@@ -149,17 +151,22 @@ class ResidualController:
         self.fallback = fallback
         self.timer = timer
         self.budget_s = budget_s
-        self.handed_back = ""
-        self._saturated_ticks = 0
+        self.prior = prior
+        self.reset()
 
     def reset(self) -> None:
         self.px4.reset()
         self.handed_back = ""
         self._saturated_ticks = 0
+        self._last_thrust_n = self.px4.hover_thrust_n
+        if self.prior is not None:
+            self.prior.reset()
 
     def hand_back(self, reason: str) -> None:
         if not self.handed_back:
             self.handed_back = f"flight envelope left ({reason}): baseline in charge"
+            if self.prior is not None:  # the baseline flies by its own hover thrust
+                self.px4.update_hover_thrust(self.px4.nominal_hover_thrust_norm)
 
     def _baseline(self, out: Px4Output, reason: str) -> ControlOutput:
         return ControlOutput(
@@ -197,15 +204,31 @@ class ResidualController:
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
     ) -> ControlOutput:
+        out = self._step(state, setpoint, wind, dt_s)
+        self._last_thrust_n = out.command.thrust_n
+        return out
+
+    def _step(
+        self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
+    ) -> ControlOutput:
+        unusable = wind_unusable(wind) if self.policy.layout.wind_axes else ""
+        if not unusable and self.policy.layout.wind_axes and wind.history_enu_m_s is None:
+            unusable = "wind estimate invalid (no history)"
+        prior = self.prior if not self.handed_back else None
+        if prior is not None:  # every tick, so that the observer follows whoever flies
+            p = prior.step(state, None if unusable else wind.wind_enu_m_s, self._last_thrust_n, self._nominal)
+            self.px4.update_hover_thrust(p.hover_thrust_norm)
+            setpoint = replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + p.acc_ff_enu_m_s2)
         out = self.px4.step(state, setpoint, dt_s)
         if not out.valid:  # its NaN command becomes level hover thrust in the safety limits
             return self._baseline(out, f"PX4 refused the input: {out.reason}")
         if self.handed_back:
             return self._baseline(out, self.handed_back)
         policy, name, reason = self.policy, self.name, ""
-        unusable = wind_unusable(wind) if self.policy.layout.wind_axes else ""
-        if unusable or (self.policy.layout.wind_axes and wind.history_enu_m_s is None):
-            reason = unusable or "wind estimate invalid (no history)"
+        if unusable:
+            reason = unusable
+            if prior is not None:  # no wind: the prior's observer alone (a disturbance observer)
+                return self._prior_only(out, "disturbance-observer", f"{reason}: observer only, no residual")
             if self.fallback is None:
                 return self._baseline(out, reason)
             policy, name = self.fallback.policy, self.fallback.name
@@ -214,7 +237,18 @@ class ResidualController:
                 policy, name, policy_observation(policy, state, setpoint, wind), out, reason
             )
         except Exception as exc:  # a policy that errs must never take the vehicle down
-            return self._baseline(out, f"policy error: {type(exc).__name__}: {exc}")
+            why = f"policy error: {type(exc).__name__}: {exc}"
+            return self._baseline(out, why) if prior is None else self._prior_only(out, PRIOR_NAME, why)
+
+    @property
+    def _nominal(self) -> float:
+        return self.px4.nominal_hover_thrust_norm
+
+    def _prior_only(self, out: Px4Output, in_charge: str, reason: str) -> ControlOutput:
+        """PX4 with the prior's acceleration and no residual: the model flies this tick."""
+        return ControlOutput(
+            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n), out, np.zeros(3), 0.0, in_charge, reason
+        )
 
 
 class WindFeedforwardController:
@@ -245,10 +279,7 @@ class WindFeedforwardController:
             self.handed_back = f"flight envelope left ({reason}): baseline in charge, no feedforward"
 
     def feedforward_acc(self, state: VehicleState, wind_enu_m_s: np.ndarray) -> np.ndarray:
-        r = state.kinematics.rotmat
-        air_body = r.T @ (wind_enu_m_s - state.vel_enu_m_s)
-        force_body = np.array(self.drag.force_body_n(air_body.tolist(), self.rotor_speed_sum_rad_s))
-        return -(r @ force_body) / self.mass_kg
+        return drag_feedforward(state, wind_enu_m_s, self.drag, self.mass_kg, self.rotor_speed_sum_rad_s)
 
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
@@ -325,71 +356,5 @@ class DisturbanceObserverController:
             np.zeros(3),
             0.0,
             self.name if not reason else "baseline",
-            reason,
-        )
-
-
-class WindModelObserverController:
-    """The measured wind's drag fed forward, and a disturbance observer on what that model misses.
-
-    ``acc_ff = -F_drag(w_est)/m - e``: the feedforward acts the tick the wind is measured (no lag), and
-    the observer (``core.disturbance_observer``, told the drag the model predicted) estimates ``e``, the
-    external acceleration the model did not predict: its drag error, the vehicle's mass or thrust off
-    nominal. An unusable wind estimate drops the feedforward and the observer then sees, and cancels,
-    the whole disturbance: the wind sensor's failure leaves a disturbance observer, not the bare baseline.
-    """
-
-    name = "wind-model-observer"
-
-    def __init__(self, feedforward: WindFeedforwardController, observer: DisturbanceObserver) -> None:
-        self.feedforward = feedforward
-        self.px4 = feedforward.px4
-        self.observer = observer
-        self.handed_back = ""
-        self.reset()
-
-    def reset(self) -> None:
-        self.px4.reset()
-        self.observer.reset()
-        self.handed_back = ""
-        self._last_thrust_n = self.px4.hover_thrust_n
-        self._last_ff = (0.0, 0.0, 0.0)
-
-    def hand_back(self, reason: str) -> None:
-        if not self.handed_back:
-            self.handed_back = f"flight envelope left ({reason}): baseline in charge, no feedforward"
-
-    def prior_acc(self, state: VehicleState, wind: WindEstimate) -> tuple[np.ndarray, str]:
-        """This tick's acceleration feedforward (m/s^2, ENU) and why the wind was not used ("" if it was)."""
-        last = self._last_ff
-        self.observer.update(state, self._last_thrust_n, (-last[0], -last[1], -last[2]))
-        if not self.handed_back:
-            self.px4.update_hover_thrust(self.observer.hover_thrust_norm(self.px4.nominal_hover_thrust_norm))
-        unusable = wind_unusable(wind)
-        ff = np.zeros(3) if unusable else self.feedforward.feedforward_acc(state, wind.wind_enu_m_s)
-        self._last_ff = tuple(ff.tolist())  # type: ignore[assignment]
-        return ff + self.observer.feedforward(), unusable
-
-    def step(
-        self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
-    ) -> ControlOutput:
-        acc, unusable = self.prior_acc(state, wind)
-        reason = self.handed_back or (f"{unusable}: observer only" if unusable else "")
-        sp = (
-            setpoint
-            if self.handed_back
-            else replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + acc)
-        )
-        out = self.px4.step(state, sp, dt_s)
-        if not out.valid:
-            reason = f"PX4 refused the input: {out.reason}"
-        else:
-            self._last_thrust_n = out.thrust_n
-        return ControlOutput(
-            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),
-            out,
-            np.zeros(3),
-            0.0,
-            self.name if not (reason and not unusable) else "baseline",
             reason,
         )

@@ -227,8 +227,12 @@ class BatchedPx4Controller:
         vel_scale = velocity_gain_scale(profile, mass_kg)
         self.n = n
         self.gains = gains
-        self.hover_thrust_n = mass_kg * GRAVITY_M_S2
-        self.max_thrust_n = self.hover_thrust_n / hover_thrust_norm
+        nominal_n = mass_kg * GRAVITY_M_S2
+        self.max_thrust_n = nominal_n / hover_thrust_norm
+        self.nominal_hover_thrust_norm = hover_thrust_norm
+        self._nominal_hover_thrust_n = nominal_n
+        self.hover_thrust_n = np.full(n, nominal_n)  # per vehicle: update_hover_thrust (PX4's HTE)
+        self._acc_sp_z = np.zeros(n)
         self.thr_min_n = g.MPC_THR_MIN * self.max_thrust_n
         self.thr_max_n = g.MPC_THR_MAX * self.max_thrust_n
         self.thr_xy_margin_n = g.MPC_THR_XY_MARG * self.max_thrust_n
@@ -257,6 +261,18 @@ class BatchedPx4Controller:
         self._vel_dot[:, m] = 0.0
         self._vel_prev[:, m] = 0.0
         self._has_prev[m] = 0.0
+        self.hover_thrust_n[m] = self._nominal_hover_thrust_n
+        self._acc_sp_z[m] = 0.0
+
+    def update_hover_thrust(self, hover_thrust_norm: np.ndarray) -> None:
+        """``Px4Controller.update_hover_thrust`` per vehicle (N,): bumpless; out of (0, 1) is ignored."""
+        h = np.asarray(hover_thrust_norm, dtype=float)
+        ok = np.isfinite(h) & (h > 0.0) & (h < 1.0)
+        previous = self.hover_thrust_n
+        new = np.where(ok, self.max_thrust_n * np.where(ok, h, 0.5), previous)
+        a = self._acc_sp_z
+        self._vel_int[2] += np.where(ok, (a + GRAVITY_M_S2) * previous / new - GRAVITY_M_S2 - a, 0.0)
+        self.hover_thrust_n = new
 
     def _thrust_vector(self, ax, ay, az):  # type: ignore[no-untyped-def]
         """Acceleration setpoint (ENU) -> tilt-limited thrust vector (N, ENU), before saturation."""
@@ -362,6 +378,7 @@ class BatchedPx4Controller:
         q_sp = _body_z_to_quat(body_z, yaw_sp)
         rate = np.stack(_attitude_rate_setpoint(tuple(quat), q_sp, self._att_p, g.MC_YAW_WEIGHT))
         rate_sp = np.minimum(np.maximum(rate, -self._rate_max), self._rate_max)
+        self._acc_sp_z = az.copy()
         return BatchedPx4Output(
             rate_sp_flu_rad_s=rate_sp.T,
             thrust_n=thrust_n,

@@ -92,6 +92,8 @@ class PolicyCard(BaseModel):
     activation: Literal["tanh", "relu"]
     hidden_sizes: list[Annotated[StrictInt, Field(gt=0)]]
     residual: ResidualCard
+    # the model prior the residual was trained over (core.wind_prior): "none", over PX4 alone
+    prior: Literal["none", "wind-model-observer"] = "none"
 
 
 _SECTIONS: dict[tuple[str, ...], type[BaseModel]] = {("layout",): LayoutCard, ("residual",): ResidualCard}
@@ -328,6 +330,7 @@ class ResidualPolicy:
     obs_std: np.ndarray
     residual: ResidualSpec = field(default_factory=ResidualSpec)
     card: dict[str, Any] = field(default_factory=dict)
+    prior: str = "none"  # what the residual was trained over: "none" (PX4 alone) or core.wind_prior's
 
     def __post_init__(self) -> None:
         self._act = _ACTIVATIONS[self.activation]
@@ -362,6 +365,7 @@ class ResidualPolicy:
             "activation": self.activation,
             "hidden_sizes": [w.shape[0] for w, _ in self.weights[:-1]],
             "residual": self.residual.as_dict(),
+            "prior": self.prior,
         }
         out_dir.mkdir(parents=True, exist_ok=True)
         np.savez(out_dir / WEIGHTS_FILE, **arrays)
@@ -387,7 +391,7 @@ class ResidualPolicy:
                 f"{card_path}: hidden_sizes = {card.hidden_sizes}: the layers in {npz_path.name} have "
                 f"hidden sizes {hidden}"
             )
-        return cls(layout, weights, card.activation, mean, std, spec, raw)
+        return cls(layout, weights, card.activation, mean, std, spec, raw, card.prior)
 
 
 def shipped_policy_dir(controller: str) -> Path:

@@ -48,6 +48,7 @@ CONTROLLER_CODES = {
     "wind-aware": 2,
     "wind-feedforward": 3,
     "disturbance-observer": 4,
+    "wind-model-observer": 5,  # the wind-aware controller's prior flying without its residual
 }
 
 

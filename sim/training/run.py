@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from flowdrone_app.models.policy import ResidualPolicy
-from sim.scenario import PAPER_X_ONLY, Scenario
+from sim.scenario import PAPER_X_ONLY, ROBUST, Scenario
 from sim.training.ppo import PpoRecipe, PpoTrainer
 from sim.training.sac import SacRecipe, SacTrainer
 
@@ -43,8 +43,10 @@ RECIPES: dict[str, PpoRecipe | SacRecipe] = {
 
 
 def scenario_for(controller: str) -> Scenario:
-    # the paper's faithful comparison: +X gusts only; ours: gusts from any direction
-    return PAPER_X_ONLY if controller == "wind-aware-x" else Scenario()
+    """The paper's faithful comparison (wind-aware-x): +X gusts only, over PX4 alone; the wind-unaware
+    baseline policy: gusts from any direction; the shipped wind-aware: a residual over the model prior,
+    on wider gusts, turbulence and airframes (``sim.scenario.ROBUST``)."""
+    return {"wind-aware-x": PAPER_X_ONLY, "wind-aware": ROBUST}.get(controller, Scenario())
 
 
 def plot_curve(curve: list[dict[str, float]], out_png: Path, title: str) -> None:
@@ -144,7 +146,9 @@ def train(
         state = trainer.train(checkpoint=ckpt, evaluate=evaluate)
 
     weights, mean, std = trainer.export_weights()
-    policy = ResidualPolicy(env.layout, weights, recipe.activation, mean, std, env.residual)
+    policy = ResidualPolicy(
+        env.layout, weights, recipe.activation, mean, std, env.residual, prior=scenario.prior
+    )
     card = {
         "controller": controller,
         "recipe": recipe.as_dict(),
