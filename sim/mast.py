@@ -109,6 +109,8 @@ class SyntheticMast:
         return self._measure(static)
 
     def _measure(self, static: np.ndarray) -> np.ndarray:
+        if len(static) == 0:  # nothing sampled: the filter's history waits for the first real sample
+            return np.zeros((0, N_ELEMENTS))
         k = len(self._taps) - 1
         hist = self._history if self._history is not None else np.repeat(static[:1], k, axis=0)
         ext = np.concatenate([hist, static], axis=0)

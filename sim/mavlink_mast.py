@@ -58,9 +58,11 @@ class MastStreamer:
         *,
         truth: bool = True,
         mast_height_m: float = 0.15,
+        bind: str = "127.0.0.1",
     ) -> None:
         self.host = host
         self.port = port
+        self.bind = bind  # the sending socket's local address: sim-vehicle's --bind, loopback by default
         self.wind = wind
         self.truth = truth
         self.daq = SimDaq(_PhysicsView(state_fn, wind), daq_rng, mast_height_m=mast_height_m)  # type: ignore[arg-type]
@@ -80,7 +82,7 @@ class MastStreamer:
             ) from None
         self._addr = (info[0][4][0], self.port)
         loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Sender(self), local_addr=("0.0.0.0", 0))
+        transport, _ = await loop.create_datagram_endpoint(lambda: _Sender(self), local_addr=(self.bind, 0))
         self._transport = transport  # type: ignore[assignment]
         self.daq.start()
 

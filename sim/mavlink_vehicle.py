@@ -256,7 +256,7 @@ class MavlinkSimVehicle:
         if o.mast_url is not None:
             host, port = parse_mast_url(o.mast_url)
             self.mast = MastStreamer(
-                host, port, self._daq_rng, self.wind, self._current_state, truth=o.mast_truth
+                host, port, self._daq_rng, self.wind, self._current_state, truth=o.mast_truth, bind=o.bind
             )
         # boot: time 0, on the ground (before a link can deliver the first message)
         self.boot_monotonic_s = time.monotonic()

@@ -142,3 +142,13 @@ def test_bad_grid(kwargs):
 def test_bad_random_sweep(kwargs):
     with pytest.raises(ValueError):
         random_sweep(np.random.default_rng(0), **kwargs)
+
+
+def test_a_first_empty_block_leaves_the_synthetic_mast_working():
+    """A DAQ asked for no samples first (a board read before its first conversion) gets none, and the
+    next block is sampled as if the empty one had never been asked for."""
+    a = SyntheticMast.unit(np.random.default_rng(4))
+    b = SyntheticMast.unit(np.random.default_rng(4))
+    air = np.tile([3.0, 0.5, 0.0], (25, 1))
+    assert a.sample(np.zeros((0, 3))).shape == (0, N_ELEMENTS)
+    assert a.sample(air).tolist() == b.sample(air).tolist()
