@@ -31,6 +31,9 @@ LAYERS: list[tuple[int, tuple[str, ...]]] = [
             "flowdrone_app.ui",
             "flowdrone_app.campaign",
             "flowdrone_app.sensor_cli",
+            "flowdrone_app.sensor_record",
+            "flowdrone_app.sensor_training",
+            "flowdrone_app.flight_setup",
             "flowdrone_app",  # the package's __init__
         ),
     ),
