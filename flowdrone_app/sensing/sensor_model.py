@@ -39,6 +39,30 @@ from flowdrone_app.sensing.sensor_card import (
     write_model_dir,
 )
 
+
+class _Scratch(NamedTuple):
+    """One block size's buffers: the networks' inputs, hidden layers and outputs, and their row views."""
+
+    x: np.ndarray  # features, then the row of ones
+    volts: np.ndarray
+    squares: np.ndarray
+    h0: np.ndarray  # layer 0: [angle ReLU block | speed tanh block]
+    h0_relu: np.ndarray
+    h0_tanh: np.ndarray
+    zeros0: np.ndarray
+    z: np.ndarray  # [angle hidden 2 | unit | excess | tanh(speed hidden)]
+    z_relu: np.ndarray
+    z_tanh: np.ndarray
+    zeros1: np.ndarray
+    out: np.ndarray  # rows: cos, sin, speed, speed deviation, excess (predict's; predict_air_xy's differ)
+    cos: np.ndarray
+    sin: np.ndarray
+    speed: np.ndarray
+    speed_dev: np.ndarray
+    excess: np.ndarray
+    half_span: np.ndarray
+
+
 EXCESS_SCALE = 1e6  # see SensorModel._prepare
 
 _max = np.maximum.reduce  # the ufunc's own reduction: no Python wrapper
@@ -90,11 +114,13 @@ class SensorModel:
     def __getstate__(self) -> dict[str, Any]:  # the kernel's network is a C object: rebuilt on load
         state = self.__dict__.copy()
         state["_net"] = self._net is not None
+        state["_scratch"] = {}  # buffers, rebuilt on first use
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         kernel = state.pop("_net")
         self.__dict__.update(state)
+        self._scratch = {}  # an older pickle's buffers are of another form
         self._attach_kernel(kernel)
 
     # -- inference -------------------------------------------------------------------------------
@@ -183,9 +209,9 @@ class SensorModel:
         self._rows = (a, b)  # the ReLU blocks of layer 0 and of layer 1
         self._squares = c["architecture"]["features"] == "volts_and_squares"
         self._pi = np.float64(math.pi)
-        self._scratch: dict[int, tuple[np.ndarray, ...]] = {}
+        self._scratch: dict[int, _Scratch] = {}
 
-    def _buffers(self, n: int) -> tuple[np.ndarray, ...]:
+    def _buffers(self, n: int) -> _Scratch:
         buf = self._scratch.get(n)
         if buf is None:
             if len(self._scratch) >= 8:
@@ -196,25 +222,25 @@ class SensorModel:
             h0 = np.empty((self._w0.shape[0], n), f4)
             z = np.empty((self._w2.shape[1], n), f4)  # [angle hidden 2 | unit | excess | tanh(speed hidden)]
             out = np.empty((5, n), f4)
-            buf = (
-                x,
-                x[:N_ELEMENTS],
-                x[N_ELEMENTS : 2 * N_ELEMENTS],
-                h0,
-                h0[:a],
-                h0[a:],
-                np.zeros((a, n), f4),
-                z,
-                z[:b],
-                z[b:],
-                np.zeros((b, n), f4),
-                out,
-                out[0],
-                out[1],
-                out[2],
-                out[3],
-                out[4],
-                np.full(n, 0.5 * (self._speed_hi - self._speed_lo), f4),
+            buf = _Scratch(
+                x=x,
+                volts=x[:N_ELEMENTS],
+                squares=x[N_ELEMENTS : 2 * N_ELEMENTS],
+                h0=h0,
+                h0_relu=h0[:a],
+                h0_tanh=h0[a:],
+                zeros0=np.zeros((a, n), f4),
+                z=z,
+                z_relu=z[:b],
+                z_tanh=z[b:],
+                zeros1=np.zeros((b, n), f4),
+                out=out,
+                cos=out[0],
+                sin=out[1],
+                speed=out[2],
+                speed_dev=out[3],
+                excess=out[4],
+                half_span=np.full(n, 0.5 * (self._speed_hi - self._speed_lo), f4),
             )
             self._scratch[n] = buf
         return buf
@@ -234,7 +260,14 @@ class SensorModel:
             raise ValueError(f"SensorModel.predict: volts must have shape (n, {N_ELEMENTS}), got {v.shape}")
         with np.errstate(invalid="ignore", over="ignore"):
             buf = self._forward(v, self._w2)
-            _, mcos, msin, spd, dspd, excess, half = buf
+            mcos, msin, spd, dspd, excess, half = (
+                buf.cos,
+                buf.sin,
+                buf.speed,
+                buf.speed_dev,
+                buf.excess,
+                buf.half_span,
+            )
             angle = np.add(np.arctan2(msin, mcos), self._pi, dtype=np.float64)
             speed = spd.astype(np.float64)
             np.abs(dspd, out=dspd)
@@ -242,22 +275,20 @@ class SensorModel:
             in_range = np.less_equal(dspd, half)  # excess: 0 in range, > 0 out, NaN for NaN inputs
         return speed, angle, in_range
 
-    def _forward(self, volts: np.ndarray, w2: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _forward(self, volts: np.ndarray, w2: np.ndarray) -> _Scratch:
         """Both networks on volts (n, 5) into the scratch buffers, with the output layer ``w2``
-        (:meth:`predict`'s or :meth:`predict_air_xy`'s rows); the output and its row views."""
-        x, xv, xsq, h0, h0r, h0s, zeros0, z, zr, zs, zeros1, out, r0, r1, r2, r3, r4, half = self._buffers(
-            len(volts)
-        )
-        xv[...] = volts.T
+        (:meth:`predict`'s or :meth:`predict_air_xy`'s rows); the buffers, output rows filled."""
+        b = self._buffers(len(volts))
+        b.volts[...] = volts.T
         if self._squares:
-            np.multiply(xv, xv, out=xsq)
-        np.matmul(self._w0, x, out=h0)
-        np.maximum(h0r, zeros0, out=h0r)
-        np.matmul(self._w1, h0r, out=zr)
-        np.maximum(zr, zeros1, out=zr)
-        np.tanh(h0s, out=zs)
-        np.matmul(w2, z, out=out)
-        return out, r0, r1, r2, r3, r4, half
+            np.multiply(b.volts, b.volts, out=b.squares)
+        np.matmul(self._w0, b.x, out=b.h0)
+        np.maximum(b.h0_relu, b.zeros0, out=b.h0_relu)
+        np.matmul(self._w1, b.h0_relu, out=b.z_relu)
+        np.maximum(b.z_relu, b.zeros1, out=b.z_relu)
+        np.tanh(b.h0_tanh, out=b.z_tanh)
+        np.matmul(w2, b.z, out=b.out)
+        return b
 
     def predict_air_xy(
         self, volts: np.ndarray, out: np.ndarray | None = None
@@ -270,7 +301,8 @@ class SensorModel:
         directly, without the atan2 / cos / sin round trip; the result equals :meth:`predict`'s to
         float32 precision. Twelve numpy calls: it runs at 1 kHz worth of samples every 40 Hz tick.
         """
-        res, cos, sin, spd, _, _, _ = self._forward(volts, self._w2_air)
+        buf = self._forward(volts, self._w2_air)
+        res, cos, sin, spd = buf.out, buf.cos, buf.sin, buf.speed
         scale = np.hypot(cos, sin)
         np.divide(spd, scale, out=scale)  # a (0, 0) direction gives inf: the estimator rejects it
         air = np.multiply(res[:2], scale, out=None if out is None else out[:2])
