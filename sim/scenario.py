@@ -41,6 +41,7 @@ class Scenario:
     mass_scale: tuple[float, float] = (1.0, 1.0)  # the true mass / the controllers' (sim.mass_scale)
     thrust_scale: tuple[float, float] = (1.0, 1.0)  # the rotors' true thrust / nominal (sim.thrust_scale)
     prior: str = "none"  # the residual's model prior: "none" (PX4 alone) or core.wind_prior's name
+    px4_rate_clip_rad_s: float = 0.1  # the PX4 rate setpoint's clip under the residual (ResidualSpec)
     max_distance_m: float = 3.0  # episode ends (terminated) beyond this
     wind_noise_m_s: float = 0.1  # white noise per 1 kHz wind sample: the sensor model's error
     yaw_weight_m_per_rad: float = 0.5
@@ -96,6 +97,7 @@ ROBUST = Scenario(
     mass_scale=(0.75, 1.25),
     thrust_scale=(0.85, 1.1),
     prior="wind-model-observer",
+    px4_rate_clip_rad_s=0.5,  # over the prior, PX4's rates carry the model's correction: clipped less
 )
 
 
