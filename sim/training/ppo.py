@@ -47,6 +47,7 @@ class PpoRecipe:
     actor_out_gain: float = 0.01
     eval_every_iters: int = 50
     checkpoint_every_iters: int = 50
+    env_workers: int = 2  # processes the vehicles are simulated in (sim.parallel_env): both cores here
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from flowdrone_app.models.policy import ResidualPolicy
+from sim.parallel_env import ParallelHoverEnv
 from sim.scenario import PAPER_X_ONLY, ROBUST, Scenario
 from sim.training.ppo import PpoRecipe, PpoTrainer
 from sim.training.sac import SacRecipe, SacTrainer
@@ -36,6 +37,7 @@ RECIPES: dict[str, PpoRecipe | SacRecipe] = {
         minibatch=800,
         eval_every_iters=4,
         checkpoint_every_iters=4,
+        env_workers=1,
     ),
     # the paper's SAC with its [512, 256, 128, 128] ReLU networks and the authors' settings: days here
     "paper-sac": SacRecipe(),
@@ -94,7 +96,31 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     layout = CONTROLLER_LAYOUTS[controller]
     scenario = scenario_for(controller)
-    env = BatchedHoverEnv(layout, recipe.n_envs, seed, scenario)
+    workers = getattr(recipe, "env_workers", 1)
+    env: BatchedHoverEnv | ParallelHoverEnv = (
+        ParallelHoverEnv(layout, recipe.n_envs, seed, scenario, workers)
+        if workers > 1
+        else BatchedHoverEnv(layout, recipe.n_envs, seed, scenario)
+    )
+    try:
+        return _train(controller, out_dir, recipe, seed, progress, layout, scenario, env)
+    finally:
+        if isinstance(env, ParallelHoverEnv):
+            env.close()
+
+
+def _train(
+    controller: str,
+    out_dir: Path,
+    recipe: PpoRecipe | SacRecipe,
+    seed: int,
+    progress: bool,
+    layout: str,
+    scenario: Scenario,
+    env: Any,
+) -> dict[str, Any]:
+    from sim.batched_env import BatchedHoverEnv
+
     eval_env = BatchedHoverEnv(layout, 128, seed + 1_000_003, scenario)
     ckpt = out_dir / "checkpoint.pt"
     trainer: PpoTrainer | SacTrainer
