@@ -92,11 +92,13 @@ def train(
     recipe = RECIPES[recipe_name]
     if steps is not None:
         recipe = replace(recipe, total_steps=steps)
-    torch.set_num_threads(1)
+    workers = getattr(recipe, "env_workers", 1)
+    # the learner's updates use as many threads as the simulation has workers: while one runs, the
+    # other waits, so each phase gets the cores
+    torch.set_num_threads(max(1, workers))
     out_dir.mkdir(parents=True, exist_ok=True)
     layout = CONTROLLER_LAYOUTS[controller]
     scenario = scenario_for(controller)
-    workers = getattr(recipe, "env_workers", 1)
     env: BatchedHoverEnv | ParallelHoverEnv = (
         ParallelHoverEnv(layout, recipe.n_envs, seed, scenario, workers)
         if workers > 1
