@@ -93,9 +93,8 @@ def train(
     if steps is not None:
         recipe = replace(recipe, total_steps=steps)
     workers = getattr(recipe, "env_workers", 1)
-    # the learner's updates use as many threads as the simulation has workers: while one runs, the
-    # other waits, so each phase gets the cores
-    torch.set_num_threads(max(1, workers))
+    # one thread: torch's idle OpenMP threads spin and would take the core the simulation's workers need
+    torch.set_num_threads(1)
     out_dir.mkdir(parents=True, exist_ok=True)
     layout = CONTROLLER_LAYOUTS[controller]
     scenario = scenario_for(controller)
