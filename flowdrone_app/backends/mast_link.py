@@ -30,20 +30,30 @@ packet that waited least in queues), then frozen. Arrival stamping would put eve
 (5 ms) and scheduling jitter on its samples; the fixed offset keeps their exact 1 kHz spacing and
 errs only by the least transit latency (well under 1 ms on loopback, a few ms over Wi-Fi), a constant
 for the whole flight. The offset is kept in boot time (``wind_t0_boot_s`` converts mission-based
-times), so it survives the vehicle keying its wind; it is found again when the vehicle restarts
-(its sequence or boot time goes back).
+times), so it survives the vehicle keying its wind; it is found again when the link switches to a
+new stream (a restarted vehicle).
+
+Which datagrams are the stream (docs/MAST_LINK.md, "Resynchronization"): the format has no
+authentication, so the receiver trusts a source address and a sequence, never a single packet. The
+first decodable datagram establishes both; datagrams from elsewhere are counted and ignored while the
+established source streams; a packet far off the sequence (modulo 2**32) or the sample clock is only a
+candidate, and a candidate replaces the stream once ``confirm_packets`` packets continued it *and* the
+stream has been silent ``silence_s``, so that no burst, however consistent, can displace a live stream.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import math
 import re
+import socket
 import struct
+from collections import OrderedDict
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import Any, NamedTuple, Self
 
 import numpy as np
 
@@ -66,6 +76,10 @@ SEND_PERIOD_S = 0.005
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 14600
 DEFAULT_URL = f"udp://{DEFAULT_HOST}:{DEFAULT_PORT}"
+_TIME_TOL_S = 0.5 / SAMPLE_RATE_HZ  # half a sample: a packet's first sample may be this much early
+_RCVBUF_BYTES = 1 << 20
+_DRAIN_MAX = 128  # datagrams taken per wake-up of the event loop (a flood must not starve the loop)
+_CANDIDATE_GAP = 10  # lost packets a candidate may skip and still be continued
 
 
 class MastLinkError(DaqError):
@@ -147,8 +161,24 @@ def encode_packet(
     return b"".join(parts)
 
 
-def decode_packet(data: bytes) -> MastPacket:
-    """Parse one datagram; :class:`MastLinkError` names what is wrong with a bad one."""
+class PacketHeader(NamedTuple):
+    """A datagram's header, checked against its length: what the receiver needs to place it."""
+
+    seq: int
+    t0_s: float
+    wind_t0_boot_s: float
+    n: int
+    flags: int
+
+    @property
+    def boot_t0_s(self) -> float:
+        """The first sample's time since the vehicle's boot, whatever the packet's time base."""
+        return self.t0_s + self.wind_t0_boot_s if self.flags & FLAG_MISSION_TIME else self.t0_s
+
+
+def decode_header(data: bytes) -> PacketHeader:
+    """The header of one datagram, everything checked but the samples (:func:`decode_packet` reads
+    them); :class:`MastLinkError` names what is wrong with a bad one."""
     if len(data) < HEADER_SIZE:
         raise MastLinkError(f"MAST packet truncated: {len(data)} bytes, the header alone is {HEADER_SIZE}")
     magic, version, flags, seq, t0_s, wind_t0, n = HEADER.unpack_from(data)
@@ -168,27 +198,34 @@ def decode_packet(data: bytes) -> MastPacket:
         )
     if not math.isfinite(t0_s):
         raise MastLinkError(f"MAST packet {seq}: non-finite time {t0_s}")
-    mission = bool(flags & FLAG_MISSION_TIME)
-    if mission and not math.isfinite(wind_t0):
+    if flags & FLAG_MISSION_TIME and not math.isfinite(wind_t0):
         raise MastLinkError(f"MAST packet {seq}: mission time without the boot time of wind time 0")
+    return PacketHeader(seq, t0_s, wind_t0, n, flags)
+
+
+def decode_packet(data: bytes, header: PacketHeader | None = None) -> MastPacket:
+    """Parse one datagram (its ``header`` when :func:`decode_header` already read it);
+    :class:`MastLinkError` names what is wrong with a bad one."""
+    h = decode_header(data) if header is None else header
+    n, flags = h.n, h.flags
     body = np.frombuffer(data, dtype=_F32, offset=HEADER_SIZE).astype(float)
     k = n * N_CHANNELS
     # no ADC gives an infinity: a sample that says so is not known (NaN, which the estimator flags)
     volts = body[:k].reshape(n, N_CHANNELS)
     volts[np.isinf(volts)] = np.nan
     wind = air = None
-    if has_wind:
+    if flags & FLAG_TRUTH_WIND:
         wind = body[k : k + 3 * n].reshape(n, 3)
         k += 3 * n
-    if has_air:
+    if flags & FLAG_TRUTH_AIR:
         air = body[k : k + 3 * n].reshape(n, 3)
     return MastPacket(
-        seq=seq,
-        t0_s=t0_s,
+        seq=h.seq,
+        t0_s=h.t0_s,
         volts=volts,
         lost_before=bool(flags & FLAG_LOST),
-        mission_time=mission,
-        wind_t0_boot_s=wind_t0,
+        mission_time=bool(flags & FLAG_MISSION_TIME),
+        wind_t0_boot_s=h.wind_t0_boot_s,
         truth_wind_enu_m_s=wind,
         truth_air_rel_flu_m_s=air,
     )
@@ -208,27 +245,62 @@ def parse_mast_url(url: str) -> tuple[str, int]:
     return m["host"], port
 
 
+SEQ_MODULUS = 1 << 32  # ``seq`` is a uint32: it wraps from 0xFFFFFFFF to 0
+
+
+def seq_delta(seq: int, expected: int) -> int:
+    """``seq - expected`` on the uint32 sequence circle, in ``[-2**31, 2**31)``: 0xFFFFFFFF is 1 behind 0."""
+    half = SEQ_MODULUS >> 1
+    return (seq - expected + half) % SEQ_MODULUS - half
+
+
 @dataclass
 class MastLinkStats:
-    packets: int = 0
+    """The link's counters. Every datagram received lands in exactly one of the first six."""
+
+    packets: int = 0  # taken into the stream (what the estimator may get)
+    bad_packets: int = 0  # not a MAST packet: garbled, truncated, unknown magic, version or flags
+    late_packets: int = 0  # a little behind the stream (late, duplicated, replayed): dropped
+    rejected_jumps: int = 0  # far off the stream's sequence or time, held as candidates, never taken
+    foreign_packets: int = 0  # from another source while the established one streams: ignored
+    conflicts: int = 0  # a second, different packet with a sequence number already taken: forged
     samples: int = 0
-    lost_packets: int = 0  # seq gaps
-    late_packets: int = 0  # arrived after a later one (dropped)
-    bad_packets: int = 0
-    dropped_samples: int = 0  # the buffer overflowed between reads
-    resyncs: int = 0
+    lost_packets: int = 0  # sequence gaps in the stream
+    resyncs: int = 0  # switches to a confirmed new stream (a restarted sender, a new source)
+    dropped_samples: int = 0  # the buffer overflowed between reads, or a conflict voided them
     last_error: str = ""
+    source: str = ""  # the established sender, "host:port"
+
+    def counters(self) -> dict[str, int]:
+        """The counters under the names the flight log, the telemetry and the dashboard use."""
+        return {
+            "received": self.packets,
+            "samples": self.samples,
+            "bad": self.bad_packets,
+            "late": self.late_packets,
+            "lost": self.lost_packets,
+            "rejected_jumps": self.rejected_jumps,
+            "resyncs": self.resyncs,
+            "foreign": self.foreign_packets,
+            "conflicts": self.conflicts,
+            "dropped_samples": self.dropped_samples,
+        }
 
 
-class _Receiver(asyncio.DatagramProtocol):
-    def __init__(self, daq: UdpMastDaq) -> None:
-        self.daq = daq
+@dataclass(slots=True)
+class _Candidate:
+    """A stream the link may switch to: packets in sequence that the established stream does not
+    explain. Only its place is kept (a few numbers), not its packets: a flood of one-off jumps fills the
+    table cheaply and pushes out only the oldest."""
 
-    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
-        self.daq._on_datagram(data, self.daq.clock.now())
+    addr: tuple[str, int]
+    next_seq: int
+    next_boot_t: float
+    last_arrival_s: float
+    continued: int = 0  # packets that continued it, after the first
 
-    def error_received(self, exc: Exception) -> None:
-        self.daq.stats.last_error = f"{type(exc).__name__}: {exc}"
+
+_CandidateKey = tuple[tuple[str, int], int]  # (source address, the sequence number it expects next)
 
 
 class UdpMastDaq:
@@ -236,8 +308,19 @@ class UdpMastDaq:
 
     ``read_new()`` returns everything received since the last call as one ``DaqBlock`` in mission time
     (``clock.now()`` at ``start()`` is 0; before ``start()``, 0 is when the link was opened), with
-    ``overrun`` when samples were lost (a sequence gap, a bad datagram, the sender's LOST flag or a
-    buffer overflow) and the true wind / relative air when the packets carried them. Never blocks.
+    ``overrun`` when samples were lost (a sequence gap, the sender's LOST flag, a buffer overflow, a
+    switch to a new stream) or while two senders claim the same sequence numbers, and the true wind /
+    relative air when the packets carried them. Never blocks.
+
+    Resynchronization (docs/MAST_LINK.md): the first decodable packet establishes the source and the
+    stream. A packet of that source is taken when it continues the stream: at most ``max_gap_packets``
+    ahead of the expected sequence number (modulo 2**32), its samples not earlier than the stream's next
+    one and not later than their arrival allows (``future_tol_s``). One up to ``late_window_packets``
+    behind is late (dropped; a different packet under a number already taken is a conflict). Anything
+    else, and any packet of another source once the established one has been silent ``silence_s``,
+    becomes a candidate; a candidate continued by ``confirm_packets`` packets in sequence replaces the
+    stream only once the stream has been silent ``silence_s``. Packets of another source while the
+    established one streams are counted and ignored, before they are even decoded.
     """
 
     name = "mast-udp"
@@ -250,28 +333,55 @@ class UdpMastDaq:
         *,
         sync_packets: int = 50,
         max_buffer_samples: int = 10_000,
+        confirm_packets: int = 8,
+        silence_s: float = 0.5,
+        max_gap_packets: int = 100,
+        late_window_packets: int = 100,
+        future_tol_s: float = 0.25,
+        max_candidates: int = 1024,
     ) -> None:
         if sync_packets < 1:
             raise ValueError(f"sync_packets must be >= 1, got {sync_packets}")
+        if confirm_packets < 1 or max_gap_packets < 1 or late_window_packets < 1 or max_candidates < 1:
+            raise ValueError(
+                "confirm_packets, max_gap_packets, late_window_packets and max_candidates must be >= 1"
+            )
+        if not (silence_s > 0.0 and future_tol_s > 0.0):
+            raise ValueError(f"silence_s and future_tol_s must be > 0, got {silence_s}, {future_tol_s}")
         self.clock = clock
         self.host = host
         self.port = port
         self.sync_packets = sync_packets
         self.max_buffer_samples = max_buffer_samples
+        self.confirm_packets = confirm_packets
+        self.silence_s = silence_s
+        self.max_gap_packets = max_gap_packets
+        self.late_window_packets = late_window_packets
+        self.future_tol_s = future_tol_s
+        self.max_candidates = max_candidates
         self.stats = MastLinkStats()
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._buf = bytearray(_MAX_DATAGRAM + 1)  # one more: an over-long datagram shows as one
+        self._view = memoryview(self._buf)
         self._t_mission0 = 0.0
         self._pending: list[MastPacket] = []
         self._pending_samples = 0
         self._pending_overrun = False
-        self._next_seq: int | None = None
-        self._last_boot_t = -math.inf
+        self._source: tuple[str, int] | None = None  # the established sender
+        self._last_ok_s = -math.inf  # arrival of the stream's latest packet
+        self._next_seq = 0
+        self._next_boot_t = -math.inf  # boot time of the stream's next sample
+        self._digests: dict[int, int] = {}  # seq -> hash of the datagram, the stream's latest packets
+        self._candidates: OrderedDict[_CandidateKey, _Candidate] = OrderedDict()  # oldest first
+        self._suspect_until_s = -math.inf  # a conflict holds the blocks invalid until then
         self._offset_s: float | None = None  # app clock - vehicle boot time
+        self._least_delay_s = math.inf  # the smallest arrival - sample time in this time base
         self._sync_seen = 0
         self._block_seq = 0
 
     @classmethod
-    def from_url(cls, url: str, clock: Clock, **kwargs: int) -> UdpMastDaq:
+    def from_url(cls, url: str, clock: Clock, **kwargs: Any) -> UdpMastDaq:
         host, port = parse_mast_url(url)
         return cls(clock, host, port, **kwargs)
 
@@ -279,82 +389,233 @@ class UdpMastDaq:
     def url(self) -> str:
         return f"udp://{self.host}:{self.port}"
 
+    def link_counters(self) -> dict[str, int]:
+        """The link's counters (:meth:`MastLinkStats.counters`): what the sensing pipeline reports."""
+        return self.stats.counters()
+
     async def __aenter__(self) -> Self:
         loop = asyncio.get_running_loop()
+        where = f"MAST link: cannot listen on udp://{self.host}:{self.port}"
         try:
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Receiver(self), local_addr=(self.host, self.port)
-            )
+            infos = await loop.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)
         except OSError as exc:
+            raise MastLinkError(f"{where}: cannot resolve the host ({exc.strerror or exc})") from None
+        infos.sort(key=lambda info: info[0] != socket.AF_INET)  # IPv4 first, as the vehicle sends
+        family, _, _, _, sockaddr = infos[0]
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            with contextlib.suppress(OSError):  # room for bursts; the kernel may cap it
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
+            sock.bind(sockaddr)
+            loop.add_reader(sock.fileno(), self._drain)
+        except OSError as exc:
+            sock.close()
             why = "the port is in use" if exc.errno == errno.EADDRINUSE else exc.strerror or str(exc)
-            raise MastLinkError(f"MAST link: cannot listen on udp://{self.host}:{self.port}: {why}") from None
-        self._transport = transport  # type: ignore[assignment]
-        self.port = transport.get_extra_info("sockname")[1]  # the real port when 0 was asked for
+            raise MastLinkError(f"{where}: {why}") from None
+        self._sock = sock
+        self._loop = loop
+        self.port = sock.getsockname()[1]  # the real port when 0 was asked for
         self._t_mission0 = self.clock.now()
         return self
 
     async def __aexit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        if self._sock is not None:
+            if self._loop is not None:
+                self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
 
     def start(self) -> None:
         """Mission time 0 is now; samples already buffered keep their (negative) times."""
         self._t_mission0 = self.clock.now()
 
-    def _resync(self) -> None:
-        self._offset_s = None
-        self._sync_seen = 0
-        self.stats.resyncs += 1
-
-    def _on_datagram(self, data: bytes, arrival_s: float) -> None:
-        try:
-            pkt = decode_packet(data)
-        except MastLinkError as exc:
-            self.stats.bad_packets += 1
-            self.stats.last_error = str(exc)
-            self._pending_overrun = True
+    # --- receiving --------------------------------------------------------------------------------
+    def _drain(self) -> None:
+        """The socket is readable: take up to ``_DRAIN_MAX`` datagrams now (one wake-up of the event loop
+        per datagram would cap a flood's rate far lower), each stamped with its own arrival. A datagram
+        from another source while the established one streams is counted without even being copied."""
+        sock, buf, view = self._sock, self._buf, self._view
+        if sock is None:
             return
-        boot_t0 = pkt.boot_t0_s()
-        if self._next_seq is not None and pkt.seq != self._next_seq:
-            if pkt.seq > self._next_seq:
-                self.stats.lost_packets += pkt.seq - self._next_seq
-                self._pending_overrun = True
-            elif boot_t0 < self._last_boot_t - 1.0:  # sequence and clock went back: a new vehicle run
-                self._resync()
-                self._pending_overrun = True
-            else:  # a late or duplicated datagram: its place in the stream is already marked as lost
-                self.stats.late_packets += 1
+        now = self.clock.now
+        for _ in range(_DRAIN_MAX):
+            try:
+                n, addr = sock.recvfrom_into(buf)
+            except (BlockingIOError, InterruptedError):
                 return
-        elif boot_t0 < self._last_boot_t - 1.0:
-            self._resync()
-        self._next_seq = (pkt.seq + 1) & 0xFFFFFFFF
-        self._last_boot_t = boot_t0
+            except OSError as exc:  # e.g. an ICMP error reported on the socket: not a datagram
+                self.stats.last_error = f"{type(exc).__name__}: {exc}"
+                return
+            arrival_s = now()
+            src = self._source
+            if src is not None and addr != src and arrival_s - self._last_ok_s < self.silence_s:
+                self.stats.foreign_packets += 1
+                continue
+            self._on_datagram(bytes(view[:n]), arrival_s, addr)
+
+    def _on_datagram(self, data: bytes, arrival_s: float, addr: tuple[str, int]) -> None:
+        """One datagram, placed by its header alone; only what is taken into the stream is decoded."""
+        src = self._source
+        alive = src is not None and arrival_s - self._last_ok_s < self.silence_s
+        if alive and addr != src:  # cheapest first: a flood from elsewhere costs a comparison
+            self.stats.foreign_packets += 1
+            return
+        try:
+            h = decode_header(data)
+        except MastLinkError as exc:
+            self.stats.bad_packets += 1  # no overrun: a garbled packet of the stream shows as its gap
+            self.stats.last_error = str(exc)
+            return
+        digest = hash(data)
+        if src is None:  # the first stream is trusted on first use
+            self._establish(addr)
+            self._take(decode_packet(data, h), digest, arrival_s)
+            return
+        if addr == src:
+            d = seq_delta(h.seq, self._next_seq)
+            if d >= 0 and self._time_fits(h, arrival_s, d):
+                self._take(decode_packet(data, h), digest, arrival_s)
+                return
+            if alive and -self.late_window_packets <= d < 0:
+                self._behind(h.seq, digest, arrival_s)
+                return
+        self._offer(data, h, digest, arrival_s, addr)
+
+    def _establish(self, addr: tuple[str, int]) -> None:
+        self._source = addr
+        self.stats.source = f"{addr[0]}:{addr[1]}"
+
+    def _time_fits(self, h: PacketHeader, arrival_s: float, gap: int) -> bool:
+        """The packet of ``h``, ``gap`` packets after the stream's next one, continues its clock: its
+        samples are not before the stream's next sample, not later than their arrival allows under the
+        least delay seen (``future_tol_s`` of slack: clock drift, jitter), and a gap beyond
+        ``max_gap_packets`` is one the clock crossed too (every lost packet had a sample at least: the
+        vehicle sends none empty)."""
+        boot_t0 = h.boot_t0_s
+        advance = boot_t0 - self._next_boot_t
+        if advance < -_TIME_TOL_S:
+            return False
+        if gap > self.max_gap_packets and advance < gap / SAMPLE_RATE_HZ - _TIME_TOL_S:
+            return False
+        t_last = boot_t0 + max(h.n - 1, 0) / SAMPLE_RATE_HZ
+        return arrival_s - t_last >= self._least_delay_s - self.future_tol_s
+
+    def _take(self, pkt: MastPacket, digest: int, arrival_s: float) -> None:
+        """Into the stream: ``pkt`` continues it (a gap before it is counted as lost)."""
+        st = self.stats
+        if st.packets:
+            gap = seq_delta(pkt.seq, self._next_seq)
+            if gap > 0:
+                st.lost_packets += gap
+                self._pending_overrun = True
+        boot_t0 = pkt.boot_t0_s()
+        self._next_seq = (pkt.seq + 1) % SEQ_MODULUS
+        self._next_boot_t = boot_t0 + pkt.n / SAMPLE_RATE_HZ
+        self._last_ok_s = arrival_s
+        digests = self._digests
+        digests[pkt.seq] = digest
+        if len(digests) > self.late_window_packets:
+            del digests[next(iter(digests))]
         if pkt.lost_before:
             self._pending_overrun = True
-        self.stats.packets += 1
-        self.stats.samples += pkt.n
+        st.packets += 1
+        st.samples += pkt.n
         if pkt.n == 0:
             return
+        delay = arrival_s - (boot_t0 + (pkt.n - 1) / SAMPLE_RATE_HZ)
+        self._least_delay_s = min(self._least_delay_s, delay)
         if self._sync_seen < self.sync_packets:
-            offset = arrival_s - (boot_t0 + (pkt.n - 1) / SAMPLE_RATE_HZ)
-            self._offset_s = offset if self._offset_s is None else min(self._offset_s, offset)
+            self._offset_s = delay if self._offset_s is None else min(self._offset_s, delay)
             self._sync_seen += 1
         self._pending.append(pkt)
         self._pending_samples += pkt.n
         while self._pending_samples > self.max_buffer_samples and len(self._pending) > 1:
             dropped = self._pending.pop(0)
             self._pending_samples -= dropped.n
-            self.stats.dropped_samples += dropped.n
+            st.dropped_samples += dropped.n
             self._pending_overrun = True
 
+    def _behind(self, seq: int, digest: int, arrival_s: float) -> None:
+        """A packet a little behind the stream: a late or duplicated one (dropped: its place is already
+        taken or counted as lost), or a different packet under a number already taken: a conflict."""
+        seen = self._digests.get(seq)
+        if seen is None or seen == digest:
+            self.stats.late_packets += 1
+            return
+        # two different packets under one number from the established source: one of them is forged, and
+        # nothing says which. What is not yet read is voided and the blocks flagged for silence_s.
+        self.stats.conflicts += 1
+        self.stats.last_error = (
+            f"MAST packet {seq} arrived twice with different contents (a forged stream?): samples voided, "
+            f"the link flagged for {self.silence_s:g} s"
+        )
+        self._void_pending()
+        self._suspect_until_s = arrival_s + self.silence_s
+
+    def _void_pending(self) -> None:
+        self.stats.dropped_samples += self._pending_samples
+        self._pending, self._pending_samples = [], 0
+        self._pending_overrun = True
+
+    def _offer(
+        self, data: bytes, h: PacketHeader, digest: int, arrival_s: float, addr: tuple[str, int]
+    ) -> None:
+        """A packet the stream does not explain: it starts or continues a candidate; a candidate that
+        ``confirm_packets`` packets continued becomes the stream once the stream is silent."""
+        self.stats.rejected_jumps += 1
+        cands = self._candidates
+        boot_t0 = h.boot_t0_s
+        cand = None
+        for back in range(_CANDIDATE_GAP + 1):  # a candidate continues through a few lost packets
+            cand = cands.pop((addr, (h.seq - back) % SEQ_MODULUS), None)
+            if cand is not None:
+                break
+        if (
+            cand is None
+            or arrival_s - cand.last_arrival_s >= self.silence_s
+            or boot_t0 < cand.next_boot_t - _TIME_TOL_S
+        ):
+            cand = _Candidate(addr, h.seq, boot_t0, arrival_s)
+        else:
+            cand.continued += 1
+        cand.next_seq = (h.seq + 1) % SEQ_MODULUS
+        cand.next_boot_t = boot_t0 + h.n / SAMPLE_RATE_HZ
+        cand.last_arrival_s = arrival_s
+        if cand.continued >= self.confirm_packets and arrival_s - self._last_ok_s >= self.silence_s:
+            self._switch(cand, decode_packet(data, h), digest, arrival_s)
+            return
+        cands[(addr, cand.next_seq)] = cand  # the most recently continued last
+        while len(cands) > self.max_candidates:
+            cands.popitem(last=False)
+
+    def _switch(self, cand: _Candidate, pkt: MastPacket, digest: int, arrival_s: float) -> None:
+        """The stream is silent and ``cand`` confirmed by ``pkt``: it becomes the stream from ``pkt`` on
+        (the packets that confirmed it stay counted as rejected), its clock found afresh."""
+        self.stats.resyncs += 1
+        self.stats.rejected_jumps -= 1
+        self._candidates.clear()
+        self._digests.clear()
+        self._establish(cand.addr)
+        # another sender, or another run of it: what is still unread of the old stream would be stamped
+        # with the new offset, wrongly, and goes
+        if self._pending:
+            self._void_pending()
+        self._pending_overrun = True
+        self._offset_s = None
+        self._sync_seen = 0
+        self._least_delay_s = math.inf
+        self._next_seq = pkt.seq
+        self._take(pkt, digest, arrival_s)
+
     async def read_new(self) -> DaqBlock:
-        if self._transport is None:
+        if self._sock is None:
             raise DaqError("UdpMastDaq used outside 'async with'")
         pkts, self._pending, self._pending_samples = self._pending, [], 0
         overrun, self._pending_overrun = self._pending_overrun, False
+        overrun = overrun or self.clock.now() < self._suspect_until_s
         seq = self._block_seq
         self._block_seq += 1
         if not pkts:
