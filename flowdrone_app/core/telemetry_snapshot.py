@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-SCHEMA_VERSION = 2  # 2: envelope_state
-"""Version of :class:`TelemetrySnapshot`'s fields; bump it when a field is renamed or removed."""
+SCHEMA_VERSION = 3  # 2: envelope_state; 3: daq_link
+"""Version of :class:`TelemetrySnapshot`'s fields; bump it when a field is added, renamed or removed."""
 
 CALM_SPEED_M_S = 0.1
 """Below this horizontal speed a wind direction means nothing: it is reported as NaN."""
@@ -40,12 +40,40 @@ def horizontal_speed_dir(v: Sequence[float]) -> tuple[float, float]:
     return speed, math.degrees(math.atan2(y, x)) % 360.0
 
 
+@dataclass(frozen=True, slots=True)
+class LinkCounters:
+    """The MAST link's counters (``backends.mast_link.MastLinkStats.counters``, docs/MAST_LINK.md), for
+    a DAQ behind a network link: every datagram is in one of the first six."""
+
+    received: int = 0  # taken into the stream
+    bad: int = 0  # garbled: not a MAST packet
+    late: int = 0  # a little behind the stream: late, duplicated, replayed
+    rejected_jumps: int = 0  # far off the stream's sequence or time: held as candidates, never taken
+    foreign: int = 0  # from another source while the established one streams
+    conflicts: int = 0  # a different packet under a sequence number already taken (a forgery)
+    lost: int = 0  # packets missing from the stream (sequence gaps)
+    resyncs: int = 0  # switches to a confirmed new stream (a restarted sender)
+    dropped_samples: int = 0  # samples the receiver let go (buffer overflow, voided by a conflict)
+
+    @classmethod
+    def from_mapping(cls, counters: Mapping[str, int]) -> LinkCounters:
+        """From the link's counter dictionary; names it does not know are left out, missing ones are 0."""
+        return cls(**{f.name: int(counters[f.name]) for f in fields(cls) if f.name in counters})
+
+    @property
+    def anomalies(self) -> int:
+        """Datagrams that were not simply the stream: everything but ``received``, plus the packets lost."""
+        return self.bad + self.late + self.rejected_jumps + self.foreign + self.conflicts + self.lost
+
+
 def _json_value(v: Any) -> Any:
     """``v`` with every non-finite float replaced by None (strict JSON has no NaN)."""
     if isinstance(v, float):
         return v if math.isfinite(v) else None
     if isinstance(v, tuple):
         return [_json_value(x) for x in v]
+    if isinstance(v, LinkCounters):
+        return {f.name: getattr(v, f.name) for f in fields(v)}
     return v
 
 
@@ -115,6 +143,8 @@ class TelemetrySnapshot:
     hist_wind_speed_m_s: tuple[float, ...]
     hist_wind_raw_speed_m_s: tuple[float, ...]
     hist_pos_err_m: tuple[float, ...]
+    # --- the DAQ's network link (the MAST link), None when the DAQ has none -------------------------
+    daq_link: LinkCounters | None = None
     schema_version: int = SCHEMA_VERSION
     _json: dict[bool, str] = field(
         default_factory=dict, init=False, repr=False, compare=False

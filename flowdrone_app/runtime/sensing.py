@@ -6,6 +6,7 @@ invalid wind estimate with the reason, and the controllers fall back (``core.con
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,6 +23,7 @@ class SensingStats:
     invalid_ticks: int = 0
     daq_errors: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
+    link: dict[str, int] | None = None  # a networked DAQ's link counters (UdpMastDaq), after each read
 
     def note_invalid(self, reason: str) -> None:
         self.invalid_ticks += 1
@@ -36,6 +38,10 @@ class SensingPipeline:
         self.recorder = recorder
         self.stats = SensingStats()
         self.last_volts: np.ndarray | None = None  # the newest sample's five voltages (telemetry)
+        # a DAQ behind a network link counts what the link did (a fault wrapper hands the inner one's)
+        self._link_counters: Callable[[], dict[str, int]] | None = getattr(daq, "link_counters", None)
+        if self._link_counters is not None:
+            self.stats.link = self._link_counters()
 
     def start(self) -> None:
         self.daq.start()
@@ -60,6 +66,8 @@ class SensingPipeline:
                 est = self.estimator.invalid(state, f"estimator failed: {type(exc).__name__}: {exc}")
         if not est.valid:
             self.stats.note_invalid(est.reason)
+        if self._link_counters is not None:
+            self.stats.link = self._link_counters()
         return est
 
     def flush(self) -> None:
@@ -71,8 +79,10 @@ class SensingPipeline:
             self.recorder.close()
 
     def summary(self) -> dict[str, object]:
+        """The flight result's (and the sidecar's) ``sensing`` section; ``link`` (the MAST link's
+        counters, docs/MAST_LINK.md) only when the DAQ is behind one."""
         s = self.stats
-        return {
+        out: dict[str, object] = {
             "blocks": s.blocks,
             "samples": s.samples,
             "invalid_ticks": s.invalid_ticks,
@@ -82,3 +92,7 @@ class SensingPipeline:
             "sensor_kernel": self.estimator.kernel,
             "daq_recording": str(self.recorder.path) if self.recorder is not None else None,
         }
+        if self._link_counters is not None:
+            s.link = self._link_counters()  # as the flight ended, not as the last tick read
+            out["link"] = dict(s.link)
+        return out

@@ -19,7 +19,7 @@ import numpy as np
 
 from flowdrone_app.core.controllers import ControlOutput
 from flowdrone_app.core.running_metrics import RunningAxisMetrics
-from flowdrone_app.core.telemetry_snapshot import TelemetrySnapshot, Vec3, horizontal_speed_dir
+from flowdrone_app.core.telemetry_snapshot import LinkCounters, TelemetrySnapshot, Vec3, horizontal_speed_dir
 from flowdrone_app.core.types import (
     SAMPLE_RATE_HZ,
     PositionSetpoint,
@@ -42,7 +42,7 @@ class LoopStatsLike(Protocol):
 
 
 class DaqStatsLike(Protocol):
-    """``runtime.sensing.SensingStats`` fits."""
+    """``runtime.sensing.SensingStats`` fits (and its ``link``, the link's counters, when it has one)."""
 
     samples: int
     invalid_ticks: int
@@ -136,6 +136,8 @@ class SnapshotBuilder:
         self._daq_window: deque[tuple[float, int]] = deque()
         self._daq_last_reason = ""
         self._daq_last_reason_t_s = NAN
+        self._daq_link_seen: dict[str, int] | None = None
+        self._daq_link_value: LinkCounters | None = None
 
     # --- the per-tick parts -------------------------------------------------------------------------
     def _loop_timing(self) -> tuple[float, float]:
@@ -172,6 +174,16 @@ class SnapshotBuilder:
         else:
             state = "ok"
         return _DaqHealth(rate, int(daq.invalid_ticks), int(daq.daq_errors), state)
+
+    def _daq_link(self, daq: DaqStatsLike | None) -> LinkCounters | None:
+        """The DAQ's link counters (``SensingStats.link``), rebuilt only when they changed."""
+        counters = getattr(daq, "link", None)
+        if counters is None:
+            return None
+        if counters != self._daq_link_seen:
+            self._daq_link_seen = dict(counters)
+            self._daq_link_value = LinkCounters.from_mapping(counters)
+        return self._daq_link_value
 
     def _link(self, age_s: float | None) -> tuple[float, str]:
         """The link's state from the telemetry's age: None/NaN not known, inf none ever received."""
@@ -304,4 +316,5 @@ class SnapshotBuilder:
             hist_wind_speed_m_s=tuple(self._hist_speed),
             hist_wind_raw_speed_m_s=tuple(self._hist_raw),
             hist_pos_err_m=tuple(self._hist_err),
+            daq_link=self._daq_link(daq_stats),
         )

@@ -26,7 +26,7 @@ from rich.segment import Segment
 from rich.style import Style
 from rich.text import Text
 
-from flowdrone_app.core.telemetry_snapshot import TelemetrySnapshot
+from flowdrone_app.core.telemetry_snapshot import LinkCounters, TelemetrySnapshot
 from flowdrone_app.runtime.telemetry_hub import TelemetryHub
 
 DASH = "—"
@@ -333,11 +333,28 @@ def _health(s: TelemetrySnapshot) -> Box:
     else:
         detail = f"{fmt(s.daq_samples_per_s, '.0f', '/s')} · inv {s.daq_invalid_ticks} · err {s.daq_errors}"
         _state(t, s.daq_state, detail)
+        if s.daq_link is not None:
+            _mast_link(t, s.daq_link)
         if s.daq_last_reason:
             _label(t, "last")
             t.append(f"{s.daq_last_reason} (t {fmt(s.daq_last_reason_t_s, '.1f')} s)", style="yellow")
     t.rstrip()
     return Box(t, title="Health")
+
+
+def _mast_link(t: Text, c: LinkCounters) -> None:
+    """The DAQ's network link: packets taken, then what was not the stream (yellow when any; red when
+    two senders claimed one sequence number: a forgery)."""
+    _label(t, "MAST link")
+    t.append(f"rx {c.received} · lost {c.lost} · late {c.late} · bad {c.bad}\n")
+    _label(t, "")
+    style = "bold red" if c.conflicts else ("yellow" if c.rejected_jumps or c.foreign or c.resyncs else "")
+    t.append(
+        f"jump {c.rejected_jumps} · resync {c.resyncs} · foreign {c.foreign}"
+        + (f" · conflict {c.conflicts}" if c.conflicts else "")
+        + "\n",
+        style=style,
+    )
 
 
 def _metrics(s: TelemetrySnapshot) -> Box:
