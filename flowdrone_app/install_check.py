@@ -11,19 +11,45 @@ A check's status is "ok", "warn" (works, with a caveat: e.g. the numpy path inst
 or "fail". Each check serves some roles (``sim``: simulated flights, the README's main job;
 ``vehicle``: flying a PX4 through MAVSDK; ``training``: the trainers); a failure matters only to the
 roles it serves.
+
+The install is split the same way (pyproject.toml): ``pip install flowdrone`` is the flight install (MAVSDK,
+numpy, pydantic, rich, aiohttp: what ``flowdrone fly --backend mavsdk`` needs), and the other jobs are
+extras, ``[sim]`` (pybullet, pymavlink, gymnasium, matplotlib), ``[train]`` (torch, pybullet, matplotlib),
+``[plot]`` (matplotlib). :func:`main`, the ``flowdrone`` command, checks before a command runs that the
+extras it needs are installed, and otherwise exits 2 naming the extra to install.
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import importlib.util
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROLES = ("sim", "vehicle", "training")
 ALL = frozenset(ROLES)
+
+# pyproject.toml's extras: the modules (import names) each brings that the flight install lacks
+EXTRAS: dict[str, tuple[str, ...]] = {
+    "sim": ("pybullet", "pymavlink", "gymnasium", "matplotlib"),
+    "train": ("torch", "pybullet", "matplotlib"),
+    "plot": ("matplotlib",),
+}
+# the extra to name for a missing module: the smallest one that brings it
+EXTRA_OF = {"pybullet": "sim", "pymavlink": "sim", "gymnasium": "sim", "torch": "train", "matplotlib": "plot"}
+
+
+def install_hint(extra: str) -> str:
+    """How to add ``extra``, named in words too: a terminal table (rich markup) shows no ``[sim]``."""
+    return f"install the {extra} extra, pip install 'flowdrone[{extra}]'"
+
+
+def missing_modules(modules: Sequence[str]) -> list[str]:
+    """Those of ``modules`` that this installation cannot import (found, not imported: cheap)."""
+    return [m for m in modules if importlib.util.find_spec(m) is None]
 
 
 @dataclass(frozen=True)
@@ -100,9 +126,22 @@ def _controllers() -> tuple[str, str]:
 
 
 def _pybullet() -> tuple[str, str]:
+    if missing_modules(["pybullet"]):
+        return "fail", (
+            "not installed (a flight through MAVSDK needs none): the simulator (fly --backend sim, "
+            f"sim-vehicle, campaigns) and the trainers need it: {install_hint('sim')} (for training: "
+            f"{install_hint('train')})"
+        )
     from sim.quadrotor import p  # the simulator's own (quiet) import of pybullet
 
-    return "ok", f"pybullet {_version('pybullet')} (API {p.getAPIVersion()}), the simulator imports"
+    detail = f"pybullet {_version('pybullet')} (API {p.getAPIVersion()}), the simulator imports"
+    missing = missing_modules([m for m in EXTRAS["sim"] if m != "pybullet"])
+    if missing:
+        return "warn", (
+            f"{detail}; not installed: {', '.join(missing)} (sim-vehicle needs pymavlink, the Gymnasium env "
+            f"gymnasium, plots and reports matplotlib): {install_hint('sim')}"
+        )
+    return "ok", detail
 
 
 def _mavsdk() -> tuple[str, str]:
@@ -122,6 +161,8 @@ def _daqhats() -> tuple[str, str]:
 
 
 def _torch() -> tuple[str, str]:
+    if missing_modules(["torch"]):
+        return "fail", f"not installed: the trainers need it: {install_hint('train')} (torch==2.13.0)"
     import torch
 
     return (
@@ -157,3 +198,66 @@ def run_checks(sensor_model: Path | None = None, with_torch: bool = True) -> lis
 def failures(checks: list[Check], role: str) -> list[Check]:
     """The failed checks that ``role`` needs (``"all"``: every failed check)."""
     return [c for c in checks if c.status == "fail" and (role == "all" or role in c.roles)]
+
+
+def _command_needs(args: object) -> list[tuple[str, tuple[str, ...], str]]:
+    """(what, modules, extra) that a parsed ``flowdrone`` command line needs beyond the flight install."""
+    command = getattr(args, "command", None)
+    needs: list[tuple[str, tuple[str, ...], str]] = []
+    if command == "fly":
+        if getattr(args, "backend", None) == "sim":
+            needs.append(("fly --backend sim", ("pybullet",), "sim"))
+        if getattr(args, "plot", None) is not None:
+            needs.append(("fly --plot", ("matplotlib",), "plot"))
+    elif command == "sim-vehicle":
+        needs.append(("sim-vehicle", ("pybullet", "pymavlink"), "sim"))
+    elif command == "campaign":
+        needs.append(("campaign", ("pybullet", "matplotlib"), "sim"))
+    elif command == "report":
+        needs.append(("report", ("matplotlib",), "plot"))
+    elif command == "train":
+        needs.append(("train", EXTRAS["train"], "train"))
+    elif command == "sensor" and getattr(args, "sensor_command", None) == "train":
+        needs.append(("sensor train", ("torch",), "train"))
+    return needs
+
+
+def missing_extra(args: object) -> str | None:
+    """What to tell the user when ``args`` (a parsed ``flowdrone`` command line) needs an extra that is
+    not installed, or None."""
+    for what, modules, extra in _command_needs(args):
+        missing = missing_modules(modules)
+        if missing:
+            return (
+                f"{what} needs {', '.join(missing)}, which this installation lacks (the flight install "
+                f"has no simulator and no torch): {install_hint(extra)}"
+            )
+    return None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The ``flowdrone`` command: ``flowdrone_app.cli.main`` once the extras the command needs are there.
+
+    A command that needs an extra this installation lacks exits 2 naming it, before anything is flown or
+    written; a missing extra's module that still comes up while the command runs is answered the same way
+    instead of a traceback."""
+    from flowdrone_app.cli import build_parser
+    from flowdrone_app.cli import main as cli_main
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    message = missing_extra(build_parser().parse_args(argv))  # bad usage exits 2 here, as in cli.main
+    if message is None:
+        try:
+            return cli_main(argv)
+        except ModuleNotFoundError as exc:
+            root = (exc.name or "").partition(".")[0]
+            if root not in EXTRA_OF:
+                raise
+            hint = install_hint(EXTRA_OF[root])
+            message = f"{root} is not installed (the flight install carries no {root}): {hint}"
+    print(f"flowdrone: error: {message}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
