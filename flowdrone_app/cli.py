@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from flowdrone_app import __version__
@@ -208,7 +209,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
         table.add_column(col, overflow="fold")
     style = {"ok": "green", "warn": "yellow", "fail": "bold red"}
     for c in checks:
-        table.add_row(c.name, f"[{style[c.status]}]{c.status}[/]", ", ".join(sorted(c.roles)), c.detail)
+        table.add_row(c.name, f"[{style[c.status]}]{c.status}[/]", ", ".join(sorted(c.roles)), escape(c.detail))
     console.print(table)
     if failed:
         console.print(f"[bold red]not ready for {args.role}:[/] {', '.join(c.name for c in failed)}")
@@ -257,6 +258,14 @@ def _metrics_table(result: dict, console: Console) -> None:
             f"at 1 kHz; invalid ticks {sensing['invalid_ticks']} ({reasons}); "
             f"physical-inversion samples {sensing['physical_fallback_samples']}[/dim]"
         )
+        link = sensing.get("link")  # a DAQ behind a network link (the MAST link, docs/MAST_LINK.md)
+        if link:
+            odd = link["conflicts"] or link["foreign"] or link["rejected_jumps"] or link["resyncs"]
+            console.print(
+                f"[{'yellow' if odd else 'dim'}]MAST link: {link['received']} packets; lost {link['lost']}, "
+                f"late {link['late']}, bad {link['bad']}, rejected jumps {link['rejected_jumps']}, "
+                f"resyncs {link['resyncs']}, foreign {link['foreign']}, conflicts {link['conflicts']}[/]"
+            )
     for f in result.get("faults") or []:
         when = "never active" if f["first_active_t_s"] is None else f"from t = {f['first_active_t_s']:.2f} s"
         console.print(f"[yellow]injected fault {f['fault']}: {when}, {f['effects']} effects[/]")

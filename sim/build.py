@@ -6,28 +6,12 @@ from dataclasses import replace
 
 import numpy as np
 
-from flowdrone_app.config.models import FlowdroneConfig, MissionConfig, VehicleConfig
+from flowdrone_app.config.models import FlowdroneConfig, MissionConfig
 from sim.aero import DragModel
 from sim.px4_onboard import RateGains
-from sim.quadrotor import QuadrotorParams, QuadrotorSim
+from sim.airframe import QuadrotorParams, drag_model, quadrotor_params
+from sim.quadrotor import QuadrotorSim
 from sim.wind import GustRanges, StepGust, WindProfile
-
-
-def quadrotor_params(vehicle: VehicleConfig) -> QuadrotorParams:
-    return QuadrotorParams(
-        mass_kg=vehicle.mass_kg,
-        inertia_kg_m2=tuple(vehicle.inertia_kg_m2),  # type: ignore[arg-type]
-        arm_length_m=vehicle.arm_length_m,
-        thrust_coeff_n_s2=vehicle.thrust_coeff_n_s2,
-        torque_coeff_nm_s2=vehicle.torque_coeff_nm_s2,
-        motor_time_constant_s=vehicle.motor_time_constant_s,
-        max_omega_rad_s=vehicle.max_omega_rad_s,
-        min_omega_rad_s=vehicle.min_omega_rad_s,
-    )
-
-
-def drag_model(vehicle: VehicleConfig) -> DragModel:
-    return DragModel.from_params(**vehicle.aero.model_dump())
 
 
 def mission_gust(mission: MissionConfig, rng: np.random.Generator) -> StepGust:

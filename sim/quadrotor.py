@@ -11,12 +11,11 @@ Synchronous and deterministic; the async backend (``sim.backend``) and the Gymna
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import numpy as np
 
 from flowdrone_app.core.types import VehicleState
 from sim.aero import DragModel
+from sim.airframe import QuadrotorParams
 from sim.px4_onboard import MOTOR_POSITIONS_FRD_UNIT, MOTOR_SPIN_CCW, OnboardCommand, Px4Onboard, RateGains
 from sim.wind import NoWind, WindProfile
 
@@ -42,24 +41,6 @@ def _import_pybullet_quietly():  # type: ignore[no-untyped-def]
 
 
 p = _import_pybullet_quietly()
-
-
-@dataclass(frozen=True, slots=True)
-class QuadrotorParams:
-    """Physical parameters the simulator needs (built from ``VehicleConfig``)."""
-
-    mass_kg: float
-    inertia_kg_m2: tuple[float, float, float]
-    arm_length_m: float
-    thrust_coeff_n_s2: float
-    torque_coeff_nm_s2: float
-    motor_time_constant_s: float
-    max_omega_rad_s: float
-    min_omega_rad_s: float
-
-    @property
-    def rotor_max_thrust_n(self) -> float:
-        return self.thrust_coeff_n_s2 * self.max_omega_rad_s**2
 
 
 class QuadrotorSim:

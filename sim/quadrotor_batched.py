@@ -33,7 +33,7 @@ from flowdrone_app.core.px4_control import GRAVITY_M_S2
 from sim.aero import DragModel
 from sim.px4_onboard import MOTOR_POSITIONS_FRD_UNIT, MOTOR_SPIN_CCW, RateGains
 from sim.px4_onboard_batched import BatchedPx4Onboard
-from sim.quadrotor import QuadrotorParams
+from sim.airframe import QuadrotorParams, drag_model, quadrotor_params
 
 WindFn = Callable[[np.ndarray], np.ndarray]  # times t_s (N,) -> wind ENU (N, 3), m/s
 
@@ -280,8 +280,6 @@ def _integrate_quat(quat: np.ndarray, rate_flu: np.ndarray, dt: float) -> np.nda
 
 def build_batched_quadrotor(cfg: FlowdroneConfig, n: int) -> BatchedQuadSim:
     """``sim.build.build_quadrotor``'s vehicle, N times."""
-    from sim.build import drag_model, quadrotor_params
-
     return BatchedQuadSim(
         n,
         quadrotor_params(cfg.vehicle),

@@ -159,3 +159,18 @@ def test_the_command_line_imports_no_simulator():
     )
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_training_needs_no_pybullet():
+    """The trainer steps the numpy twins (sim.batched_env, sim.parallel_env): pybullet, which has no
+    wheel for the Pi's aarch64, is for the single-vehicle simulator only."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys\n"
+        "import sim.batched_env, sim.parallel_env, sim.training.ppo\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('pybullet', 'gymnasium')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
