@@ -209,7 +209,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
         table.add_column(col, overflow="fold")
     style = {"ok": "green", "warn": "yellow", "fail": "bold red"}
     for c in checks:
-        table.add_row(c.name, f"[{style[c.status]}]{c.status}[/]", ", ".join(sorted(c.roles)), escape(c.detail))
+        table.add_row(
+            c.name, f"[{style[c.status]}]{c.status}[/]", ", ".join(sorted(c.roles)), escape(c.detail)
+        )
     console.print(table)
     if failed:
         console.print(f"[bold red]not ready for {args.role}:[/] {', '.join(c.name for c in failed)}")
