@@ -60,8 +60,8 @@ class PositionSetpoint:
 class RateThrustCommand:
     """What the companion computer sends the autopilot: body rates (FLU) and collective thrust (N).
 
-    The backend converts it once to what its autopilot takes (through MAVSDK's offboard ``AttitudeRate``:
-    FRD deg/s and thrust 0..1, which MAVLink's SET_ATTITUDE_TARGET carries to PX4 in rad/s).
+    Converted once to what PX4 takes, FRD rad/s and a normalized thrust 0..1 (``core.px4_units``), by
+    whichever backend sends it (MAVSDK's ``AttitudeRate`` then carries the rates in deg/s).
     """
 
     rate_flu_rad_s: np.ndarray
