@@ -122,11 +122,12 @@ def _fly(tmp_path: Path, capsys, *args: str) -> tuple[int, dict]:
 
 @pytest.fixture
 def hostile_policy(tmp_path) -> Path:
-    return write_hostile_policy(tmp_path / "hostile", "wind-aware")
+    """The wind-unaware policy driven to a saturated roll: PX4 under its 0.1 rad/s clip cannot counter it."""
+    return write_hostile_policy(tmp_path / "hostile", "wind-unaware")
 
 
 def test_a_hostile_policy_is_handed_back_on_the_tick_it_leaves(tmp_path, capsys, hostile_policy):
-    rc, res = _fly(tmp_path, capsys, "--controller", "wind-aware", "--policy", str(hostile_policy))
+    rc, res = _fly(tmp_path, capsys, "--controller", "wind-unaware", "--policy", str(hostile_policy))
     assert rc == 1 and res["success"] is False and "left the flight envelope" in res["outcome"]
     env = res["envelope"]
     assert env["left"] and not env["terminated"] and env["first_reason"].startswith("FDE_POS_ERR")
@@ -134,7 +135,7 @@ def test_a_hostile_policy_is_handed_back_on_the_tick_it_leaves(tmp_path, capsys,
     t, in_charge = np.array(log["t_s"]), np.array(log["in_charge"])
     pos = np.stack([log["pos_enu_x_m"], log["pos_enu_y_m"]], axis=1)
     k = int(np.searchsorted(t, env["first_left_at_s"] - 1e-6))  # the log's times have 7 digits
-    assert np.all(in_charge[:k] == 2) and np.all(in_charge[k:] == 0)  # wind-aware, then baseline: same tick
+    assert np.all(in_charge[:k] == 1) and np.all(in_charge[k:] == 0)  # the policy, then baseline: same tick
     assert np.all(np.array(log["fallback"])[k:] == 1)
     assert np.hypot(pos[:, 0], pos[:, 1]).max() < 3.5  # the baseline won: far inside GF_MAX_HOR_DIST 5 m
     before_gust = int(np.searchsorted(t, 9.9))
@@ -172,12 +173,22 @@ def test_the_table_says_when_a_flight_is_not_a_success(tmp_path, capsys, hostile
             str(tmp_path),
             *SHORT,
             "--controller",
-            "wind-aware",
+            "wind-unaware",
             "--policy",
             str(hostile_policy),
         ]
     )
     assert rc == 1 and "FLIGHT NOT A SUCCESS: left the flight envelope" in capsys.readouterr().out
+
+
+def test_over_its_prior_a_saturated_residual_cannot_fly_the_vehicle_away(tmp_path, capsys):
+    """The same saturated roll (0.3 rad/s) on the wind-aware policy: PX4's rates, clipped at 0.5 rad/s
+    under it, and the observer, which reads the push as a disturbance, outfly it: the flight stays inside
+    the envelope, a few centimetres off."""
+    hostile = write_hostile_policy(tmp_path / "hostile", "wind-aware")
+    rc, res = _fly(tmp_path, capsys, "--controller", "wind-aware", "--policy", str(hostile))
+    assert rc == 0 and res["success"] and not res["envelope"]["left"]
+    assert res["metrics"]["max_error_m"] < 0.5
 
 
 def test_a_flight_in_and_out_many_times_still_says_when_it_ended(env):
