@@ -49,7 +49,8 @@ def fly_closed_loop(cfg, *, pos, quat=None, seconds=5.0, wind=None, controller=N
 
 def write_hostile_policy(out_dir, controller: str = "wind-aware"):
     """The shipped ``controller`` policy with its roll output biased to saturation: finite weights that
-    load, flying away at the residual's full 0.3 rad/s where PX4 is clipped below it (wind-unaware: 0.1 rad/s)."""
+    load, flying away at the residual's full 0.3 rad/s where PX4 is clipped below it (the wind-unaware's
+    0.1 rad/s)."""
     import shutil
 
     from flowdrone_app.models.policy import shipped_policy_dir
