@@ -37,6 +37,13 @@ class ControlOutput:
     fallback_reason: str = ""
 
 
+def px4_only(out: Px4Output, in_charge: str, reason: str = "") -> ControlOutput:
+    """A tick flown by the PX4 port's output as it is (no residual), and who flew it."""
+    return ControlOutput(
+        RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n), out, np.zeros(3), 0.0, in_charge, reason
+    )
+
+
 class FlightController(Protocol):
     name: str
 
@@ -69,14 +76,7 @@ class BaselineController:
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
     ) -> ControlOutput:
         out = self.px4.step(state, setpoint, dt_s)
-        return ControlOutput(
-            command=RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),
-            px4=out,
-            residual_rate_flu_rad_s=np.zeros(3),
-            residual_thrust_n=0.0,
-            in_charge=self.name,
-            fallback_reason="" if out.valid else f"PX4 refused the input: {out.reason}",
-        )
+        return px4_only(out, self.name, "" if out.valid else f"PX4 refused the input: {out.reason}")
 
 
 SATURATED_ACTION = 0.95  # |tanh(action)|: at its limit
@@ -169,9 +169,7 @@ class ResidualController:
                 self.px4.update_hover_thrust(self.px4.nominal_hover_thrust_norm)
 
     def _baseline(self, out: Px4Output, reason: str) -> ControlOutput:
-        return ControlOutput(
-            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n), out, np.zeros(3), 0.0, "baseline", reason
-        )
+        return px4_only(out, "baseline", reason)
 
     def _with_residual(self, policy: Policy, name: str, obs: np.ndarray, out: Px4Output, reason: str):
         if self.timer is None:
@@ -246,9 +244,7 @@ class ResidualController:
 
     def _prior_only(self, out: Px4Output, in_charge: str, reason: str) -> ControlOutput:
         """PX4 with the prior's acceleration and no residual: the model flies this tick."""
-        return ControlOutput(
-            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n), out, np.zeros(3), 0.0, in_charge, reason
-        )
+        return px4_only(out, in_charge, reason)
 
 
 class WindFeedforwardController:
@@ -298,14 +294,7 @@ class WindFeedforwardController:
         out = self.px4.step(state, sp, dt_s)
         if not out.valid:
             reason = f"PX4 refused the input: {out.reason}"
-        return ControlOutput(
-            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),
-            out,
-            np.zeros(3),
-            0.0,
-            self.name if not reason else "baseline",
-            reason,
-        )
+        return px4_only(out, self.name if not reason else "baseline", reason)
 
 
 class DisturbanceObserverController:
@@ -335,6 +324,7 @@ class DisturbanceObserverController:
     def hand_back(self, reason: str) -> None:
         if not self.handed_back:
             self.handed_back = f"flight envelope left ({reason}): baseline in charge, no observer"
+            self.px4.update_hover_thrust(self.px4.nominal_hover_thrust_norm)  # the baseline's own
 
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
@@ -350,11 +340,4 @@ class DisturbanceObserverController:
             reason = f"PX4 refused the input: {out.reason}"
         else:
             self._last_thrust_n = out.thrust_n
-        return ControlOutput(
-            RateThrustCommand(out.rate_sp_flu_rad_s, out.thrust_n),
-            out,
-            np.zeros(3),
-            0.0,
-            self.name if not reason else "baseline",
-            reason,
-        )
+        return px4_only(out, self.name if not reason else "baseline", reason)
