@@ -439,12 +439,23 @@ def test_straight_run(short_file: Path, reference: tuple[Path, str]) -> None:
     assert _digest(_finished_files(out)) == before
 
 
-def test_interrupted_then_resumed_gives_the_same_table(
-    short_file: Path, reference: tuple[Path, str], tmp_path: Path
-) -> None:
-    """Ctrl-C (SIGINT to the process group, as a terminal sends it) after the first flight, then resume."""
+LONGER = """
+name = "longer"
+controllers = ["wind-aware", "baseline"]
+seeds = [1, 2, 3, 4, 5, 6]
+overrides = ["mission.calm_time_s=2", "mission.gust_time_s=10"]
+"""
+
+
+def test_interrupted_then_resumed_gives_the_same_table(tmp_path: Path) -> None:
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) after the first flight, then resume.
+    Twelve 12 s flights, so that the interrupt lands while flights remain however fast the machine."""
+    longer = _write(tmp_path / "longer.toml", LONGER)
+    straight = run_campaign(longer, tmp_path / "straight", jobs=2, show_progress=False)
+    assert straight.state == "complete" and straight.flown == 12
+    reference_table = (build_report(tmp_path / "straight").report_dir / "table.csv").read_text()
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "flowdrone_app.campaign", "campaign", str(short_file), "--out", str(out)]
+    cmd = [sys.executable, "-m", "flowdrone_app.campaign", "campaign", str(longer), "--out", str(out)]
     proc = subprocess.Popen(
         [*cmd, "--jobs", "1"],
         cwd=REPO,
@@ -458,7 +469,7 @@ def test_interrupted_then_resumed_gives_the_same_table(
         while not (out / logs.FLIGHTS_DIR).is_dir() or not _finished_files(out):
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "no flight finished in 60 s"
-            time.sleep(0.01)  # the other three flights take about a second: interrupt well before
+            time.sleep(0.01)  # the other eleven take seconds: interrupt well before
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
@@ -468,14 +479,14 @@ def test_interrupted_then_resumed_gives_the_same_table(
     status = json.loads((out / logs.CAMPAIGN_JSON).read_text())
     assert status["status"]["state"] == "interrupted", status["status"]
     done_before = status["status"]["done"]
-    assert 1 <= done_before < 4 and status["status"]["failed"] == 0, status["status"]
+    assert 1 <= done_before < 12 and status["status"]["failed"] == 0, status["status"]
     kept = _digest(_finished_files(out))
 
-    run = run_campaign(short_file, out, show_progress=False)
+    run = run_campaign(longer, out, show_progress=False)
     assert run.state == "complete", run.summary()
-    assert run.already_done == done_before and run.flown == 4 - done_before, (run.already_done, run.flown)
+    assert run.already_done == done_before and run.flown == 12 - done_before, (run.already_done, run.flown)
     assert {k: v for k, v in _digest(_finished_files(out)).items() if k in kept} == kept  # never rewritten
-    assert (build_report(out).report_dir / "table.csv").read_text() == reference[1]
+    assert (build_report(out).report_dir / "table.csv").read_text() == reference_table
     runs = json.loads((out / logs.CAMPAIGN_JSON).read_text())["runs"]
     assert [r["state"] for r in runs] == ["interrupted", "complete"]
 
