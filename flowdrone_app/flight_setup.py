@@ -66,6 +66,11 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
         return DisturbanceObserverController(build_px4(cfg), build_observer(cfg))
     if name == "wind-unaware":
         policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name), expect_layout="wind-unaware")
+        if policy.prior != "none":  # a residual flown without the prior it learned over is a wrong controller
+            raise PolicyError(
+                f"{policy_dir or shipped_policy_dir(name)}: prior = {policy.prior!r}: the wind-unaware "
+                "controller flies its residual over PX4 alone"
+            )
         return ResidualController(name, build_px4(cfg), policy)
     if name == "wind-aware":
         policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name))

@@ -130,3 +130,21 @@ def test_the_card_names_the_prior_and_refuses_an_unknown_one(tmp_path, cfg):
     del card["prior"]  # the cards shipped before: over PX4 alone
     (tmp_path / "p" / "card.json").write_text(json.dumps(card))
     assert ResidualPolicy.load(tmp_path / "p").prior == "none"
+
+
+def test_a_residual_is_never_flown_without_the_prior_it_learned_over(tmp_path, cfg):
+    """A wind-unaware card that names a prior is refused (the wind-unaware controller has none): the
+    policy would fly a controller it was never trained on."""
+    from flowdrone_app.flight_setup import build_controller
+    from flowdrone_app.models.policy import shipped_policy_dir
+
+    import shutil
+
+    shutil.copytree(shipped_policy_dir("wind-unaware"), tmp_path / "u")
+    card = json.loads((tmp_path / "u" / "card.json").read_text())
+    card["prior"] = "wind-model-observer"
+    (tmp_path / "u" / "card.json").write_text(json.dumps(card))
+    with pytest.raises(PolicyError, match="prior"):
+        build_controller("wind-unaware", cfg, tmp_path / "u")
+    ctl = build_controller("wind-aware", cfg)  # the shipped one names its prior and gets it
+    assert isinstance(ctl, ResidualController) and ctl.prior is not None
