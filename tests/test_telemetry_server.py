@@ -493,6 +493,7 @@ READ_PAGE = """JSON.stringify({
   phase: document.getElementById("phase").textContent,
   inCharge: document.getElementById("in-charge").textContent,
   wind: document.getElementById("wind-speed").textContent,
+  mastLink: document.getElementById("mast-link").textContent,
   plot: document.getElementById("plot-wind").toDataURL().length + ":" +
         document.getElementById("plot-wind").toDataURL().slice(-64),
   exposed: document.getElementById("exposed").style.display === "block" ?
@@ -590,6 +591,7 @@ async def test_page_plots_update_in_headless_chromium():
                 second = json.loads(await cdp.evaluate(READ_PAGE))
     assert first is not None and first["count"] >= 5, first
     assert first["conn"] == "live" and first["phase"] in ("CALM", "GUST") and first["inCharge"]
+    assert first["mastLink"] == "n/a: no network DAQ"  # the synthetic flight's DAQ has no network link
     assert first["wind"].endswith("m/s") or first["wind"] == "—"
     assert second["count"] >= first["count"] + 20, (first, second)  # >= 20 messages/s reached the page
     assert second["t"] > first["t"] and second["draws"] > first["draws"]

@@ -571,6 +571,7 @@ INDEX_HTML = r"""<!doctype html>
       <dt>overruns</dt><dd id="overruns">—</dd>
       <dt>link</dt><dd id="link">—</dd>
       <dt>DAQ</dt><dd id="daq">—</dd>
+      <dt>MAST link</dt><dd id="mast-link">—</dd>
     </dl>
     <h2>Metrics so far (<span id="metrics-axis">—</span>)</h2>
     <dl>
@@ -643,6 +644,13 @@ function show(s) {
   setText("daq", s.daq_present ? s.daq_state + ", " + num(s.daq_samples_per_s, 0, "/s") + ", invalid " +
           s.daq_invalid_ticks + (s.daq_last_reason ? ": " + s.daq_last_reason : "") : "n/a: no DAQ",
           STATE_CLASS[s.daq_state] || "na");
+  const ml = s.daq_link;  // the MAST link's counters (docs/MAST_LINK.md); absent without a network DAQ
+  if (ml) {
+    const odd = ml.conflicts || ml.foreign || ml.rejected_jumps || ml.resyncs;
+    setText("mast-link", ml.received + " packets; lost " + ml.lost + ", late " + ml.late + ", bad " + ml.bad +
+            ", jumps " + ml.rejected_jumps + ", resyncs " + ml.resyncs + ", foreign " + ml.foreign +
+            ", conflicts " + ml.conflicts, odd ? "warn" : "ok");
+  } else setText("mast-link", "n/a: no network DAQ", "na");
   setText("metrics-axis", s.metrics_axis);
   setText("m-max", num(s.metrics_max_error_m, 3, " m"));
   setText("m-mse", num(s.metrics_mse_m2, 4, " m²"));
