@@ -460,6 +460,9 @@ def test_interrupted_then_resumed_gives_the_same_table(tmp_path: Path) -> None:
         [*cmd, "--jobs", "1"],
         cwd=REPO,
         start_new_session=True,
+        # a suite started in the background (`cmd &`) inherits SIGINT ignored, and Python then keeps it
+        # ignored: give the campaign the terminal's default, as a user's Ctrl-C meets it
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
