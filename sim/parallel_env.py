@@ -64,16 +64,27 @@ class ParallelHoverEnv:
             self._procs.append(proc)
 
     def reset(self) -> np.ndarray:
-        for c in self._conns:
-            c.send(("reset", None))
-        return np.concatenate([c.recv() for c in self._conns])
+        return np.concatenate(self._ask([("reset", None)] * len(self._conns)))
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         a = np.asarray(action)
-        for i, c in enumerate(self._conns):
-            c.send(("step", a[self._bounds[i] : self._bounds[i + 1]]))
-        parts = [c.recv() for c in self._conns]
+        parts = self._ask(
+            [("step", a[self._bounds[i] : self._bounds[i + 1]]) for i in range(len(self._conns))]
+        )
         return tuple(np.concatenate([p[k] for p in parts]) for k in range(5))  # type: ignore[return-value]
+
+    def _ask(self, messages: list[tuple[str, Any]]) -> list[Any]:
+        try:
+            for c, msg in zip(self._conns, messages, strict=True):
+                c.send(msg)
+            return [c.recv() for c in self._conns]
+        except (EOFError, OSError) as exc:
+            codes = [p.exitcode for p in self._procs]
+            raise RuntimeError(
+                f"a simulation worker of the training env stopped (exit codes {codes}: {exc!r}). A script "
+                "that trains must start under `if __name__ == '__main__':` (the workers are spawned and "
+                "import the main module); `flowdrone train` does"
+            ) from exc
 
     def close(self) -> None:
         for c in self._conns:
