@@ -24,7 +24,6 @@ from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.backends.vehicle import VehicleError
 from flowdrone_app.core.px4_units import px4_rate_thrust
 from flowdrone_app.core.faults import LINK_DELAY_S, Fault
-from flowdrone_app.core.frames import world_to_body
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 from flowdrone_app.core.clock import Clock
 from sim.build import build_quadrotor
@@ -159,7 +158,8 @@ class SimVehicle:
         sim = self.sim
         st = self._last_state if self._last_state is not None else sim.state()
         wind = sim.wind.velocity_enu_m_s(st.t_s)
-        air_rel_flu = world_to_body(st.quat_enu_flu, wind - st.vel_enu_m_s)
+        w, v = wind.tolist(), st.vel_enu_m_s.tolist()
+        air_rel_flu = st.kinematics.to_body((w[0] - v[0], w[1] - v[1], w[2] - v[2]))
         return WindEstimate(
             t_s=st.t_s, wind_enu_m_s=wind, air_rel_flu_m_s=air_rel_flu, valid=True, source="truth"
         )

@@ -45,7 +45,7 @@ class BatchedHoverEnv:
         self.cfg = cfg or load_config()
         self.layout = LAYOUTS[layout]
         self.scenario = sc = scenario or Scenario()
-        self.residual = residual or ResidualSpec(px4_rate_clip_rad_s=sc.px4_rate_clip_rad_s)
+        self.residual = residual or sc.residual_spec
         self.n_envs = n = n_envs
         self.obs_size = self.layout.size
         self.rng = np.random.default_rng(seed)

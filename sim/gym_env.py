@@ -45,7 +45,7 @@ class HoverGustEnv(gym.Env):
         self.cfg = cfg or load_config()
         self.layout = LAYOUTS[layout]
         self.scenario = scenario or Scenario()
-        self.residual = residual or ResidualSpec(px4_rate_clip_rad_s=self.scenario.px4_rate_clip_rad_s)
+        self.residual = residual or self.scenario.residual_spec
         self.observation_space = gym.spaces.Box(-100.0, 100.0, (self.layout.size,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self._nominal_drag = drag_model(self.cfg.vehicle)

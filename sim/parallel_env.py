@@ -20,7 +20,6 @@ from typing import Any
 import numpy as np
 
 from flowdrone_app.core.observation import LAYOUTS
-from flowdrone_app.core.residual import ResidualSpec
 from sim.scenario import Scenario
 
 
@@ -47,7 +46,7 @@ class ParallelHoverEnv:
         self.n_envs = n_envs
         self.obs_size = self.layout.size
         self.scenario = scenario
-        self.residual = ResidualSpec(px4_rate_clip_rad_s=scenario.px4_rate_clip_rad_s)  # BatchedHoverEnv's
+        self.residual = scenario.residual_spec  # each worker's BatchedHoverEnv's
         sizes = [n_envs // workers + (i < n_envs % workers) for i in range(workers)]
         self._bounds = np.cumsum([0, *sizes])
         ctx = mp.get_context("spawn")

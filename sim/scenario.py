@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowdrone_app.core.residual import ResidualSpec
 from sim.wind import GustRanges, StepGust
 
 
@@ -46,6 +47,11 @@ class Scenario:
     wind_noise_m_s: float = 0.1  # white noise per 1 kHz wind sample: the sensor model's error
     yaw_weight_m_per_rad: float = 0.5
     action_weight: float = 0.01
+
+    @property
+    def residual_spec(self) -> ResidualSpec:
+        """The residual's bounds this task trains with (the PX4 clip is the scenario's)."""
+        return ResidualSpec(px4_rate_clip_rad_s=self.px4_rate_clip_rad_s)
 
     def as_dict(self) -> dict[str, object]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}

@@ -21,10 +21,13 @@ def test_rotmat_roundtrip_and_yaw_convention():
 
 
 def test_world_to_body_is_transpose(rng):
+    """The one world -> body transform (``Kinematics.to_body``, every reader's: estimator, sim truth)."""
+    from flowdrone_app.core.kinematics import Kinematics
+
     for _ in range(20):
         q = fr.quat_normalize(rng.standard_normal(4))
         v = rng.standard_normal(3)
-        assert np.allclose(fr.world_to_body(q, v), fr.quat_to_rotmat(q).T @ v)
+        assert np.allclose(Kinematics.of(q, np.zeros(3)).to_body(tuple(v)), fr.quat_to_rotmat(q).T @ v)
 
 
 def test_enu_ned_flu_frd():

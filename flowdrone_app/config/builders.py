@@ -31,31 +31,30 @@ def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
     )
 
 
+def observer_gains(cfg: FlowdroneConfig) -> ObserverGains:
+    """``controller.observer``'s tuning, for the observer and its batched twin alike."""
+    o = cfg.controller.observer
+    return ObserverGains(o.cutoff_hz, o.max_accel_m_s2, o.kappa_cutoff_hz, (o.kappa_min, o.kappa_max))
+
+
 def build_observer(cfg: FlowdroneConfig) -> DisturbanceObserver:
     """The disturbance observer of the controllers that use one, tuned by ``controller.observer``."""
-    o = cfg.controller.observer
     return DisturbanceObserver(
         cfg.vehicle.mass_kg,
         1.0 / cfg.sim.control_rate_hz,
         cfg.vehicle.motor_time_constant_s,
-        ObserverGains(
-            cutoff_hz=o.cutoff_hz,
-            max_accel_m_s2=o.max_accel_m_s2,
-            kappa_cutoff_hz=o.kappa_cutoff_hz,
-            kappa_range=(o.kappa_min, o.kappa_max),
-        ),
+        observer_gains(cfg),
     )
 
 
 def build_batched_prior(cfg: FlowdroneConfig, n: int) -> BatchedWindModelPrior:
     """The wind-aware controller's model prior (``flight_setup``'s), for N vehicles at once."""
-    o = cfg.controller.observer
     observer = BatchedDisturbanceObserver(
         n,
         cfg.vehicle.mass_kg,
         1.0 / cfg.sim.control_rate_hz,
         cfg.vehicle.motor_time_constant_s,
-        ObserverGains(o.cutoff_hz, o.max_accel_m_s2, o.kappa_cutoff_hz, (o.kappa_min, o.kappa_max)),
+        observer_gains(cfg),
     )
     drag = DragModel.from_params(**cfg.vehicle.aero.model_dump())
     return BatchedWindModelPrior(drag, cfg.vehicle.mass_kg, hover_rotor_speed_sum_rad_s(cfg), observer)

@@ -214,7 +214,8 @@ class ResidualController:
             unusable = "wind estimate invalid (no history)"
         prior = self.prior if not self.handed_back else None
         if prior is not None:  # every tick, so that the observer follows whoever flies
-            p = prior.step(state, None if unusable else wind.wind_enu_m_s, self._last_thrust_n, self._nominal)
+            wind_used = None if unusable else wind.wind_enu_m_s
+            p = prior.step(state, wind_used, self._last_thrust_n, self.px4.nominal_hover_thrust_norm)
             self.px4.update_hover_thrust(p.hover_thrust_norm)
             setpoint = replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + p.acc_ff_enu_m_s2)
         out = self.px4.step(state, setpoint, dt_s)
@@ -237,10 +238,6 @@ class ResidualController:
         except Exception as exc:  # a policy that errs must never take the vehicle down
             why = f"policy error: {type(exc).__name__}: {exc}"
             return self._baseline(out, why) if prior is None else self._prior_only(out, PRIOR_NAME, why)
-
-    @property
-    def _nominal(self) -> float:
-        return self.px4.nominal_hover_thrust_norm
 
     def _prior_only(self, out: Px4Output, in_charge: str, reason: str) -> ControlOutput:
         """PX4 with the prior's acceleration and no residual: the model flies this tick."""

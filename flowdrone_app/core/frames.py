@@ -44,17 +44,6 @@ def quat_to_rotmat(q: Array) -> Array:
     )
 
 
-def quat_to_rotmat_rows(q: Array) -> tuple[tuple[float, float, float], ...]:
-    """:func:`quat_to_rotmat` as nested tuples of Python floats: for the control loop's scalar code,
-    where building a 3x3 array costs more than the arithmetic."""
-    w, x, y, z = q.tolist()
-    return (
-        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
-    )
-
-
 def rotmat_to_quat(m: Array) -> Array:
     """Unit quaternion (scalar first, canonical) of a rotation matrix (Shepperd's method)."""
     tr = m[0, 0] + m[1, 1] + m[2, 2]
@@ -71,19 +60,6 @@ def rotmat_to_quat(m: Array) -> Array:
         s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
         q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
     return quat_canonical(quat_normalize(np.array(q)))
-
-
-def world_to_body(q: Array, v_world: Array) -> Array:
-    """``R(q)^T @ v``: a world vector in body coordinates (plain floats: called every tick)."""
-    w, x, y, z = (float(c) for c in q)
-    vx, vy, vz = float(v_world[0]), float(v_world[1]), float(v_world[2])
-    return np.array(
-        [
-            (1 - 2 * (y * y + z * z)) * vx + 2 * (x * y + w * z) * vy + 2 * (x * z - w * y) * vz,
-            2 * (x * y - w * z) * vx + (1 - 2 * (x * x + z * z)) * vy + 2 * (y * z + w * x) * vz,
-            2 * (x * z + w * y) * vx + 2 * (y * z - w * x) * vy + (1 - 2 * (x * x + y * y)) * vz,
-        ]
-    )
 
 
 def body_to_world_batch(q: np.ndarray, v: np.ndarray) -> np.ndarray:

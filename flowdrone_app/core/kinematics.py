@@ -35,6 +35,18 @@ class Kinematics:
     rate_enu_rad_s: np.ndarray  # the body's angular velocity in the world frame
     quat_norm: float  # the state's quaternion norm before any normalization
 
+    def to_body(self, v: tuple[float, float, float]) -> np.ndarray:
+        """``R^T v``: a world vector (ENU) in the body frame (FLU)."""
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.rot_rows
+        vx, vy, vz = v
+        return np.array(
+            (
+                r00 * vx + r10 * vy + r20 * vz,
+                r01 * vx + r11 * vy + r21 * vz,
+                r02 * vx + r12 * vy + r22 * vz,
+            )
+        )
+
     @classmethod
     def of(cls, quat_enu_flu: np.ndarray, rate_flu_rad_s: np.ndarray) -> Kinematics:
         q = np.asarray(quat_enu_flu, dtype=float)

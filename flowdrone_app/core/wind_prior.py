@@ -44,7 +44,6 @@ def drag_feedforward(
 class PriorOutput:
     acc_ff_enu_m_s2: np.ndarray  # add to PX4's acceleration setpoint
     hover_thrust_norm: float  # for PX4's updateHoverThrust
-    feedforward_enu_m_s2: np.ndarray  # the drag model's part (zeros without a usable wind)
 
 
 class WindModelPrior:
@@ -74,6 +73,4 @@ class WindModelPrior:
             else drag_feedforward(state, wind_enu_m_s, self.drag, self.mass_kg, self.rotor_speed_sum_rad_s)
         )
         self._last_ff = (float(ff[0]), float(ff[1]), float(ff[2]))
-        return PriorOutput(
-            ff + self.observer.feedforward(), self.observer.hover_thrust_norm(nominal_hover), ff
-        )
+        return PriorOutput(ff + self.observer.feedforward(), self.observer.hover_thrust_norm(nominal_hover))

@@ -269,18 +269,10 @@ class WindEstimator:
             return self.invalid(state, "the sensor model gave a non-finite wind; filter restarted")
         self.history.push(filtered)
         self._last_valid_t = float(block.t_s[-1])
-        dx, dy, dz = fx - vx, fy - vy, fz - vz  # air relative to the vehicle, world; to body: R^T
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
         return WindEstimate(
             t_s=state.t_s,
             wind_enu_m_s=filtered,
-            air_rel_flu_m_s=np.array(
-                [
-                    r00 * dx + r10 * dy + r20 * dz,
-                    r01 * dx + r11 * dy + r21 * dz,
-                    r02 * dx + r12 * dy + r22 * dz,
-                ]
-            ),
+            air_rel_flu_m_s=state.kinematics.to_body((fx - vx, fy - vy, fz - vz)),  # the air, relative
             valid=True,
             source=source,
             raw_wind_enu_m_s=np.array(raw),
