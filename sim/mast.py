@@ -14,6 +14,10 @@ Driven by the air velocity relative to the sensor in the body frame (wind minus 
 velocity, rotated into the body), so in flight it senses the vehicle's own motion as well as the wind.
 A MAST unit is a physical object: ``SyntheticMast.unit(serial)`` always gives the same constants for
 the same serial; the noise comes from the generator passed in.
+
+Where the simulator's C kernel is built (``sim.sim_kernel``), :meth:`SyntheticMast.sample` runs in it:
+the same arithmetic with libm's transcendental functions instead of numpy's, the same draws from the
+generator in the same order; numpy stays the reference (tests/test_sim_kernel.py holds the two together).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim import sim_kernel
 from flowdrone_app.sensing.mast_model import (
     N_ELEMENTS,
     NOMINAL_AZIMUTHS_RAD,
@@ -66,7 +71,9 @@ class SyntheticMast:
         noise: MastNoise | None = None,
         sample_rate_hz: float = SAMPLE_RATE_HZ,
         bandwidth_hz: float = BANDWIDTH_HZ,
+        kernel: bool = True,
     ) -> None:
+        """``kernel`` False: numpy even where the C kernel is built (the reference)."""
         self.params = params
         self.noise = noise or MastNoise()
         self.sample_rate_hz = sample_rate_hz
@@ -77,6 +84,24 @@ class SyntheticMast:
         self._drift = rng.normal(0.0, n.drift_v, N_ELEMENTS) if n.drift_v > 0 else np.zeros(N_ELEMENTS)
         self._drift_a = math.exp(-1.0 / (sample_rate_hz * n.drift_time_s))
         self._lsb_v = 2 * ADC_RANGE_V / 2**ADC_BITS
+        self._kernel = sim_kernel.module() if kernel and len(self._taps) == 3 else None
+        self._consts = np.ascontiguousarray(
+            [
+                params.azimuth_rad,
+                params.king_a_v2,
+                params.king_b,
+                params.king_n,
+                params.yaw_k,
+                params.pitch_h,
+                params.lee_factor,
+            ],
+            dtype=float,
+        )
+
+    @property
+    def kernel(self) -> str:
+        """Which implementation samples: "c" (the compiled kernel) or "numpy"."""
+        return "c" if self._kernel is not None else "numpy"
 
     @staticmethod
     def unit_params(serial: int = 1) -> MastParams:
@@ -94,11 +119,15 @@ class SyntheticMast:
         )
 
     @classmethod
-    def unit(cls, rng: np.random.Generator, serial: int = 1, noise: MastNoise | None = None) -> SyntheticMast:
-        return cls(cls.unit_params(serial), rng, noise)
+    def unit(
+        cls, rng: np.random.Generator, serial: int = 1, noise: MastNoise | None = None, kernel: bool = True
+    ) -> SyntheticMast:
+        return cls(cls.unit_params(serial), rng, noise, kernel=kernel)
 
     def sample(self, air_rel_flu_m_s: np.ndarray) -> np.ndarray:
         """Voltages (n, 5) for consecutive 1 kHz samples of the relative air velocity (n, 3), body FLU."""
+        if self._kernel is not None:
+            return self._sample_kernel(np.ascontiguousarray(np.atleast_2d(air_rel_flu_m_s), dtype=float))
         speed, angle, vertical = air_to_speed_angle(air_rel_flu_m_s)
         static = element_volts(self.params, speed, angle, vertical)
         return self._measure(static)
@@ -107,6 +136,34 @@ class SyntheticMast:
         """``n`` samples at a steady tunnel condition (flow toward ``angle_rad`` in the MAST frame)."""
         static = element_volts(self.params, np.full(n, speed_m_s), np.full(n, angle_rad))
         return self._measure(static)
+
+    def _sample_kernel(self, air: np.ndarray) -> np.ndarray:
+        """:meth:`sample` in the C kernel: static response, filter, drift, noise and ADC in one pass."""
+        n = len(air)
+        if n == 0:  # nothing sampled: the filter's history waits for the first real sample
+            return np.zeros((0, N_ELEMENTS))
+        drift = self._advance_drift(n)
+        noise = self._rng.normal(0.0, self.noise.noise_v, (n, N_ELEMENTS))
+        seed = self._history is None
+        if self._history is None:
+            self._history = np.empty((len(self._taps) - 1, N_ELEMENTS))
+        out = np.empty((n, N_ELEMENTS))
+        self._kernel.mast_volts(  # type: ignore[union-attr]
+            out, air, self._consts, self._taps, self._history, drift, noise, self._lsb_v, ADC_RANGE_V, seed
+        )
+        return out
+
+    def _advance_drift(self, n: int) -> np.ndarray:
+        """The channels' offsets for a block of ``n`` samples (the Ornstein-Uhlenbeck drift, advanced once
+        per block: its time constant, 60 s, is so much longer than a block, 25 ms, that holding it within
+        the block changes nothing)."""
+        nz = self.noise
+        if nz.drift_v > 0:
+            an = self._drift_a**n
+            self._drift = an * self._drift + self._rng.normal(
+                0.0, nz.drift_v * math.sqrt(1 - an * an), N_ELEMENTS
+            )
+        return self._drift
 
     def _measure(self, static: np.ndarray) -> np.ndarray:
         if len(static) == 0:  # nothing sampled: the filter's history waits for the first real sample
@@ -119,16 +176,8 @@ class SyntheticMast:
         filtered = self._taps[0] * ext[k : k + n]
         for j in range(1, k + 1):
             filtered += self._taps[j] * ext[k - j : k - j + n]
-        nz = self.noise
-        if nz.drift_v > 0:
-            # OU drift of each channel's offset, advanced once per block: its time constant (60 s) is
-            # so much longer than a block (25 ms) that holding it within the block changes nothing.
-            an = self._drift_a**n
-            self._drift = an * self._drift + self._rng.normal(
-                0.0, nz.drift_v * math.sqrt(1 - an * an), N_ELEMENTS
-            )
-        drift = self._drift
-        v = filtered + drift + self._rng.normal(0.0, nz.noise_v, filtered.shape)
+        drift = self._advance_drift(n)
+        v = filtered + drift + self._rng.normal(0.0, self.noise.noise_v, filtered.shape)
         np.divide(v, self._lsb_v, out=v)
         np.round(v, out=v)
         np.multiply(v, self._lsb_v, out=v)

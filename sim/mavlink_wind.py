@@ -32,6 +32,11 @@ class KeyedWind:
             return np.zeros(3)
         return self.profile.velocity_enu_m_s(t_s - self.key_s)
 
+    def velocity_xyz(self, t_s: float) -> tuple[float, float, float]:
+        if self.key_s is None or t_s < self.key_s:
+            return (0.0, 0.0, 0.0)
+        return self.profile.velocity_xyz(t_s - self.key_s)
+
     def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
         t = np.asarray(t_s, dtype=float)
         out = np.zeros((len(t), 3))

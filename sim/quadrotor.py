@@ -6,6 +6,9 @@ motor response with saturation, rotor thrusts and drag torques, Craig et al. dra
 air velocity, apply all as one world-frame force and torque, step.
 
 Synchronous and deterministic; the async backend (``sim.backend``) and the Gymnasium env drive it.
+Where the simulator's C kernel is built (``sim.sim_kernel``) it runs each step's arithmetic, bit for bit
+the Python loop's (which stays the reference, and runs where it is not built); pybullet's calls are the
+same either way.
 """
 
 from __future__ import annotations
@@ -16,7 +19,16 @@ import numpy as np
 from flowdrone_app.core.types import VehicleState
 from sim.aero import DragModel
 from sim.airframe import QuadrotorParams
-from sim.px4_onboard import MOTOR_POSITIONS_FRD_UNIT, MOTOR_SPIN_CCW, OnboardCommand, Px4Onboard, RateGains
+from sim import sim_kernel
+from sim.px4_onboard import (
+    _I_FACTOR_SCALE,
+    _NO_SATURATION,
+    MOTOR_POSITIONS_FRD_UNIT,
+    MOTOR_SPIN_CCW,
+    OnboardCommand,
+    Px4Onboard,
+    RateGains,
+)
 from sim.wind import NoWind, WindProfile
 
 GRAVITY_M_S2 = 9.80665
@@ -54,7 +66,9 @@ class QuadrotorSim:
         physics_rate_hz: float = 240.0,
         drag: DragModel | None = None,
         wind: WindProfile | None = None,
+        kernel: bool = True,
     ) -> None:
+        """``kernel`` False: the Python step even where the C kernel is built (the reference)."""
         self.params = params
         self.dt_s = 1.0 / physics_rate_hz
         self.drag = drag
@@ -86,7 +100,15 @@ class QuadrotorSim:
         self.omega_rad_s = np.zeros(4)
         self.command = OnboardCommand((0.0, 0.0, 0.0), 0.0)
         self._closed = False
+        self._kernel_module = sim_kernel.module() if kernel else None
+        self._kernel: object | None = None
+        self._kernel_key: tuple[object, ...] = ()
         self.reset()
+
+    @property
+    def kernel(self) -> str:
+        """Which step runs: "c" (the compiled kernel) or "python"."""
+        return "c" if self._kernel_module is not None else "python"
 
     # --- lifecycle ---------------------------------------------------------------------------
     def disable_collisions(self) -> None:
@@ -145,11 +167,87 @@ class QuadrotorSim:
         self.command = cmd
 
     def step(self, n_steps: int = 1) -> None:
-        """Advance ``n_steps`` physics steps under the latched command.
+        """Advance ``n_steps`` physics steps under the latched command."""
+        if self._kernel_module is not None:
+            self._step_kernel(n_steps)
+        else:
+            self._step_python(n_steps)
 
-        Plain floats on purpose: this runs at 240 Hz and numpy's per-call cost on 3-vectors would
-        dominate (see docs/BENCHMARKS.md).
-        """
+    def _onboard_kernel(self) -> object:
+        """The C kernel's onboard object for the current gains and drag (the Gymnasium env changes the
+        drag between episodes: a new one is made then)."""
+        rc = self.onboard.rate_controller
+        key = (rc.gains, rc.dterm_cutoff_hz, self.drag)
+        if self._kernel is None or key != self._kernel_key:
+            pr, g = self.params, rc.gains
+            pos = self._rotor_pos_flu.tolist()
+            drag = None if self.drag is None else (self.drag.bluff_coeff_kg_m, self.drag.induced_coeff_kg_rad)
+            self._kernel = self._kernel_module.Onboard(  # type: ignore[union-attr]
+                g.p,
+                g.i,
+                g.d,
+                g.int_lim,
+                rc.dterm_cutoff_hz,
+                _I_FACTOR_SCALE,
+                pr.thrust_coeff_n_s2,
+                pr.torque_coeff_nm_s2,
+                pr.max_omega_rad_s,
+                pr.min_omega_rad_s,
+                self._motor_alpha,
+                [r[0] for r in pos],
+                [r[1] for r in pos],
+                self._rotor_yaw_sign_flu.tolist(),
+                drag,
+            )
+            self._kernel_key = key
+        return self._kernel
+
+    def _step_kernel(self, n_steps: int) -> None:
+        """:meth:`_step_python`'s loop with its arithmetic in C: the onboard objects' state goes in
+        before the steps and comes back after, so both paths leave the same state behind."""
+        k = self._onboard_kernel()
+        rc, onboard, cmd = self.onboard.rate_controller, self.onboard, self.command
+        k.load(  # type: ignore[attr-defined]
+            rc.integral,
+            rc._rate_prev,
+            rc._rate_dot,
+            rc.saturation_positive,
+            rc.saturation_negative,
+            onboard.unallocated_torque,
+            self.omega_rad_s.tolist(),
+            cmd.rate_frd_rad_s,
+            cmd.thrust_norm,
+            self.dt_s,
+        )
+        kstep = k.step  # type: ignore[attr-defined]
+        cid, body, dt = self._client, self._body, self.dt_s
+        wind_at = self.wind.velocity_xyz if self.drag is not None else None
+        get_pose, get_velocity = p.getBasePositionAndOrientation, p.getBaseVelocity
+        apply_force, apply_torque, step = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
+        world = p.WORLD_FRAME
+        t_s = self.t_s
+        for _ in range(n_steps):
+            pos, orn = get_pose(body, cid)
+            vel, ang = get_velocity(body, cid)
+            force_w, torque_w = kstep(orn, vel, ang, None if wind_at is None else wind_at(t_s))
+            apply_force(body, -1, force_w, pos, world, cid)
+            apply_torque(body, -1, torque_w, world, cid)
+            step(cid)
+            t_s += dt
+            self.t_s = t_s
+        integral, prev, rate_dot, sat_pos, sat_neg, unallocated, omega = k.save()  # type: ignore[attr-defined]
+        rc.integral = list(integral)
+        rc._rate_prev = prev
+        rc._rate_dot = list(rate_dot)
+        none = not (any(sat_pos) or any(sat_neg))
+        rc.saturation_positive = _NO_SATURATION if none else sat_pos
+        rc.saturation_negative = _NO_SATURATION if none else sat_neg
+        onboard.unallocated_torque = unallocated
+        self.omega_rad_s = np.array(omega)
+
+    def _step_python(self, n_steps: int) -> None:
+        """The reference step, on plain floats: this runs at 240 Hz and numpy's per-call cost on
+        3-vectors would dominate (see docs/BENCHMARKS.md)."""
         cid = self._client
         body = self._body
         pr = self.params
@@ -182,7 +280,7 @@ class QuadrotorSim:
             tz = (s1 * t1 + s2 * t2 + s3 * t3 + s4 * t4) * (km / kf)
             fx, fy, fz = 0.0, 0.0, t1 + t2 + t3 + t4
             if drag is not None:
-                wx_, wy_, wz_ = self.wind.velocity_enu_m_s(self.t_s).tolist()  # floats, not np.float64
+                wx_, wy_, wz_ = self.wind.velocity_xyz(self.t_s)
                 ax, ay, az = wx_ - vel[0], wy_ - vel[1], wz_ - vel[2]
                 bx = r00 * ax + r10 * ay + r20 * az
                 by = r01 * ax + r11 * ay + r21 * az

@@ -165,6 +165,10 @@ class TunnelFlow:
     def velocity_enu_m_s(self, t_s: float) -> np.ndarray:
         return self.velocities_enu_m_s(np.array([t_s]))[0]
 
+    def velocity_xyz(self, t_s: float) -> tuple[float, float, float]:
+        x, y, z = self.velocity_enu_m_s(t_s).tolist()
+        return (x, y, z)
+
     def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
         out = np.zeros((len(t_s), 3))
         out[:, 0] = self.speeds_m_s(t_s)

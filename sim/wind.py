@@ -22,6 +22,9 @@ from flowdrone_app.core.batch import Mask, as_mask
 class WindProfile(Protocol):
     def velocity_enu_m_s(self, t_s: float) -> np.ndarray: ...
 
+    def velocity_xyz(self, t_s: float) -> tuple[float, float, float]:
+        """:meth:`velocity_enu_m_s` as three floats (the physics step asks 240 times a second)."""
+
     def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
         """The wind (n, 3) at each of the times ``t_s`` (n,), vectorized."""
 
@@ -37,6 +40,9 @@ class NoWind:
     def velocity_enu_m_s(self, t_s: float) -> np.ndarray:
         return np.zeros(3)
 
+    def velocity_xyz(self, t_s: float) -> tuple[float, float, float]:
+        return (0.0, 0.0, 0.0)
+
     def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
         return np.zeros((len(t_s), 3))
 
@@ -47,6 +53,10 @@ class ConstantWind:
 
     def velocity_enu_m_s(self, t_s: float) -> np.ndarray:
         return np.array(self.wind_enu_m_s, dtype=float)
+
+    def velocity_xyz(self, t_s: float) -> tuple[float, float, float]:
+        w = self.wind_enu_m_s
+        return (float(w[0]), float(w[1]), float(w[2]))
 
     def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
         return np.tile(np.array(self.wind_enu_m_s, dtype=float), (len(t_s), 1))
@@ -146,10 +156,13 @@ class StepGust:
         return max(speed, 0.0)
 
     def velocity_enu_m_s(self, t_s: float) -> np.ndarray:
+        return np.array(self.velocity_xyz(t_s))
+
+    def velocity_xyz(self, t_s: float) -> tuple[float, float, float]:
         speed = self.speed_m_s(t_s)
         if self.turbulence is not None and self.top_m_s > 0.0:
             speed = max(speed + self.turbulence.at(t_s) * speed / self.top_m_s, 0.0)
-        return np.array((self._unit[0] * speed, self._unit[1] * speed, 0.0))
+        return (self._unit[0] * speed, self._unit[1] * speed, 0.0)
 
     def speeds_m_s(self, t_s: np.ndarray) -> np.ndarray:
         """Mean speed at each time, vectorized (same as :meth:`speed_m_s`). Times that all lie within

@@ -1,0 +1,572 @@
+/* The simulator's compiled kernels: the 240 Hz onboard step and the synthetic MAST's 1 kHz block.
+ *
+ * Two twins, each beside its Python original and held to it by tests:
+ *
+ *   Onboard      one physics step's arithmetic of sim/quadrotor.py (QuadrotorSim.step): body rates
+ *                from pybullet's state, PX4's rate controller and control allocation (sim/px4_onboard.py:
+ *                RateController.step, allocate, saturation_flags), the first-order motors, the rotor
+ *                forces and torques, Craig et al.'s drag (flowdrone_app/core/aero.py), rotated into the
+ *                world. The same IEEE double operations in the same order as the Python, no fused
+ *                multiply-add (setup.py builds it with -ffp-contract=off): the results are the Python's,
+ *                bit for bit (tests/test_sim_kernel.py). pybullet's own calls stay in Python.
+ *   relative_air and mast_volts
+ *                SimDaq.read_new's relative air at the MAST and SyntheticMast.sample's static response,
+ *                dynamics, noise, drift and ADC (sim/mast.py, flowdrone_app/sensing/mast_model.py). These
+ *                use libm's tanh, atan2 and pow, which differ from numpy's own vectorized ones in the last
+ *                bits (on AVX-512 machines numpy uses SVML), so they agree with numpy to ~1e-15 relative,
+ *                not bit for bit; after the 12-bit ADC a sample differs by one count where a value lies
+ *                on a count boundary (tests/test_sim_kernel.py bounds both).
+ *
+ * Arrays are taken through the buffer protocol (float64, C-contiguous); no numpy headers are needed.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <float.h>
+#include <math.h>
+#include <string.h>
+
+/* ---------------------------------------------------------------------------------------------- */
+/* Onboard: PX4's rate loop and allocation, the motors, rotor forces and drag for one physics step. */
+
+typedef struct {
+    PyObject_HEAD
+    /* rate controller (RateGains, RateController) */
+    double kp[3], ki[3], kd[3], int_lim[3];
+    double dterm_cutoff_hz, i_factor_scale;
+    /* motors and rotors (QuadrotorParams) */
+    double kf, km, w_max, w_min, motor_alpha;
+    double rot_x[4], rot_y[4], yaw_sign[4];
+    /* drag (DragModel); has_drag 0: none */
+    int has_drag;
+    double bluff, induced;
+    /* state: the rate controller's, the allocator's flags, the motors' speeds */
+    double integral[3];
+    int has_prev;
+    double rate_prev[3];
+    double rate_dot[3];
+    int sat_pos[3], sat_neg[3];
+    double unallocated[3];
+    double omega[4];
+    /* the latched setpoint and the step */
+    double cmd_rate[3], cmd_thrust, dt;
+} Onboard;
+
+static double MIX; /* 1.0 / math.sqrt(2.0), set at import */
+static double ROLL[4], PITCH[4]; /* the normalized mix's columns (sim/px4_onboard.py _ROLL, _PITCH) */
+static const double TORQUE_ACHIEVED_NORM_SQ = 1e-6;
+
+static double clamp(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+/* Python's min(u) and max(u) over four floats (NaN behaves as the builtins do) */
+static double min4(const double *u) {
+    double m = u[0];
+    for (int i = 1; i < 4; i++)
+        if (u[i] < m) m = u[i];
+    return m;
+}
+static double max4(const double *u) {
+    double m = u[0];
+    for (int i = 1; i < 4; i++)
+        if (u[i] > m) m = u[i];
+    return m;
+}
+
+static double desaturation_gain(const double *u, const double *d, double u_max) {
+    double k_min = 0.0, k_max = 0.0, k;
+    for (int i = 0; i < 4; i++) {
+        if (u[i] < 0.0)
+            k = (0.0 - u[i]) / d[i];
+        else if (u[i] > u_max)
+            k = (u_max - u[i]) / d[i];
+        else
+            continue;
+        if (k < k_min) k_min = k;
+        if (k > k_max) k_max = k;
+    }
+    return k_min + k_max;
+}
+
+static void desaturate(double *u, const double *d, double u_max, int increase_only) {
+    if (min4(u) >= 0.0 && max4(u) <= u_max) return;
+    double gain = desaturation_gain(u, d, u_max);
+    if (increase_only && gain < 0.0) return;
+    for (int i = 0; i < 4; i++) u[i] = u[i] + gain * d[i];
+    gain = 0.5 * desaturation_gain(u, d, u_max);
+    for (int i = 0; i < 4; i++) u[i] = u[i] + gain * d[i];
+}
+
+static int in01(const double *u) {
+    return 0.0 <= u[0] && u[0] <= 1.0 && 0.0 <= u[1] && u[1] <= 1.0 && 0.0 <= u[2] && u[2] <= 1.0 &&
+           0.0 <= u[3] && u[3] <= 1.0;
+}
+
+/* sim/px4_onboard.py allocate(): returns 1 on the unsaturated fast path (unallocated exactly 0) */
+static int allocate(const double *torque, double thrust, double *u, double *unallocated) {
+    static const double YAW[4] = {1.0, 1.0, -1.0, -1.0};
+    static const double THRUST_Z[4] = {-1.0, -1.0, -1.0, -1.0};
+    const double yaw_max = 1.0 + (1.0 - 0.0) * 0.15;
+    double roll = torque[0], pitch = torque[1], yaw = torque[2];
+    double r = MIX * roll, p = MIX * pitch;
+    u[0] = thrust - r + p;
+    u[1] = thrust + r - p;
+    u[2] = thrust + r + p;
+    u[3] = thrust - r - p;
+    if (in01(u)) {
+        u[0] = u[0] + yaw;
+        u[1] = u[1] + yaw;
+        u[2] = u[2] - yaw;
+        u[3] = u[3] - yaw;
+        if (in01(u)) {
+            unallocated[0] = unallocated[1] = unallocated[2] = 0.0;
+            return 1;
+        }
+    } else {
+        desaturate(u, THRUST_Z, 1.0, 1);
+        desaturate(u, ROLL, 1.0, 0);
+        desaturate(u, PITCH, 1.0, 0);
+        u[0] = u[0] + yaw;
+        u[1] = u[1] + yaw;
+        u[2] = u[2] - yaw;
+        u[3] = u[3] - yaw;
+    }
+    desaturate(u, YAW, yaw_max, 0);
+    desaturate(u, THRUST_Z, 1.0, 1);
+    for (int i = 0; i < 4; i++) u[i] = clamp(u[i], 0.0, 1.0);
+    double s12 = u[0] + u[1], d12 = u[0] - u[1], s34 = u[2] + u[3], d34 = u[2] - u[3];
+    unallocated[0] = roll - (d34 - d12) * (0.5 * MIX);
+    unallocated[1] = pitch - (d12 + d34) * (0.5 * MIX);
+    unallocated[2] = yaw - (s12 - s34) * 0.25;
+    return 0;
+}
+
+/* sim/px4_onboard.py RateController.step (saturated=False) */
+static void rate_step(Onboard *k, const double *rate, double *t) {
+    double dt = k->dt;
+    double *rd = k->rate_dot;
+    if (k->has_prev) {
+        double alpha = dt / (dt + 1.0 / (2.0 * M_PI * k->dterm_cutoff_hz));
+        for (int a = 0; a < 3; a++) rd[a] += alpha * ((rate[a] - k->rate_prev[a]) / dt - rd[a]);
+    }
+    k->has_prev = 1;
+    double e[3];
+    for (int a = 0; a < 3; a++) {
+        k->rate_prev[a] = rate[a];
+        e[a] = k->cmd_rate[a] - rate[a];
+    }
+    for (int a = 0; a < 3; a++) t[a] = k->kp[a] * e[a] + k->integral[a] - k->kd[a] * rd[a];
+    double check = t[0] + t[1] + t[2];
+    if (check - check != 0.0)
+        for (int a = 0; a < 3; a++)
+            if (!isfinite(t[a])) t[a] = 0.0;
+    for (int a = 0; a < 3; a++) {
+        double err = e[a];
+        if ((k->sat_pos[a] && err > 0.0) || (k->sat_neg[a] && err < 0.0)) err = 0.0;
+        double x = err / k->i_factor_scale;
+        double i_factor = 1.0 - x * x;
+        if (i_factor < 0.0) i_factor = 0.0;
+        double v = k->integral[a] + i_factor * k->ki[a] * err * dt;
+        if (v - v == 0.0) {
+            double la = k->int_lim[a];
+            k->integral[a] = v < -la ? -la : (v > la ? la : v);
+        }
+    }
+}
+
+/* One physics step: orn (x, y, z, w), vel and ang (world) as pybullet gives them, the wind (world)
+ * or NULL; writes the world force and torque. */
+static void onboard_step(Onboard *k, const double *q, const double *vel, const double *ang,
+                         const double *wind, double *force_w, double *torque_w) {
+    /* pybullet.getMatrixFromQuaternion (btMatrix3x3::setRotation), operation for operation */
+    double x = q[0], y = q[1], z = q[2], w = q[3];
+    double d = x * x + y * y + z * z + w * w;
+    double s = 2.0 / d;
+    double xs = x * s, ys = y * s, zs = z * s;
+    double wx = w * xs, wy = w * ys, wz = w * zs;
+    double xx = x * xs, xy = x * ys, xz = x * zs;
+    double yy = y * ys, yz = y * zs, zz = z * zs;
+    double r00 = 1.0 - (yy + zz), r01 = xy - wz, r02 = xz + wy;
+    double r10 = xy + wz, r11 = 1.0 - (xx + zz), r12 = yz - wx;
+    double r20 = xz - wy, r21 = yz + wx, r22 = 1.0 - (xx + yy);
+    /* body rates FLU = R^T w_world, then FRD for the autopilot */
+    double bx = r00 * ang[0] + r10 * ang[1] + r20 * ang[2];
+    double by = r01 * ang[0] + r11 * ang[1] + r21 * ang[2];
+    double bz = r02 * ang[0] + r12 * ang[1] + r22 * ang[2];
+    double rate_frd[3] = {bx, -by, -bz};
+    double torque[3], u[4];
+    rate_step(k, rate_frd, torque);
+    int fast = allocate(torque, clamp(k->cmd_thrust, 0.0, 1.0), u, k->unallocated);
+    if (fast) {
+        for (int a = 0; a < 3; a++) k->sat_pos[a] = k->sat_neg[a] = 0;
+    } else {
+        double ux = k->unallocated[0], uy = k->unallocated[1], uz = k->unallocated[2];
+        int achieved = ux * ux + uy * uy + uz * uz < TORQUE_ACHIEVED_NORM_SQ;
+        for (int a = 0; a < 3; a++) {
+            k->sat_pos[a] = !achieved && k->unallocated[a] > (double)FLT_EPSILON;
+            k->sat_neg[a] = !achieved && k->unallocated[a] < -(double)FLT_EPSILON;
+        }
+    }
+    /* motors: Python's min(max(w_max * sqrt(u), w_min), w_max), first order */
+    double *o = k->omega, t[4];
+    for (int i = 0; i < 4; i++) {
+        double target = k->w_max * sqrt(u[i]);
+        if (k->w_min > target) target = k->w_min;
+        if (k->w_max < target) target = k->w_max;
+        o[i] += k->motor_alpha * (target - o[i]);
+    }
+    for (int i = 0; i < 4; i++) t[i] = k->kf * o[i] * o[i];
+    double tx = k->rot_y[0] * t[0] + k->rot_y[1] * t[1] + k->rot_y[2] * t[2] + k->rot_y[3] * t[3];
+    double ty = -(k->rot_x[0] * t[0] + k->rot_x[1] * t[1] + k->rot_x[2] * t[2] + k->rot_x[3] * t[3]);
+    double tz = (k->yaw_sign[0] * t[0] + k->yaw_sign[1] * t[1] + k->yaw_sign[2] * t[2] +
+                 k->yaw_sign[3] * t[3]) *
+                (k->km / k->kf);
+    double fx = 0.0, fy = 0.0, fz = t[0] + t[1] + t[2] + t[3];
+    if (wind != NULL) {
+        double ax = wind[0] - vel[0], ay = wind[1] - vel[1], az = wind[2] - vel[2];
+        double vx = r00 * ax + r10 * ay + r20 * az;
+        double vy = r01 * ax + r11 * ay + r21 * az;
+        double vz = r02 * ax + r12 * ay + r22 * az;
+        double k_bluff = k->bluff * sqrt(vx * vx + vy * vy + vz * vz);
+        double k_ind = k->induced * (o[0] + o[1] + o[2] + o[3]);
+        fx = fx + (k_bluff + k_ind) * vx;
+        fy = fy + (k_bluff + k_ind) * vy;
+        fz = fz + k_bluff * vz;
+    }
+    force_w[0] = r00 * fx + r01 * fy + r02 * fz;
+    force_w[1] = r10 * fx + r11 * fy + r12 * fz;
+    force_w[2] = r20 * fx + r21 * fy + r22 * fz;
+    torque_w[0] = r00 * tx + r01 * ty + r02 * tz;
+    torque_w[1] = r10 * tx + r11 * ty + r12 * tz;
+    torque_w[2] = r20 * tx + r21 * ty + r22 * tz;
+}
+
+/* n floats from a sequence (tuple or list) */
+static int read_floats(PyObject *seq, double *out, Py_ssize_t n, const char *name) {
+    PyObject *fast = PySequence_Fast(seq, name);
+    if (fast == NULL) return -1;
+    if (PySequence_Fast_GET_SIZE(fast) != n) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %zd values, got %zd", name, n,
+                     PySequence_Fast_GET_SIZE(fast));
+        Py_DECREF(fast);
+        return -1;
+    }
+    PyObject **items = PySequence_Fast_ITEMS(fast);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        out[i] = PyFloat_AsDouble(items[i]);
+        if (out[i] == -1.0 && PyErr_Occurred()) {
+            Py_DECREF(fast);
+            return -1;
+        }
+    }
+    Py_DECREF(fast);
+    return 0;
+}
+
+static int read_flags(PyObject *seq, int *out, const char *name) {
+    PyObject *fast = PySequence_Fast(seq, name);
+    if (fast == NULL) return -1;
+    if (PySequence_Fast_GET_SIZE(fast) != 3) {
+        PyErr_Format(PyExc_ValueError, "%s: expected 3 flags", name);
+        Py_DECREF(fast);
+        return -1;
+    }
+    for (int i = 0; i < 3; i++) {
+        int v = PyObject_IsTrue(PySequence_Fast_GET_ITEM(fast, i));
+        if (v < 0) {
+            Py_DECREF(fast);
+            return -1;
+        }
+        out[i] = v;
+    }
+    Py_DECREF(fast);
+    return 0;
+}
+
+static PyObject *tuple3(const double *v) {
+    return Py_BuildValue("(ddd)", v[0], v[1], v[2]);
+}
+
+static PyObject *flags3(const int *v) {
+    return Py_BuildValue("(OOO)", v[0] ? Py_True : Py_False, v[1] ? Py_True : Py_False,
+                         v[2] ? Py_True : Py_False);
+}
+
+/* Onboard(p, i, d, int_lim, dterm_cutoff_hz, i_factor_scale, kf, km, w_max, w_min, motor_alpha,
+ *         rotor_x, rotor_y, yaw_sign, drag) with drag None or (bluff, induced) */
+static int Onboard_init(Onboard *self, PyObject *args, PyObject *kwds) {
+    PyObject *p, *i, *d, *lim, *rx, *ry, *ys, *drag;
+    if (!PyArg_ParseTuple(args, "OOOOdddddddOOOO", &p, &i, &d, &lim, &self->dterm_cutoff_hz,
+                          &self->i_factor_scale, &self->kf, &self->km, &self->w_max, &self->w_min,
+                          &self->motor_alpha, &rx, &ry, &ys, &drag))
+        return -1;
+    if (read_floats(p, self->kp, 3, "p") || read_floats(i, self->ki, 3, "i") ||
+        read_floats(d, self->kd, 3, "d") || read_floats(lim, self->int_lim, 3, "int_lim") ||
+        read_floats(rx, self->rot_x, 4, "rotor_x") || read_floats(ry, self->rot_y, 4, "rotor_y") ||
+        read_floats(ys, self->yaw_sign, 4, "yaw_sign"))
+        return -1;
+    if (drag == Py_None) {
+        self->has_drag = 0;
+        self->bluff = self->induced = 0.0;
+    } else {
+        double dv[2];
+        if (read_floats(drag, dv, 2, "drag")) return -1;
+        self->has_drag = 1;
+        self->bluff = dv[0];
+        self->induced = dv[1];
+    }
+    self->dt = 0.0;
+    return 0;
+}
+
+/* load(integral, rate_prev or None, rate_dot, saturation_positive, saturation_negative, unallocated,
+ *      omega, command_rate_frd, command_thrust_norm, dt_s): the Python objects' state, before steps */
+static PyObject *Onboard_load(Onboard *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "load() takes 10 arguments");
+        return NULL;
+    }
+    if (read_floats(args[0], self->integral, 3, "integral")) return NULL;
+    if (args[1] == Py_None) {
+        self->has_prev = 0;
+    } else {
+        if (read_floats(args[1], self->rate_prev, 3, "rate_prev")) return NULL;
+        self->has_prev = 1;
+    }
+    if (read_floats(args[2], self->rate_dot, 3, "rate_dot") ||
+        read_flags(args[3], self->sat_pos, "saturation_positive") ||
+        read_flags(args[4], self->sat_neg, "saturation_negative") ||
+        read_floats(args[5], self->unallocated, 3, "unallocated") ||
+        read_floats(args[6], self->omega, 4, "omega") ||
+        read_floats(args[7], self->cmd_rate, 3, "command_rate"))
+        return NULL;
+    self->cmd_thrust = PyFloat_AsDouble(args[8]);
+    if (self->cmd_thrust == -1.0 && PyErr_Occurred()) return NULL;
+    self->dt = PyFloat_AsDouble(args[9]);
+    if (self->dt == -1.0 && PyErr_Occurred()) return NULL;
+    if (!(self->dt > 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "dt_s must be > 0");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
+/* save() -> (integral, rate_prev or None, rate_dot, saturation_positive, saturation_negative,
+ *            unallocated, omega) */
+static PyObject *Onboard_save(Onboard *self, PyObject *unused) {
+    PyObject *prev;
+    if (self->has_prev) {
+        prev = tuple3(self->rate_prev);
+    } else {
+        prev = Py_None;
+        Py_INCREF(prev);
+    }
+    PyObject *out = Py_BuildValue("(NNNNNN(dddd))", tuple3(self->integral), prev, tuple3(self->rate_dot),
+                                  flags3(self->sat_pos), flags3(self->sat_neg), tuple3(self->unallocated),
+                                  self->omega[0], self->omega[1], self->omega[2], self->omega[3]);
+    return out;
+}
+
+/* step(orn, vel, ang, wind or None) -> (force_world, torque_world) */
+static PyObject *Onboard_step(Onboard *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "step() takes 4 arguments: orn, vel, ang, wind");
+        return NULL;
+    }
+    if (!(self->dt > 0.0)) {
+        PyErr_SetString(PyExc_RuntimeError, "step() before load()");
+        return NULL;
+    }
+    double q[4], vel[3], ang[3], wind[3], f[3], t[3];
+    if (read_floats(args[0], q, 4, "orn") || read_floats(args[1], vel, 3, "vel") ||
+        read_floats(args[2], ang, 3, "ang"))
+        return NULL;
+    const double *wp = NULL;
+    if (self->has_drag) {
+        if (read_floats(args[3], wind, 3, "wind")) return NULL;
+        wp = wind;
+    }
+    onboard_step(self, q, vel, ang, wp, f, t);
+    return Py_BuildValue("((ddd)(ddd))", f[0], f[1], f[2], t[0], t[1], t[2]);
+}
+
+static PyMethodDef Onboard_methods[] = {
+    {"load", (PyCFunction)(void (*)(void))Onboard_load, METH_FASTCALL, "Load the Python objects' state."},
+    {"save", (PyCFunction)Onboard_save, METH_NOARGS, "The state, for the Python objects."},
+    {"step", (PyCFunction)(void (*)(void))Onboard_step, METH_FASTCALL,
+     "One physics step: (orn, vel, ang, wind) -> (force_world, torque_world)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject OnboardType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "sim._sim_kernel.Onboard",
+    .tp_basicsize = sizeof(Onboard),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Onboard_init,
+    .tp_methods = Onboard_methods,
+    .tp_doc = "PX4's rate loop and allocation, motors, rotor forces and drag for one physics step.",
+};
+
+/* ---------------------------------------------------------------------------------------------- */
+/* The synthetic MAST's block. */
+
+static int get_f64(PyObject *obj, Py_buffer *view, const char *name, int writable, Py_ssize_t rows,
+                   Py_ssize_t cols) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) return -1;
+    if (view->format == NULL || strcmp(view->format, "d") != 0 || view->itemsize != 8) {
+        PyErr_Format(PyExc_TypeError, "%s: expected float64", name);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    Py_ssize_t n = view->len / 8;
+    if ((rows >= 0 && cols >= 0 && n != rows * cols) || (rows < 0 && cols > 0 && n % cols != 0)) {
+        PyErr_Format(PyExc_ValueError, "%s: wrong size %zd", name, n);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+/* relative_air(out (n, 3), f (n,), v0 (3,), dv (3,), r0 (3,), dr (3,), rotmat (3, 3), wind (n, 3), h):
+ * out = (wind - (v0 + f dv)) @ rotmat, then x -= (r0 + f dr)_y h, y += (r0 + f dr)_x h (SimDaq.read_new) */
+static PyObject *relative_air(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "relative_air() takes 9 arguments");
+        return NULL;
+    }
+    double h = PyFloat_AsDouble(args[8]);
+    if (h == -1.0 && PyErr_Occurred()) return NULL;
+    Py_buffer b[8];
+    const char *names[8] = {"out", "f", "v0", "dv", "r0", "dr", "rotmat", "wind"};
+    int got = 0;
+    PyObject *result = NULL;
+    if (get_f64(args[0], &b[0], names[0], 1, -1, 3) < 0) return NULL;
+    got = 1;
+    Py_ssize_t n = b[0].len / 24;
+    const Py_ssize_t rows[8] = {n, n, 1, 1, 1, 1, 3, n};
+    const Py_ssize_t cols[8] = {3, 1, 3, 3, 3, 3, 3, 3};
+    for (; got < 8; got++)
+        if (get_f64(args[got], &b[got], names[got], 0, rows[got], cols[got]) < 0) goto done;
+    {
+        double *out = b[0].buf;
+        const double *f = b[1].buf, *v0 = b[2].buf, *dv = b[3].buf, *r0 = b[4].buf, *dr = b[5].buf;
+        const double *R = b[6].buf, *wind = b[7].buf;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double a[3];
+            for (int j = 0; j < 3; j++) a[j] = wind[3 * i + j] - (v0[j] + f[i] * dv[j]);
+            for (int j = 0; j < 3; j++) out[3 * i + j] = a[0] * R[j] + a[1] * R[3 + j] + a[2] * R[6 + j];
+            out[3 * i + 0] -= (r0[1] + f[i] * dr[1]) * h;
+            out[3 * i + 1] += (r0[0] + f[i] * dr[0]) * h;
+        }
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    for (int k = 0; k < got; k++) PyBuffer_Release(&b[k]);
+    return result;
+}
+
+#define N_EL 5
+
+/* mast_volts(out (n, 5), air (n, 3), consts (7, 5), taps (3,), history (2, 5), offset (5,), noise (n, 5),
+ *            lsb, adc_range, seed): the MAST's voltages. consts rows: azimuth, King's A, B, n, yaw k,
+ *            pitch h, lee factor. history: the last two static samples, older first (updated; with seed
+ *            true both rows start as the first sample's, as SyntheticMast's first block). offset: the
+ *            drift; noise: the white noise, drawn by the caller. */
+static PyObject *mast_volts(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 10) {
+        PyErr_SetString(PyExc_TypeError, "mast_volts() takes 10 arguments");
+        return NULL;
+    }
+    int seed = PyObject_IsTrue(args[9]);
+    if (seed < 0) return NULL;
+    double lsb = PyFloat_AsDouble(args[7]);
+    if (lsb == -1.0 && PyErr_Occurred()) return NULL;
+    double adc_range = PyFloat_AsDouble(args[8]);
+    if (adc_range == -1.0 && PyErr_Occurred()) return NULL;
+    Py_buffer b[7];
+    const char *names[7] = {"out", "air", "consts", "taps", "history", "offset", "noise"};
+    int got = 0;
+    PyObject *result = NULL;
+    if (get_f64(args[0], &b[0], names[0], 1, -1, N_EL) < 0) return NULL;
+    got = 1;
+    Py_ssize_t n = b[0].len / (8 * N_EL);
+    const Py_ssize_t rows[7] = {n, n, 7, 1, 2, 1, n};
+    const Py_ssize_t cols[7] = {N_EL, 3, N_EL, 3, N_EL, N_EL, N_EL};
+    const int writable[7] = {1, 0, 0, 0, 1, 0, 0};
+    for (; got < 7; got++)
+        if (get_f64(args[got], &b[got], names[got], writable[got], rows[got], cols[got]) < 0) goto done;
+    {
+        double *out = b[0].buf, *hist = b[4].buf;
+        const double *air = b[1].buf, *c = b[2].buf, *taps = b[3].buf, *offset = b[5].buf;
+        const double *noise = b[6].buf;
+        const double *azimuth = c, *king_a = c + N_EL, *king_b = c + 2 * N_EL, *king_n = c + 3 * N_EL;
+        const double *yaw_k = c + 4 * N_EL, *pitch_h = c + 5 * N_EL, *lee = c + 6 * N_EL;
+        double yk2[N_EL], ph2[N_EL];
+        for (int e = 0; e < N_EL; e++) {
+            yk2[e] = yaw_k[e] * yaw_k[e];
+            ph2[e] = pitch_h[e] * pitch_h[e];
+        }
+        const double top = adc_range - lsb;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            const double ax = air[3 * i], ay = air[3 * i + 1], az = air[3 * i + 2];
+            const double u = hypot(ax, ay), angle = atan2(ay, ax), uz2 = az * az;
+            double stat[N_EL];
+            for (int e = 0; e < N_EL; e++) {
+                /* mast_model.effective_speed, lee_weight and element_volts */
+                double cs = cos(angle + M_PI - azimuth[e]);
+                double s2 = 1.0 - cs * cs;
+                double w = lee[e] + (1.0 - lee[e]) * (0.5 * (1.0 + tanh(cs / 0.15)));
+                double ueff2 = u * u * (w * cs * cs + yk2[e] * s2) + ph2[e] * uz2;
+                double ueff = sqrt(ueff2 < 0.0 ? 0.0 : ueff2); /* np.maximum: NaN stays NaN */
+                stat[e] = sqrt(king_a[e] + king_b[e] * pow(ueff, king_n[e]));
+            }
+            if (seed && i == 0)
+                for (int e = 0; e < N_EL; e++) hist[e] = hist[N_EL + e] = stat[e];
+            for (int e = 0; e < N_EL; e++) {
+                /* the 570 Hz response (3 taps over this and the two earlier static samples) */
+                double filtered = taps[0] * stat[e] + taps[1] * hist[N_EL + e] + taps[2] * hist[e];
+                hist[e] = hist[N_EL + e];
+                hist[N_EL + e] = stat[e];
+                double v = filtered + offset[e] + noise[N_EL * i + e];
+                v = nearbyint(v / lsb) * lsb;
+                v = v < -adc_range ? -adc_range : v; /* the rails, NaN kept as numpy's */
+                out[N_EL * i + e] = v > top ? top : v;
+            }
+        }
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    for (int k = 0; k < got; k++) PyBuffer_Release(&b[k]);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"relative_air", (PyCFunction)(void (*)(void))relative_air, METH_FASTCALL,
+     "The air relative to the MAST, body frame, at each sample (SimDaq.read_new)."},
+    {"mast_volts", (PyCFunction)(void (*)(void))mast_volts, METH_FASTCALL,
+     "The synthetic MAST's voltages for a block of relative air (SyntheticMast.sample)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_sim_kernel",
+                                    "The simulator's compiled kernels (see the C source's comment).", -1,
+                                    methods};
+
+PyMODINIT_FUNC PyInit__sim_kernel(void) {
+    MIX = 1.0 / sqrt(2.0);
+    const double roll[4] = {-MIX, MIX, MIX, -MIX}, pitch[4] = {MIX, -MIX, MIX, -MIX};
+    memcpy(ROLL, roll, sizeof ROLL);
+    memcpy(PITCH, pitch, sizeof PITCH);
+    if (PyType_Ready(&OnboardType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) return NULL;
+    Py_INCREF(&OnboardType);
+    if (PyModule_AddObject(m, "Onboard", (PyObject *)&OnboardType) < 0) {
+        Py_DECREF(&OnboardType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}
