@@ -1,12 +1,13 @@
 """Fingerprints of simulated flights, to show a refactoring left behaviour bit-identical.
 
-    .venv/bin/python benchmarks/flight_fingerprint.py [--out FILE] [--compare FILE]
+    .venv/bin/python benchmarks/flight_fingerprint.py [--out FILE] [--compare FILE] [--no-sim-kernel]
 
 Flies each controller on three seeds (gusts from 0, 90 and 225 deg, the default MAST pipeline and
 sensor-estimated wind, and one flight with the simulator's true wind) and prints, per flight, the
 SHA-256 of its flight log's values (every column but ``loop_compute_us``, the wall-clock cost of the
 tick) and of its DAQ recording's samples. ``--compare`` exits 1 naming every flight whose fingerprint
-differs from a file an earlier run wrote with ``--out``.
+differs from a file an earlier run wrote with ``--out``. ``--no-sim-kernel`` flies the simulator's
+Python / numpy paths instead of its C kernel (``sim.sim_kernel``), to compare the two.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import hashlib
 import json
 import sys
 import tempfile
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +26,7 @@ import numpy as np
 from flowdrone_app.app import FlightRequest, fly
 from flowdrone_app.config import load_config
 from flowdrone_app.runtime.flight_log import read_log
+from sim import sim_kernel
 
 CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward")
 CASES = ((0, 0.0), (1, 90.0), (2, 225.0))  # (seed, gust direction in degrees)
@@ -57,9 +60,10 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path)
     ap.add_argument("--compare", type=Path)
+    ap.add_argument("--no-sim-kernel", action="store_true", help="the simulator's Python / numpy paths")
     args = ap.parse_args()
     prints: dict[str, dict] = {}
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, sim_kernel.disabled() if args.no_sim_kernel else nullcontext():
         for controller in CONTROLLERS:
             for seed, direction in CASES:
                 key = f"{controller}/seed{seed}/{direction:g}deg/sensor"
