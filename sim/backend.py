@@ -157,11 +157,11 @@ class SimVehicle:
         """The simulator's wind at the last state read (the same instant the controller sees)."""
         sim = self.sim
         st = self._last_state if self._last_state is not None else sim.state()
-        wind = sim.wind.velocity_enu_m_s(st.t_s)
-        w, v = wind.tolist(), st.vel_enu_m_s.tolist()
+        w = sim.wind.velocity_xyz(st.t_s)
+        v = st.vel_enu_m_s.tolist()
         air_rel_flu = st.kinematics.to_body((w[0] - v[0], w[1] - v[1], w[2] - v[2]))
         return WindEstimate(
-            t_s=st.t_s, wind_enu_m_s=wind, air_rel_flu_m_s=air_rel_flu, valid=True, source="truth"
+            t_s=st.t_s, wind_enu_m_s=np.array(w), air_rel_flu_m_s=air_rel_flu, valid=True, source="truth"
         )
 
     def hover_thrust_n(self) -> float:

@@ -169,16 +169,26 @@ class StepGust:
         one phase (Low, or High away from the dip) are answered without the other phases' arithmetic:
         the same values, bit for bit, at a fraction of the cost (the DAQ asks every tick)."""
         t = np.asarray(t_s, dtype=float)
-        if t.ndim == 1 and len(t):
-            first, last = float(t.min()), float(t.max())
-            if last < self.start_s or first >= self.end_s:  # Low
-                return np.full(len(t), max(self.base_m_s, 0.0))
-            high_t = self.high_start_s
-            dip_t0 = high_t + self.dip_start_after_high_s  # the dip's test below, as _speeds_any has it
-            no_dip = self.dip_duration_s <= 0.0 or last < dip_t0 or first - dip_t0 >= self.dip_duration_s
-            if first >= high_t and last < self.end_s and no_dip:  # High, outside the dip
-                return np.full(len(t), max(self.top_m_s, 0.0))
-        return self._speeds_any(t)
+        steady = self._steady_speed(t)
+        return self._speeds_any(t) if steady is None else np.full(len(t), steady)
+
+    def _steady_speed(self, t: np.ndarray) -> float | None:
+        """The one mean speed at all of the times ``t`` (n,) where they lie within Low, or within High
+        away from the dip; None otherwise (or for no times, or a NaN among them)."""
+        if t.ndim != 1 or not len(t):
+            return None
+        times = t.tolist()  # min and max of a few floats: cheaper in Python than numpy's reductions
+        if math.isnan(sum(times)):
+            return None
+        first, last = min(times), max(times)
+        if last < self.start_s or first >= self.end_s:  # Low
+            return max(self.base_m_s, 0.0)
+        high_t = self.high_start_s
+        dip_t0 = high_t + self.dip_start_after_high_s  # the dip's test below, as _speeds_any has it
+        no_dip = self.dip_duration_s <= 0.0 or last < dip_t0 or first - dip_t0 >= self.dip_duration_s
+        if first >= high_t and last < self.end_s and no_dip:  # High, outside the dip
+            return max(self.top_m_s, 0.0)
+        return None
 
     def _speeds_any(self, t: np.ndarray) -> np.ndarray:
         high_t = self.high_start_s
@@ -192,10 +202,13 @@ class StepGust:
         return np.maximum(speed, 0.0)
 
     def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
-        speed = self.speeds_m_s(t_s)
+        t = np.asarray(t_s, dtype=float)
+        # a steady mean speed stays a number: numpy broadcasts it, value for value as the full array
+        steady = self._steady_speed(t)
+        speed: float | np.ndarray = self._speeds_any(t) if steady is None else steady
         if self.turbulence is not None and self.top_m_s > 0.0:
-            speed = np.maximum(speed + self.turbulence.at_many(np.asarray(t_s)) * speed / self.top_m_s, 0.0)
-        out = np.zeros((len(speed), 3))
+            speed = np.maximum(speed + self.turbulence.at_many(t) * speed / self.top_m_s, 0.0)
+        out = np.zeros((len(t), 3))
         np.multiply(self._unit[0], speed, out=out[:, 0])
         np.multiply(self._unit[1], speed, out=out[:, 1])
         return out
