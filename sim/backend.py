@@ -26,7 +26,7 @@ from flowdrone_app.core.px4_units import px4_rate_thrust
 from flowdrone_app.core.faults import LINK_DELAY_S, Fault
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 from flowdrone_app.core.clock import Clock
-from sim.build import build_quadrotor
+from sim.build import lease_quadrotor, release_quadrotor
 from sim.px4_onboard import OnboardCommand
 from sim.quadrotor import GRAVITY_M_S2, QuadrotorSim
 from sim.wind import WindProfile
@@ -66,14 +66,14 @@ class SimVehicle:
         self._last_setpoint_s = 0.0
 
     async def __aenter__(self) -> Self:
-        self._sim = build_quadrotor(self.cfg, self.wind)
+        self._sim = lease_quadrotor(self.cfg, self.wind)
         return self
 
     async def __aexit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         if self._sim is not None:
-            self._sim.close()
+            release_quadrotor(self._sim)
             self._sim = None
 
     @property

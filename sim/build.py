@@ -1,17 +1,24 @@
-"""Build simulator parts from the validated configuration."""
+"""Build simulator parts from the validated configuration.
+
+``lease_quadrotor`` / ``release_quadrotor``: a process keeps the simulated vehicles its flights are done
+with and hands one to the next flight of the same airframe, reset as new. Making a pybullet world costs
+~14 ms (``pybullet.connect``), 6 % of a simulated 30 s mission; a campaign flies hundreds in one worker.
+"""
 
 from __future__ import annotations
 
+import threading
 from dataclasses import replace
 
 import numpy as np
 
 from flowdrone_app.config.models import FlowdroneConfig, MissionConfig
 from sim.aero import DragModel
+from sim import sim_kernel
 from sim.px4_onboard import RateGains
 from sim.airframe import QuadrotorParams, drag_model, quadrotor_params
 from sim.quadrotor import QuadrotorSim
-from sim.wind import GustRanges, StepGust, WindProfile
+from sim.wind import GustRanges, NoWind, StepGust, WindProfile
 
 
 def mission_gust(mission: MissionConfig, rng: np.random.Generator) -> StepGust:
@@ -47,3 +54,48 @@ def build_quadrotor(cfg: FlowdroneConfig, wind: WindProfile | None = None) -> Qu
         drag=true_drag_model(cfg),
         wind=wind,
     )
+
+
+_IDLE_MAX = 2  # vehicles kept per airframe (one flight at a time per process, one spare)
+_idle: dict[tuple[object, ...], list[QuadrotorSim]] = {}
+_idle_lock = threading.Lock()
+
+
+def _pool_key(cfg: FlowdroneConfig) -> tuple[object, ...]:
+    """What a pybullet world is made with (the drag and the wind are set per flight)."""
+    gains = RateGains.from_params(cfg.sim.rate_loop.model_dump())
+    return (true_quadrotor_params(cfg), gains, cfg.sim.physics_rate_hz, sim_kernel.module() is not None)
+
+
+def lease_quadrotor(cfg: FlowdroneConfig, wind: WindProfile | None = None) -> QuadrotorSim:
+    """:func:`build_quadrotor`'s vehicle, from the idle ones of this airframe where there is one: reset
+    to the state a new one starts in (pose, velocities, clock, rate loop, motors, command), with this
+    flight's drag and wind. Give it back with :func:`release_quadrotor`."""
+    key = _pool_key(cfg)
+    with _idle_lock:
+        idle = _idle.get(key)
+        sim = idle.pop() if idle else None
+    if sim is None:
+        sim = build_quadrotor(cfg, wind)
+    else:
+        sim.drag = true_drag_model(cfg)
+        sim.wind = wind if wind is not None else NoWind()
+        sim.reset()
+    sim.pool_key = key
+    return sim
+
+
+def release_quadrotor(sim: QuadrotorSim) -> None:
+    """A leased vehicle's flight is over: keep it for the next (or close it, when enough are idle)."""
+    key = getattr(sim, "pool_key", None)
+    keep = False
+    if key is not None and not sim.closed and sim.collisions:
+        with _idle_lock:
+            idle = _idle.setdefault(key, [])
+            if any(s is sim for s in idle):  # released twice: it is idle already
+                return
+            if len(idle) < _IDLE_MAX:
+                idle.append(sim)
+                keep = True
+    if not keep:
+        sim.close()

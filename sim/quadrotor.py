@@ -100,6 +100,8 @@ class QuadrotorSim:
         self.omega_rad_s = np.zeros(4)
         self.command = OnboardCommand((0.0, 0.0, 0.0), 0.0)
         self._closed = False
+        self.collisions = True
+        self.pool_key: tuple[object, ...] | None = None  # set by sim.build.lease_quadrotor
         self._kernel_module = sim_kernel.module() if kernel else None
         self._kernel: object | None = None
         self._kernel_key: tuple[object, ...] = ()
@@ -115,6 +117,11 @@ class QuadrotorSim:
         """Take the body out of pybullet's collision detection (a vehicle with a kinematic ground of its
         own, such as ``sim.mavlink_vehicle``'s, must not be kicked up by pybullet's plane)."""
         p.setCollisionFilterGroupMask(self._body, -1, 0, 0, physicsClientId=self._client)
+        self.collisions = False
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def close(self) -> None:
         if not self._closed:
