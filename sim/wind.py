@@ -82,12 +82,13 @@ class Turbulence:
         if std_m_s <= 0.0:
             return cls(np.zeros(n), dt_s)
         a = math.exp(-dt_s / time_const_s)
-        noise = rng.standard_normal(n) * std_m_s * math.sqrt(1 - a * a)
-        out = np.empty(n)
-        out[0] = rng.standard_normal() * std_m_s
-        for i in range(1, n):
-            out[i] = a * out[i - 1] + noise[i]
-        return cls(out, dt_s)
+        noise = (rng.standard_normal(n) * std_m_s * math.sqrt(1 - a * a)).tolist()
+        x = rng.standard_normal() * std_m_s
+        out = [x]
+        for v in noise[1:]:  # plain floats: the same arithmetic as numpy's scalars, a tenth of the cost
+            x = a * x + v
+            out.append(x)
+        return cls(np.array(out), dt_s)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_list", [float(v) for v in self.samples_m_s])
@@ -132,15 +133,19 @@ class StepGust:
     end_s: float = math.inf
     turbulence: Turbulence | None = None
     _unit: tuple[float, float, float] = field(init=False, repr=False, compare=False)
+    _high_start_s: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.slope_m_s2 <= 0:
             raise ValueError(f"slope_m_s2 must be positive, got {self.slope_m_s2}")
         object.__setattr__(self, "_unit", tuple(direction_unit(self.direction_deg).tolist()))
+        high = self.start_s + max(self.top_m_s - self.base_m_s, 0.0) / self.slope_m_s2
+        object.__setattr__(self, "_high_start_s", high)
 
     @property
     def high_start_s(self) -> float:
-        return self.start_s + max(self.top_m_s - self.base_m_s, 0.0) / self.slope_m_s2
+        """When High begins: the end of the slope."""
+        return self._high_start_s
 
     def speed_m_s(self, t_s: float) -> float:
         """Mean speed (no turbulence) at ``t_s``."""
