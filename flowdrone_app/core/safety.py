@@ -25,11 +25,16 @@ def limit_command(cmd: RateThrustCommand, limits: CommandLimits) -> tuple[RateTh
     """
     if not cmd.is_finite():
         return RateThrustCommand(np.zeros(3), limits.hover_thrust_n), "non-finite command replaced"
-    r = cmd.rate_flu_rad_s
-    m = limits.max_rate_flu_rad_s
-    clipped = [max(-m[i], min(m[i], float(r[i]))) for i in range(3)]
+    r = cmd.rate_flu_rad_s.tolist()  # plain floats: this runs every tick
+    (mx, my, mz) = limits.max_rate_flu_rad_s
+    clipped = [max(-mx, min(mx, r[0])), max(-my, min(my, r[1])), max(-mz, min(mz, r[2]))]
     thrust = max(limits.min_thrust_n, min(limits.max_thrust_n, cmd.thrust_n))
-    changed = thrust != cmd.thrust_n or any(not math.isclose(clipped[i], r[i]) for i in range(3))
+    changed = (
+        thrust != cmd.thrust_n
+        or not math.isclose(clipped[0], r[0])
+        or not math.isclose(clipped[1], r[1])
+        or not math.isclose(clipped[2], r[2])
+    )
     if not changed:
         return cmd, ""
     return RateThrustCommand(np.array(clipped), thrust), "command clipped to limits"

@@ -5,6 +5,7 @@ Every field carries its frame and unit in its name (see :mod:`flowdrone_app.core
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,12 +39,15 @@ class VehicleState:
         return self.kinematics.euler_rad
 
     def is_finite(self) -> bool:
-        return bool(
-            np.isfinite(self.pos_enu_m).all()
-            and np.isfinite(self.vel_enu_m_s).all()
-            and np.isfinite(self.quat_enu_flu).all()
-            and np.isfinite(self.rate_flu_rad_s).all()
+        """Position, velocity, attitude and body rate all finite. Plain floats (this runs every tick): a
+        finite sum proves every value finite; else (a NaN, an inf, a sum that overflows) each is looked at."""
+        values = (
+            *self.pos_enu_m.tolist(),
+            *self.vel_enu_m_s.tolist(),
+            *self.quat_enu_flu.tolist(),
+            *self.rate_flu_rad_s.tolist(),
         )
+        return math.isfinite(sum(values)) or all(map(math.isfinite, values))
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,7 +72,9 @@ class RateThrustCommand:
     thrust_n: float
 
     def is_finite(self) -> bool:
-        return bool(np.isfinite(self.rate_flu_rad_s).all() and np.isfinite(self.thrust_n))
+        """Rates and thrust all finite (a finite sum proves it; else each is looked at, as above)."""
+        values = (*self.rate_flu_rad_s.tolist(), float(self.thrust_n))
+        return math.isfinite(sum(values)) or all(map(math.isfinite, values))
 
 
 @dataclass(frozen=True, slots=True)
