@@ -142,3 +142,42 @@ def test_an_empty_block_is_invalid_once_not_a_gap_afterwards(unit, estimator):
     est = estimator.update(DaqBlock(3, empty.t_s[:0], empty.volts[:0]), _state(0.1))
     assert not est.valid and "dropped block" in est.reason
     assert estimator.update(_block(unit, 4, [3.0, 0.0, 0.0]), _state(0.125)).valid  # seq 4 follows 3
+
+
+def _trailing_runs_brute_force(blocks: list[np.ndarray]) -> list[int]:
+    """Each channel's run of identical samples at the end of all the blocks so far, counted one by one."""
+    samples = np.concatenate(blocks)
+    runs = []
+    for c in range(samples.shape[1]):
+        col = samples[:, c].tolist()
+        k = len(col) - 1
+        while k > 0 and col[k - 1] == col[k]:
+            k -= 1
+        runs.append(len(col) - k)
+    return runs
+
+
+@pytest.mark.parametrize("frozen_samples", [1, 2, 7, 30])
+def test_frozen_runs_match_a_brute_force_count(frozen_samples):
+    # 12-bit-like quantized volts (long runs of equal samples), blocks of 1 to 30, constant stretches and NaN
+    from flowdrone_app.sensing.estimator import EstimatorConfig
+
+    rng = np.random.default_rng(frozen_samples)
+    physical = PhysicalInversion(SyntheticMast.unit_params(1))
+    est = WindEstimator("sensor", None, physical, EstimatorConfig(frozen_samples=frozen_samples))
+    blocks: list[np.ndarray] = []
+    for i in range(400):
+        n = int(rng.choice([1, 2, 3, 25, 30]))
+        v = np.round(2.0 + 0.004 * rng.standard_normal((n, 5)), 2)
+        if i % 17 < 3:  # a stretch of blocks where some channels stay at one value
+            v[:, i % 5] = 2.0
+        if i % 53 == 0:
+            v[rng.integers(n), rng.integers(5)] = math.nan
+        blocks.append(v)
+        reason = est._frozen_reason(v)
+        runs = _trailing_runs_brute_force(blocks)
+        frozen = [f"v{c + 1}" for c in range(5) if runs[c] >= frozen_samples]
+        expected = (
+            f"frozen channel {', '.join(frozen)} (no change in {frozen_samples} samples)" if frozen else ""
+        )
+        assert reason == expected, (i, runs)

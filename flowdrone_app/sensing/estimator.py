@@ -122,30 +122,36 @@ class WindEstimator:
 
     def _frozen_reason(self, volts: np.ndarray) -> str:
         """A channel that gave ``frozen_samples`` identical samples in a row is frozen (a dead element
-        or a stuck ADC). Plain Python over the block's rows: a channel's trailing run of equal samples
-        is found in a step or two, far cheaper than any whole-block array operation; and where every
-        channel's last two samples differ (nearly every block: the ADC's noise) only they are read."""
-        if len(volts) >= 2 and self.cfg.frozen_samples > 1:
+        or a stuck ADC). Plain Python over the block's last samples: a channel whose last two samples
+        differ has a run of one; only a channel whose last two are equal (at the MCC118's 12-bit steps of
+        4.9 mV, about two channels of five in a block) has its column read, back to where its trailing run
+        of equal samples starts: far cheaper than any whole-block array operation, or than reading every
+        row. Where every channel's last two samples differ only they are read."""
+        n = len(volts)
+        if n >= 2:
             before, last = volts[-2:].tolist()
-            if all(map(operator.ne, before, last)):  # every channel's run is its last sample alone
-                self._last_v = last
+            if self.cfg.frozen_samples > 1 and all(map(operator.ne, before, last)):
+                self._last_v = last  # every channel's run is its last sample alone
                 self._run = [1] * N_CHANNELS
                 return ""
-        rows = volts.tolist()
-        n = len(rows)
-        last = rows[-1]
+        else:
+            before, last = None, volts[-1].tolist()
         previous, self._last_v = self._last_v, last
         runs = self._run
         frozen = []
         for c in range(N_CHANNELS):
             v = last[c]
-            k = n - 2
-            while k >= 0 and rows[k][c] == v:
-                k -= 1
-            if k >= 0:
-                runs[c] = n - 1 - k
-            else:  # the whole block equals its last sample: the run goes on from the block before
-                runs[c] = runs[c] + n if previous[c] == v else n
+            if before is not None and before[c] != v:
+                runs[c] = 1
+            else:
+                column = volts[:, c].tolist()
+                k = n - 2
+                while k >= 0 and column[k] == v:
+                    k -= 1
+                if k >= 0:
+                    runs[c] = n - 1 - k
+                else:  # the whole block equals its last sample: the run goes on from the block before
+                    runs[c] = runs[c] + n if previous[c] == v else n
             if runs[c] >= self.cfg.frozen_samples:
                 frozen.append(f"v{c + 1}")
         if frozen:
