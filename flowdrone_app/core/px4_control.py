@@ -423,8 +423,18 @@ class Px4Controller:
             if refusal:
                 return self._refuse(refusal)
         # _positionControl: position P; a NaN position or feed-forward has no influence
-        vel_sp_pos = [self._pos_p[i] * (pos_sp[i] - pos[i]) for i in range(3)]
-        vel_sp = [_add_if_not_nan(vff[i], vel_sp_pos[i]) for i in range(3)]  # NaN: acceleration only
+        # (3-vectors written out component by component here and below: cheaper than comprehensions)
+        kpos = self._pos_p
+        vel_sp_pos = (
+            kpos[0] * (pos_sp[0] - pos[0]),
+            kpos[1] * (pos_sp[1] - pos[1]),
+            kpos[2] * (pos_sp[2] - pos[2]),
+        )
+        vel_sp = [  # NaN: acceleration only
+            _add_if_not_nan(vff[0], vel_sp_pos[0]),
+            _add_if_not_nan(vff[1], vel_sp_pos[1]),
+            _add_if_not_nan(vff[2], vel_sp_pos[2]),
+        ]
         p0 = [c if math.isfinite(c) else 0.0 for c in vel_sp_pos]
         if math.isfinite(vel_sp[0]):  # x and y come in pairs
             vel_sp[0], vel_sp[1] = constrain_xy(
@@ -441,12 +451,14 @@ class Px4Controller:
         # _velocityControl: vertical integral constrained before use; PID -> acceleration setpoint
         vel_int = list(self.vel_int)
         vel_int[2] = max(-GRAVITY_M_S2, min(GRAVITY_M_S2, vel_int[2]))
-        vel_err = [vel_sp[i] - vel[i] for i in range(3)]
-        acc_sp = tuple(
-            _add_if_not_nan(aff[i], self._vel_p[i] * vel_err[i] + vel_int[i] - self._vel_d[i] * vel_dot[i])
-            for i in range(3)
+        vel_err = [vel_sp[0] - vel[0], vel_sp[1] - vel[1], vel_sp[2] - vel[2]]
+        kp, kd = self._vel_p, self._vel_d
+        acc_sp = (
+            _add_if_not_nan(aff[0], kp[0] * vel_err[0] + vel_int[0] - kd[0] * vel_dot[0]),
+            _add_if_not_nan(aff[1], kp[1] * vel_err[1] + vel_int[1] - kd[1] * vel_dot[1]),
+            _add_if_not_nan(aff[2], kp[2] * vel_err[2] + vel_int[2] - kd[2] * vel_dot[2]),
         )
-        thr_unsat = self.thrust_vector(acc_sp)  # type: ignore[arg-type]
+        thr_unsat = self.thrust_vector(acc_sp)
         # anti-windup, vertical: on the unsaturated vertical thrust (before the saturation below); the
         # 1e-9 N is rounding (at the minimum, collective * cos(tilt) is the minimum for a vertical thrust)
         if (thr_unsat[2] >= self.thr_max_n - 1e-9 and vel_err[2] >= 0.0) or (
@@ -476,7 +488,8 @@ class Px4Controller:
         # checked before the limit: min/max would turn a NaN rate into a finite limit
         if not math.isfinite(sum((*rate, *q_sp, thrust_n, *acc_sp, *vel_int, *vel_dot))):
             return self._refuse("non-finite result (overflow) from a finite input")  # as PX4 update()
-        rate_sp = [max(-m, min(m, r)) for r, m in zip(rate, self._rate_max, strict=True)]
+        (mx, my, mz), (rx, ry, rz) = self._rate_max, rate
+        rate_sp = (max(-mx, min(mx, rx)), max(-my, min(my, ry)), max(-mz, min(mz, rz)))
         self.vel_int = vel_int
         self._vel_dot = vel_dot
         self._vel_prev = (vel[0], vel[1], vel[2])
