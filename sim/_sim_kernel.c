@@ -9,13 +9,14 @@
  *                world. The same IEEE double operations in the same order as the Python, no fused
  *                multiply-add (setup.py builds it with -ffp-contract=off): the results are the Python's,
  *                bit for bit (tests/test_sim_kernel.py). pybullet's own calls stay in Python.
- *   relative_air and mast_volts
- *                SimDaq.read_new's relative air at the MAST and SyntheticMast.sample's static response,
- *                dynamics, noise, drift and ADC (sim/mast.py, flowdrone_app/sensing/mast_model.py). These
- *                use libm's tanh, atan2 and pow, which differ from numpy's own vectorized ones in the last
- *                bits (on AVX-512 machines numpy uses SVML), so they agree with numpy to ~1e-15 relative,
- *                not bit for bit; after the 12-bit ADC a sample differs by one count where a value lies
- *                on a count boundary (tests/test_sim_kernel.py bounds both).
+ *   steady_wind, relative_air and Mast
+ *                SimDaq.read_new's 1 kHz block: StepGust's wind at the sample instants where its mean
+ *                speed is steady (numpy.interp's arithmetic, bit for bit), the relative air at the MAST,
+ *                and SyntheticMast.sample's static response, dynamics, noise, drift and ADC (sim/mast.py,
+ *                flowdrone_app/sensing/mast_model.py). The MAST uses libm's tanh, atan2 and pow, which
+ *                may differ from numpy's own vectorized ones in the last bits (on AVX-512 machines numpy
+ *                uses SVML): to ~1e-15 relative, and after the 12-bit ADC a sample differs by one count
+ *                where a value lies on a count boundary (tests/test_sim_kernel.py bounds both).
  *
  * Arrays are taken through the buffer protocol (float64, C-contiguous); no numpy headers are needed.
  */
@@ -49,7 +50,47 @@ typedef struct {
     double omega[4];
     /* the latched setpoint and the step */
     double cmd_rate[3], cmd_thrust, dt;
+    /* the wind, where it is a StepGust (set_gust); else the caller passes it each step */
+    int has_gust;
+    double g_start, g_base, g_top, g_slope, g_high, g_dip_after, g_dip_depth, g_dip_duration, g_end;
+    double g_ux, g_uy, g_turb_dt;
+    double *g_turb; /* NULL: no turbulence */
+    Py_ssize_t g_turb_n;
 } Onboard;
+
+/* sim/wind.py StepGust.velocity_xyz (speed_m_s, Turbulence.at), operation for operation */
+static void gust_at(const Onboard *k, double t, double *out) {
+    double speed;
+    if (t < k->g_start || t >= k->g_end) {
+        speed = k->g_base;
+    } else if (t < k->g_high) {
+        speed = k->g_base + k->g_slope * (t - k->g_start);
+    } else {
+        speed = k->g_top;
+        double dip_t = t - (k->g_high + k->g_dip_after);
+        if (k->g_dip_duration > 0.0 && 0.0 <= dip_t && dip_t < k->g_dip_duration)
+            speed -= k->g_dip_depth * 0.5 * (1 - cos(2 * M_PI * dip_t / k->g_dip_duration));
+        speed = 0.0 > speed ? 0.0 : speed; /* Python's max(speed, 0.0) */
+    }
+    if (k->g_turb != NULL && k->g_top > 0.0) {
+        const double *s = k->g_turb;
+        double x = t / k->g_turb_dt, turb;
+        Py_ssize_t i = (Py_ssize_t)x; /* int(x): toward zero */
+        if (i < 0) {
+            turb = s[0];
+        } else if (i >= k->g_turb_n - 1) {
+            turb = s[k->g_turb_n - 1];
+        } else {
+            double f = x - (double)i;
+            turb = s[i] * (1 - f) + s[i + 1] * f;
+        }
+        speed = speed + turb * speed / k->g_top;
+        speed = 0.0 > speed ? 0.0 : speed;
+    }
+    out[0] = k->g_ux * speed;
+    out[1] = k->g_uy * speed;
+    out[2] = 0.0;
+}
 
 static double MIX; /* 1.0 / math.sqrt(2.0), set at import */
 static double ROLL[4], PITCH[4]; /* the normalized mix's columns (sim/px4_onboard.py _ROLL, _PITCH) */
@@ -314,7 +355,60 @@ static int Onboard_init(Onboard *self, PyObject *args, PyObject *kwds) {
         self->induced = dv[1];
     }
     self->dt = 0.0;
+    self->has_gust = 0;
+    self->g_turb = NULL;
     return 0;
+}
+
+static void Onboard_dealloc(Onboard *self) {
+    PyMem_Free(self->g_turb);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* set_gust(spec or None): spec = (start, base, top, slope, high_start, dip_start_after_high, dip_depth,
+ * dip_duration, end, unit_x, unit_y, turbulence samples or None, turbulence dt), StepGust.kernel_spec();
+ * step() then takes the time instead of the wind. None: step() takes the wind. */
+static PyObject *Onboard_set_gust(Onboard *self, PyObject *spec) {
+    PyMem_Free(self->g_turb);
+    self->g_turb = NULL;
+    self->has_gust = 0;
+    if (spec == Py_None) Py_RETURN_NONE;
+    PyObject *turb;
+    if (!PyArg_ParseTuple(spec, "dddddddddddOd", &self->g_start, &self->g_base, &self->g_top,
+                          &self->g_slope, &self->g_high, &self->g_dip_after, &self->g_dip_depth,
+                          &self->g_dip_duration, &self->g_end, &self->g_ux, &self->g_uy, &turb,
+                          &self->g_turb_dt))
+        return NULL;
+    if (turb != Py_None) {
+        Py_ssize_t n = PySequence_Size(turb);
+        if (n < 0) return NULL;
+        if (n < 1 || !(self->g_turb_dt > 0.0)) {
+            PyErr_SetString(PyExc_ValueError, "turbulence: at least 1 sample and dt > 0");
+            return NULL;
+        }
+        double *buf = PyMem_Malloc(n * sizeof(double));
+        if (buf == NULL) return PyErr_NoMemory();
+        if (read_floats(turb, buf, n, "turbulence") < 0) {
+            PyMem_Free(buf);
+            return NULL;
+        }
+        self->g_turb = buf;
+        self->g_turb_n = n;
+    }
+    self->has_gust = 1;
+    Py_RETURN_NONE;
+}
+
+/* wind(t): the set gust's wind at t (for the tests) */
+static PyObject *Onboard_wind(Onboard *self, PyObject *arg) {
+    double t = PyFloat_AsDouble(arg), w[3];
+    if (t == -1.0 && PyErr_Occurred()) return NULL;
+    if (!self->has_gust) {
+        PyErr_SetString(PyExc_RuntimeError, "no gust set");
+        return NULL;
+    }
+    gust_at(self, t, w);
+    return tuple3(w);
 }
 
 /* load(integral, rate_prev or None, rate_dot, saturation_positive, saturation_negative, unallocated,
@@ -365,7 +459,8 @@ static PyObject *Onboard_save(Onboard *self, PyObject *unused) {
     return out;
 }
 
-/* step(orn, vel, ang, wind or None) -> (force_world, torque_world) */
+/* step(orn, vel, ang, wind) -> (force_world, torque_world); wind: the wind (world), or with a gust set
+ * the time at which the kernel evaluates it; ignored without drag */
 static PyObject *Onboard_step(Onboard *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 4) {
         PyErr_SetString(PyExc_TypeError, "step() takes 4 arguments: orn, vel, ang, wind");
@@ -381,7 +476,17 @@ static PyObject *Onboard_step(Onboard *self, PyObject *const *args, Py_ssize_t n
         return NULL;
     const double *wp = NULL;
     if (self->has_drag) {
-        if (read_floats(args[3], wind, 3, "wind")) return NULL;
+        if (self->has_gust) {
+            double t = PyFloat_AsDouble(args[3]);
+            if (t == -1.0 && PyErr_Occurred()) return NULL;
+            if (!isfinite(t)) {
+                PyErr_SetString(PyExc_ValueError, "step(): the time must be finite");
+                return NULL;
+            }
+            gust_at(self, t, wind);
+        } else if (read_floats(args[3], wind, 3, "wind")) {
+            return NULL;
+        }
         wp = wind;
     }
     onboard_step(self, q, vel, ang, wp, f, t);
@@ -391,6 +496,8 @@ static PyObject *Onboard_step(Onboard *self, PyObject *const *args, Py_ssize_t n
 static PyMethodDef Onboard_methods[] = {
     {"load", (PyCFunction)(void (*)(void))Onboard_load, METH_FASTCALL, "Load the Python objects' state."},
     {"save", (PyCFunction)Onboard_save, METH_NOARGS, "The state, for the Python objects."},
+    {"set_gust", (PyCFunction)Onboard_set_gust, METH_O, "The StepGust the steps evaluate (or None)."},
+    {"wind", (PyCFunction)Onboard_wind, METH_O, "The set gust's wind at a time."},
     {"step", (PyCFunction)(void (*)(void))Onboard_step, METH_FASTCALL,
      "One physics step: (orn, vel, ang, wind) -> (force_world, torque_world)."},
     {NULL, NULL, 0, NULL},
@@ -399,6 +506,7 @@ static PyMethodDef Onboard_methods[] = {
 static PyTypeObject OnboardType = {
     PyVarObject_HEAD_INIT(NULL, 0).tp_name = "sim._sim_kernel.Onboard",
     .tp_basicsize = sizeof(Onboard),
+    .tp_dealloc = (destructor)Onboard_dealloc,
     .tp_flags = Py_TPFLAGS_DEFAULT,
     .tp_new = PyType_GenericNew,
     .tp_init = (initproc)Onboard_init,
@@ -427,126 +535,284 @@ static int get_f64(PyObject *obj, Py_buffer *view, const char *name, int writabl
     return 0;
 }
 
-/* relative_air(out (n, 3), f (n,), v0 (3,), dv (3,), r0 (3,), dr (3,), rotmat (3, 3), wind (n, 3), h):
- * out = (wind - (v0 + f dv)) @ rotmat, then x -= (r0 + f dr)_y h, y += (r0 + f dr)_x h (SimDaq.read_new) */
+/* a sequence of 3 sequences of 3 floats (Kinematics.rot_rows) */
+static int read_rows(PyObject *seq, double *out, const char *name) {
+    PyObject *fast = PySequence_Fast(seq, name);
+    if (fast == NULL) return -1;
+    if (PySequence_Fast_GET_SIZE(fast) != 3) {
+        PyErr_Format(PyExc_ValueError, "%s: expected 3 rows", name);
+        Py_DECREF(fast);
+        return -1;
+    }
+    for (int r = 0; r < 3; r++)
+        if (read_floats(PySequence_Fast_GET_ITEM(fast, r), out + 3 * r, 3, name) < 0) {
+            Py_DECREF(fast);
+            return -1;
+        }
+    Py_DECREF(fast);
+    return 0;
+}
+
+static int read_double(PyObject *obj, double *out) {
+    *out = PyFloat_AsDouble(obj);
+    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+/* relative_air(out (n, 3), t (n,), t_prev, span, v0, v1, r0, r1, rot_rows, wind (n, 3), h): SimDaq's
+ * relative air at the MAST. f = (t - t_prev) / span (1 where span <= 0); the velocity v0 + f (v1 - v0)
+ * and the rate likewise; out = (wind - vel) @ R, then x -= rate_y h, y += rate_x h. */
 static PyObject *relative_air(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 9) {
-        PyErr_SetString(PyExc_TypeError, "relative_air() takes 9 arguments");
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "relative_air() takes 11 arguments");
         return NULL;
     }
-    double h = PyFloat_AsDouble(args[8]);
-    if (h == -1.0 && PyErr_Occurred()) return NULL;
-    Py_buffer b[8];
-    const char *names[8] = {"out", "f", "v0", "dv", "r0", "dr", "rotmat", "wind"};
-    int got = 0;
-    PyObject *result = NULL;
-    if (get_f64(args[0], &b[0], names[0], 1, -1, 3) < 0) return NULL;
-    got = 1;
-    Py_ssize_t n = b[0].len / 24;
-    const Py_ssize_t rows[8] = {n, n, 1, 1, 1, 1, 3, n};
-    const Py_ssize_t cols[8] = {3, 1, 3, 3, 3, 3, 3, 3};
-    for (; got < 8; got++)
-        if (get_f64(args[got], &b[got], names[got], 0, rows[got], cols[got]) < 0) goto done;
-    {
-        double *out = b[0].buf;
-        const double *f = b[1].buf, *v0 = b[2].buf, *dv = b[3].buf, *r0 = b[4].buf, *dr = b[5].buf;
-        const double *R = b[6].buf, *wind = b[7].buf;
-        for (Py_ssize_t i = 0; i < n; i++) {
-            double a[3];
-            for (int j = 0; j < 3; j++) a[j] = wind[3 * i + j] - (v0[j] + f[i] * dv[j]);
-            for (int j = 0; j < 3; j++) out[3 * i + j] = a[0] * R[j] + a[1] * R[3 + j] + a[2] * R[6 + j];
-            out[3 * i + 0] -= (r0[1] + f[i] * dr[1]) * h;
-            out[3 * i + 1] += (r0[0] + f[i] * dr[0]) * h;
+    double t_prev, span, h, v0[3], v1[3], r0[3], r1[3], R[9];
+    if (read_double(args[2], &t_prev) || read_double(args[3], &span) || read_double(args[10], &h) ||
+        read_floats(args[4], v0, 3, "v0") || read_floats(args[5], v1, 3, "v1") ||
+        read_floats(args[6], r0, 3, "r0") || read_floats(args[7], r1, 3, "r1") ||
+        read_rows(args[8], R, "rot_rows"))
+        return NULL;
+    Py_buffer bo, bt, bw;
+    if (get_f64(args[0], &bo, "out", 1, -1, 3) < 0) return NULL;
+    Py_ssize_t n = bo.len / 24;
+    if (get_f64(args[1], &bt, "t", 0, n, 1) < 0) {
+        PyBuffer_Release(&bo);
+        return NULL;
+    }
+    if (get_f64(args[9], &bw, "wind", 0, n, 3) < 0) {
+        PyBuffer_Release(&bo);
+        PyBuffer_Release(&bt);
+        return NULL;
+    }
+    double *out = bo.buf;
+    const double *t = bt.buf, *wind = bw.buf;
+    double dv[3], dr[3];
+    for (int j = 0; j < 3; j++) {
+        dv[j] = v1[j] - v0[j];
+        dr[j] = r1[j] - r0[j];
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double f = span > 0 ? (t[i] - t_prev) / span : 1.0, a[3];
+        for (int j = 0; j < 3; j++) a[j] = wind[3 * i + j] - (v0[j] + f * dv[j]);
+        for (int j = 0; j < 3; j++) out[3 * i + j] = a[0] * R[j] + a[1] * R[3 + j] + a[2] * R[6 + j];
+        out[3 * i + 0] -= (r0[1] + f * dr[1]) * h;
+        out[3 * i + 1] += (r0[0] + f * dr[0]) * h;
+    }
+    PyBuffer_Release(&bo);
+    PyBuffer_Release(&bt);
+    PyBuffer_Release(&bw);
+    Py_RETURN_NONE;
+}
+
+/* numpy.interp(x, j * dt for j in range(m), fp) at one point, as numpy 2's arr_interp computes it */
+static double interp_grid(double x, const double *fp, Py_ssize_t m, double dt) {
+    if (isnan(x)) return x;
+    double last = (double)(m - 1) * dt;
+    if (x > last) return fp[m - 1];
+    if (x < 0.0) return fp[0];
+    if (x == last) return fp[m - 1];
+    Py_ssize_t j = (Py_ssize_t)(x / dt);
+    if (j > m - 2) j = m - 2;
+    while (j > 0 && (double)j * dt > x) j--; /* xp[j] <= x < xp[j + 1], as the binary search finds */
+    while (j < m - 2 && (double)(j + 1) * dt <= x) j++;
+    double xj = (double)j * dt, xj1 = (double)(j + 1) * dt;
+    if (xj == x) return fp[j];
+    double slope = (fp[j + 1] - fp[j]) / (xj1 - xj);
+    double r = slope * (x - xj) + fp[j];
+    if (isnan(r)) {
+        r = slope * (x - xj1) + fp[j + 1];
+        if (isnan(r) && fp[j] == fp[j + 1]) r = fp[j];
+    }
+    return r;
+}
+
+/* steady_wind(out (n, 3), t (n,), speed, top, unit_x, unit_y, turbulence (m,) or None, dt): StepGust's
+ * wind at the times t where the mean speed is one number (StepGust.velocities_enu_m_s): the speed plus
+ * the turbulence interpolated on its grid, scaled by speed / top, not below 0, along the unit vector. */
+static PyObject *steady_wind(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "steady_wind() takes 8 arguments");
+        return NULL;
+    }
+    double speed, top, ux, uy, dt;
+    if (read_double(args[2], &speed) || read_double(args[3], &top) || read_double(args[4], &ux) ||
+        read_double(args[5], &uy) || read_double(args[7], &dt))
+        return NULL;
+    Py_buffer bo, bt, bs;
+    int turbulent = args[6] != Py_None;
+    if (get_f64(args[0], &bo, "out", 1, -1, 3) < 0) return NULL;
+    Py_ssize_t n = bo.len / 24;
+    if (get_f64(args[1], &bt, "t", 0, n, 1) < 0) {
+        PyBuffer_Release(&bo);
+        return NULL;
+    }
+    if (turbulent) {
+        if (get_f64(args[6], &bs, "turbulence", 0, -1, 1) < 0) {
+            PyBuffer_Release(&bo);
+            PyBuffer_Release(&bt);
+            return NULL;
+        }
+        if (bs.len < 16 || !(dt > 0.0)) {
+            PyErr_SetString(PyExc_ValueError, "turbulence: at least 2 samples and dt > 0");
+            PyBuffer_Release(&bo);
+            PyBuffer_Release(&bt);
+            PyBuffer_Release(&bs);
+            return NULL;
         }
     }
-    Py_INCREF(Py_None);
-    result = Py_None;
-done:
-    for (int k = 0; k < got; k++) PyBuffer_Release(&b[k]);
-    return result;
+    double *out = bo.buf;
+    const double *t = bt.buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double sp = speed;
+        if (turbulent) {
+            sp = speed + interp_grid(t[i], bs.buf, bs.len / 8, dt) * speed / top;
+            sp = sp < 0.0 ? 0.0 : sp; /* np.maximum(., 0): NaN stays NaN */
+        }
+        out[3 * i] = ux * sp;
+        out[3 * i + 1] = uy * sp;
+        out[3 * i + 2] = 0.0;
+    }
+    PyBuffer_Release(&bo);
+    PyBuffer_Release(&bt);
+    if (turbulent) PyBuffer_Release(&bs);
+    Py_RETURN_NONE;
 }
 
 #define N_EL 5
 
-/* mast_volts(out (n, 5), air (n, 3), consts (7, 5), taps (3,), history (2, 5), offset (5,), noise (n, 5),
- *            lsb, adc_range, seed): the MAST's voltages. consts rows: azimuth, King's A, B, n, yaw k,
- *            pitch h, lee factor. history: the last two static samples, older first (updated; with seed
- *            true both rows start as the first sample's, as SyntheticMast's first block). offset: the
- *            drift; noise: the white noise, drawn by the caller. */
-static PyObject *mast_volts(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 10) {
-        PyErr_SetString(PyExc_TypeError, "mast_volts() takes 10 arguments");
+/* Mast(consts (7, 5), taps (3 floats), lsb, adc_range): a synthetic MAST's constants and its filter's
+ * history. consts rows: azimuth, King's A, B, n, yaw k, pitch h, lee factor. */
+typedef struct {
+    PyObject_HEAD
+    double azimuth[N_EL], king_a[N_EL], king_b[N_EL], king_n[N_EL], yk2[N_EL], ph2[N_EL], lee[N_EL];
+    double taps[3], lsb, adc_range;
+    int seeded;
+    double hist[2][N_EL]; /* the last two static samples, older first */
+} Mast;
+
+static int Mast_init(Mast *self, PyObject *args, PyObject *kwds) {
+    PyObject *consts, *taps;
+    if (!PyArg_ParseTuple(args, "OOdd", &consts, &taps, &self->lsb, &self->adc_range)) return -1;
+    if (read_floats(taps, self->taps, 3, "taps") < 0) return -1;
+    Py_buffer b;
+    if (get_f64(consts, &b, "consts", 0, 7, N_EL) < 0) return -1;
+    const double *c = b.buf;
+    for (int e = 0; e < N_EL; e++) {
+        self->azimuth[e] = c[e];
+        self->king_a[e] = c[N_EL + e];
+        self->king_b[e] = c[2 * N_EL + e];
+        self->king_n[e] = c[3 * N_EL + e];
+        self->yk2[e] = c[4 * N_EL + e] * c[4 * N_EL + e];
+        self->ph2[e] = c[5 * N_EL + e] * c[5 * N_EL + e];
+        self->lee[e] = c[6 * N_EL + e];
+    }
+    PyBuffer_Release(&b);
+    self->seeded = 0;
+    return 0;
+}
+
+/* volts(out (n, 5), air (n, 3), offset (5 floats), noise (n, 5)): the voltages of consecutive samples
+ * of the relative air; the first sample ever seeds the filter's history (SyntheticMast's first block). */
+static PyObject *Mast_volts(Mast *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "volts() takes 4 arguments: out, air, offset, noise");
         return NULL;
     }
-    int seed = PyObject_IsTrue(args[9]);
-    if (seed < 0) return NULL;
-    double lsb = PyFloat_AsDouble(args[7]);
-    if (lsb == -1.0 && PyErr_Occurred()) return NULL;
-    double adc_range = PyFloat_AsDouble(args[8]);
-    if (adc_range == -1.0 && PyErr_Occurred()) return NULL;
-    Py_buffer b[7];
-    const char *names[7] = {"out", "air", "consts", "taps", "history", "offset", "noise"};
-    int got = 0;
-    PyObject *result = NULL;
-    if (get_f64(args[0], &b[0], names[0], 1, -1, N_EL) < 0) return NULL;
-    got = 1;
-    Py_ssize_t n = b[0].len / (8 * N_EL);
-    const Py_ssize_t rows[7] = {n, n, 7, 1, 2, 1, n};
-    const Py_ssize_t cols[7] = {N_EL, 3, N_EL, 3, N_EL, N_EL, N_EL};
-    const int writable[7] = {1, 0, 0, 0, 1, 0, 0};
-    for (; got < 7; got++)
-        if (get_f64(args[got], &b[got], names[got], writable[got], rows[got], cols[got]) < 0) goto done;
-    {
-        double *out = b[0].buf, *hist = b[4].buf;
-        const double *air = b[1].buf, *c = b[2].buf, *taps = b[3].buf, *offset = b[5].buf;
-        const double *noise = b[6].buf;
-        const double *azimuth = c, *king_a = c + N_EL, *king_b = c + 2 * N_EL, *king_n = c + 3 * N_EL;
-        const double *yaw_k = c + 4 * N_EL, *pitch_h = c + 5 * N_EL, *lee = c + 6 * N_EL;
-        double yk2[N_EL], ph2[N_EL];
+    double offset[N_EL];
+    if (read_floats(args[2], offset, N_EL, "offset") < 0) return NULL;
+    Py_buffer bo, ba, bn;
+    if (get_f64(args[0], &bo, "out", 1, -1, N_EL) < 0) return NULL;
+    Py_ssize_t n = bo.len / (8 * N_EL);
+    if (get_f64(args[1], &ba, "air", 0, n, 3) < 0) {
+        PyBuffer_Release(&bo);
+        return NULL;
+    }
+    if (get_f64(args[3], &bn, "noise", 0, n, N_EL) < 0) {
+        PyBuffer_Release(&bo);
+        PyBuffer_Release(&ba);
+        return NULL;
+    }
+    double *out = bo.buf;
+    const double *air = ba.buf, *noise = bn.buf;
+    const double lsb = self->lsb, adc_range = self->adc_range, top = adc_range - lsb;
+    const double *taps = self->taps;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double ax = air[3 * i], ay = air[3 * i + 1], az = air[3 * i + 2];
+        const double u = hypot(ax, ay), angle = atan2(ay, ax), uz2 = az * az;
+        double stat[N_EL];
         for (int e = 0; e < N_EL; e++) {
-            yk2[e] = yaw_k[e] * yaw_k[e];
-            ph2[e] = pitch_h[e] * pitch_h[e];
+            /* mast_model.effective_speed, lee_weight and element_volts */
+            double cs = cos(angle + M_PI - self->azimuth[e]);
+            double s2 = 1.0 - cs * cs;
+            double lee = self->lee[e];
+            double w = lee + (1.0 - lee) * (0.5 * (1.0 + tanh(cs / 0.15)));
+            double ueff2 = u * u * (w * cs * cs + self->yk2[e] * s2) + self->ph2[e] * uz2;
+            double ueff = sqrt(ueff2 < 0.0 ? 0.0 : ueff2); /* np.maximum: NaN stays NaN */
+            stat[e] = sqrt(self->king_a[e] + self->king_b[e] * pow(ueff, self->king_n[e]));
         }
-        const double top = adc_range - lsb;
-        for (Py_ssize_t i = 0; i < n; i++) {
-            const double ax = air[3 * i], ay = air[3 * i + 1], az = air[3 * i + 2];
-            const double u = hypot(ax, ay), angle = atan2(ay, ax), uz2 = az * az;
-            double stat[N_EL];
-            for (int e = 0; e < N_EL; e++) {
-                /* mast_model.effective_speed, lee_weight and element_volts */
-                double cs = cos(angle + M_PI - azimuth[e]);
-                double s2 = 1.0 - cs * cs;
-                double w = lee[e] + (1.0 - lee[e]) * (0.5 * (1.0 + tanh(cs / 0.15)));
-                double ueff2 = u * u * (w * cs * cs + yk2[e] * s2) + ph2[e] * uz2;
-                double ueff = sqrt(ueff2 < 0.0 ? 0.0 : ueff2); /* np.maximum: NaN stays NaN */
-                stat[e] = sqrt(king_a[e] + king_b[e] * pow(ueff, king_n[e]));
-            }
-            if (seed && i == 0)
-                for (int e = 0; e < N_EL; e++) hist[e] = hist[N_EL + e] = stat[e];
-            for (int e = 0; e < N_EL; e++) {
-                /* the 570 Hz response (3 taps over this and the two earlier static samples) */
-                double filtered = taps[0] * stat[e] + taps[1] * hist[N_EL + e] + taps[2] * hist[e];
-                hist[e] = hist[N_EL + e];
-                hist[N_EL + e] = stat[e];
-                double v = filtered + offset[e] + noise[N_EL * i + e];
-                v = nearbyint(v / lsb) * lsb;
-                v = v < -adc_range ? -adc_range : v; /* the rails, NaN kept as numpy's */
-                out[N_EL * i + e] = v > top ? top : v;
-            }
+        if (!self->seeded) {
+            for (int e = 0; e < N_EL; e++) self->hist[0][e] = self->hist[1][e] = stat[e];
+            self->seeded = 1;
+        }
+        for (int e = 0; e < N_EL; e++) {
+            /* the 570 Hz response (3 taps over this and the two earlier static samples) */
+            double filtered = taps[0] * stat[e] + taps[1] * self->hist[1][e] + taps[2] * self->hist[0][e];
+            self->hist[0][e] = self->hist[1][e];
+            self->hist[1][e] = stat[e];
+            double v = filtered + offset[e] + noise[N_EL * i + e];
+            v = nearbyint(v / lsb) * lsb;
+            v = v < -adc_range ? -adc_range : v; /* the rails, NaN kept as numpy's */
+            out[N_EL * i + e] = v > top ? top : v;
         }
     }
-    Py_INCREF(Py_None);
-    result = Py_None;
-done:
-    for (int k = 0; k < got; k++) PyBuffer_Release(&b[k]);
-    return result;
+    PyBuffer_Release(&bo);
+    PyBuffer_Release(&ba);
+    PyBuffer_Release(&bn);
+    Py_RETURN_NONE;
 }
+
+/* history: ((older five), (newer five)) static samples, or None before the first sample */
+static PyObject *Mast_history(Mast *self, void *closure) {
+    if (!self->seeded) Py_RETURN_NONE;
+    PyObject *rows[2];
+    for (int r = 0; r < 2; r++) {
+        const double *h = self->hist[r];
+        rows[r] = Py_BuildValue("(ddddd)", h[0], h[1], h[2], h[3], h[4]);
+        if (rows[r] == NULL) {
+            if (r) Py_DECREF(rows[0]);
+            return NULL;
+        }
+    }
+    return Py_BuildValue("(NN)", rows[0], rows[1]);
+}
+
+static PyMethodDef Mast_methods[] = {
+    {"volts", (PyCFunction)(void (*)(void))Mast_volts, METH_FASTCALL,
+     "volts(out, air, offset, noise): the voltages of a block of relative air."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyGetSetDef Mast_getset[] = {
+    {"history", (getter)Mast_history, NULL, "The filter's last two static samples, or None.", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
+static PyTypeObject MastType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "sim._sim_kernel.Mast",
+    .tp_basicsize = sizeof(Mast),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Mast_init,
+    .tp_methods = Mast_methods,
+    .tp_getset = Mast_getset,
+    .tp_doc = "A synthetic MAST unit's constants and filter state (sim/mast.py SyntheticMast).",
+};
 
 static PyMethodDef methods[] = {
     {"relative_air", (PyCFunction)(void (*)(void))relative_air, METH_FASTCALL,
      "The air relative to the MAST, body frame, at each sample (SimDaq.read_new)."},
-    {"mast_volts", (PyCFunction)(void (*)(void))mast_volts, METH_FASTCALL,
-     "The synthetic MAST's voltages for a block of relative air (SyntheticMast.sample)."},
+    {"steady_wind", (PyCFunction)(void (*)(void))steady_wind, METH_FASTCALL,
+     "StepGust's wind at many times within one steady phase (StepGust.velocities_enu_m_s)."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -559,12 +825,18 @@ PyMODINIT_FUNC PyInit__sim_kernel(void) {
     const double roll[4] = {-MIX, MIX, MIX, -MIX}, pitch[4] = {MIX, -MIX, MIX, -MIX};
     memcpy(ROLL, roll, sizeof ROLL);
     memcpy(PITCH, pitch, sizeof PITCH);
-    if (PyType_Ready(&OnboardType) < 0) return NULL;
+    if (PyType_Ready(&OnboardType) < 0 || PyType_Ready(&MastType) < 0) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
     Py_INCREF(&OnboardType);
     if (PyModule_AddObject(m, "Onboard", (PyObject *)&OnboardType) < 0) {
         Py_DECREF(&OnboardType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    Py_INCREF(&MastType);
+    if (PyModule_AddObject(m, "Mast", (PyObject *)&MastType) < 0) {
+        Py_DECREF(&MastType);
         Py_DECREF(m);
         return NULL;
     }

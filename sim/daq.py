@@ -83,12 +83,14 @@ class SimDaq:
             air_body = np.empty((len(t), 3))
             self._kernel.relative_air(
                 air_body,
-                (t - prev.t_s) / span if span > 0 else np.ones(len(t)),
-                prev.vel_enu_m_s,
-                now.vel_enu_m_s - prev.vel_enu_m_s,
-                prev.rate_flu_rad_s,
-                now.rate_flu_rad_s - prev.rate_flu_rad_s,
-                now.kinematics.rotmat,
+                t,
+                prev.t_s,
+                span,
+                prev.vel_enu_m_s.tolist(),
+                now.vel_enu_m_s.tolist(),
+                prev.rate_flu_rad_s.tolist(),
+                now.rate_flu_rad_s.tolist(),
+                now.kinematics.rot_rows,
                 np.ascontiguousarray(wind, dtype=float),
                 h,
             )

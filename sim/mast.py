@@ -84,8 +84,8 @@ class SyntheticMast:
         self._drift = rng.normal(0.0, n.drift_v, N_ELEMENTS) if n.drift_v > 0 else np.zeros(N_ELEMENTS)
         self._drift_a = math.exp(-1.0 / (sample_rate_hz * n.drift_time_s))
         self._lsb_v = 2 * ADC_RANGE_V / 2**ADC_BITS
-        self._kernel = sim_kernel.module() if kernel and len(self._taps) == 3 else None
-        self._consts = np.ascontiguousarray(
+        kmod = sim_kernel.module() if kernel and len(self._taps) == 3 else None
+        consts = np.ascontiguousarray(
             [
                 params.azimuth_rad,
                 params.king_a_v2,
@@ -96,6 +96,10 @@ class SyntheticMast:
                 params.lee_factor,
             ],
             dtype=float,
+        )
+        # the C kernel's unit: these constants and its own filter history
+        self._kernel = (
+            None if kmod is None else kmod.Mast(consts, self._taps.tolist(), self._lsb_v, ADC_RANGE_V)
         )
 
     @property
@@ -138,20 +142,24 @@ class SyntheticMast:
         return self._measure(static)
 
     def _sample_kernel(self, air: np.ndarray) -> np.ndarray:
-        """:meth:`sample` in the C kernel: static response, filter, drift, noise and ADC in one pass."""
+        """:meth:`sample` in the C kernel: static response, filter, drift, noise and ADC in one pass (the
+        same draws from the generator, in the same order)."""
         n = len(air)
         if n == 0:  # nothing sampled: the filter's history waits for the first real sample
             return np.zeros((0, N_ELEMENTS))
         drift = self._advance_drift(n)
         noise = self._rng.normal(0.0, self.noise.noise_v, (n, N_ELEMENTS))
-        seed = self._history is None
-        if self._history is None:
-            self._history = np.empty((len(self._taps) - 1, N_ELEMENTS))
         out = np.empty((n, N_ELEMENTS))
-        self._kernel.mast_volts(  # type: ignore[union-attr]
-            out, air, self._consts, self._taps, self._history, drift, noise, self._lsb_v, ADC_RANGE_V, seed
-        )
+        self._kernel.volts(out, air, drift.tolist(), noise)  # type: ignore[union-attr]
         return out
+
+    @property
+    def history(self) -> np.ndarray | None:
+        """The filter's last two static samples (2, 5), older first; None before the first sample."""
+        if self._kernel is not None:
+            h = self._kernel.history
+            return None if h is None else np.array(h)
+        return None if self._history is None else self._history.copy()
 
     def _advance_drift(self, n: int) -> np.ndarray:
         """The channels' offsets for a block of ``n`` samples (the Ornstein-Uhlenbeck drift, advanced once

@@ -29,7 +29,7 @@ from sim.px4_onboard import (
     Px4Onboard,
     RateGains,
 )
-from sim.wind import NoWind, WindProfile
+from sim.wind import NoWind, StepGust, WindProfile
 
 GRAVITY_M_S2 = 9.80665
 
@@ -105,6 +105,7 @@ class QuadrotorSim:
         self._kernel_module = sim_kernel.module() if kernel else None
         self._kernel: object | None = None
         self._kernel_key: tuple[object, ...] = ()
+        self._kernel_wind: object = None
         self.reset()
 
     @property
@@ -185,7 +186,7 @@ class QuadrotorSim:
         drag between episodes: a new one is made then)."""
         rc = self.onboard.rate_controller
         key = (rc.gains, rc.dterm_cutoff_hz, self.drag)
-        if self._kernel is None or key != self._kernel_key:
+        if self._kernel is None or key != self._kernel_key or self.wind is not self._kernel_wind:
             pr, g = self.params, rc.gains
             pos = self._rotor_pos_flu.tolist()
             drag = None if self.drag is None else (self.drag.bluff_coeff_kg_m, self.drag.induced_coeff_kg_rad)
@@ -206,7 +207,11 @@ class QuadrotorSim:
                 self._rotor_yaw_sign_flu.tolist(),
                 drag,
             )
+            # a StepGust is evaluated in the kernel too (the same arithmetic); other winds come per step
+            gust = self.wind if isinstance(self.wind, StepGust) else None
+            self._kernel.set_gust(None if gust is None else gust.kernel_spec())  # type: ignore[attr-defined]
             self._kernel_key = key
+            self._kernel_wind = self.wind  # held: compared by identity, never by value
         return self._kernel
 
     def _step_kernel(self, n_steps: int) -> None:
@@ -228,7 +233,8 @@ class QuadrotorSim:
         )
         kstep = k.step  # type: ignore[attr-defined]
         cid, body, dt = self._client, self._body, self.dt_s
-        wind_at = self.wind.velocity_xyz if self.drag is not None else None
+        gust_in_kernel = isinstance(self.wind, StepGust)
+        wind_at = self.wind.velocity_xyz if self.drag is not None and not gust_in_kernel else None
         get_pose, get_velocity = p.getBasePositionAndOrientation, p.getBaseVelocity
         apply_force, apply_torque, step = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
         world = p.WORLD_FRAME
@@ -236,7 +242,7 @@ class QuadrotorSim:
         for _ in range(n_steps):
             pos, orn = get_pose(body, cid)
             vel, ang = get_velocity(body, cid)
-            force_w, torque_w = kstep(orn, vel, ang, None if wind_at is None else wind_at(t_s))
+            force_w, torque_w = kstep(orn, vel, ang, t_s if wind_at is None else wind_at(t_s))
             apply_force(body, -1, force_w, pos, world, cid)
             apply_torque(body, -1, torque_w, world, cid)
             step(cid)

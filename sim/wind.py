@@ -17,6 +17,7 @@ import numpy as np
 
 from flowdrone_app.config.models import MissionConfig
 from flowdrone_app.core.batch import Mask, as_mask
+from sim import sim_kernel
 
 
 class WindProfile(Protocol):
@@ -68,6 +69,7 @@ class Turbulence:
 
     samples_m_s: np.ndarray
     dt_s: float
+    samples: np.ndarray = field(init=False, repr=False, compare=False)  # float64, contiguous
 
     @classmethod
     def sample(
@@ -92,6 +94,8 @@ class Turbulence:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_list", [float(v) for v in self.samples_m_s])
+        # what numpy.interp (and the C kernel's copy of it) read
+        object.__setattr__(self, "samples", np.ascontiguousarray(self.samples_m_s, dtype=float))
 
     def at(self, t_s: float) -> float:
         s: list[float] = self._list  # type: ignore[attr-defined]
@@ -169,6 +173,26 @@ class StepGust:
             speed = max(speed + self.turbulence.at(t_s) * speed / self.top_m_s, 0.0)
         return (self._unit[0] * speed, self._unit[1] * speed, 0.0)
 
+    def kernel_spec(self) -> tuple[object, ...]:
+        """What the simulator's C kernel evaluates :meth:`velocity_xyz` from (``sim/_sim_kernel.c``
+        ``gust_at``, held to it bit for bit by tests/test_sim_kernel.py)."""
+        turb = self.turbulence
+        return (
+            self.start_s,
+            self.base_m_s,
+            self.top_m_s,
+            self.slope_m_s2,
+            self._high_start_s,
+            self.dip_start_after_high_s,
+            self.dip_depth_m_s,
+            self.dip_duration_s,
+            self.end_s,
+            self._unit[0],
+            self._unit[1],
+            None if turb is None else turb._list,  # type: ignore[attr-defined]
+            1.0 if turb is None else turb.dt_s,
+        )
+
     def speeds_m_s(self, t_s: np.ndarray) -> np.ndarray:
         """Mean speed at each time, vectorized (same as :meth:`speed_m_s`). Times that all lie within
         one phase (Low, or High away from the dip) are answered without the other phases' arithmetic:
@@ -208,8 +232,23 @@ class StepGust:
 
     def velocities_enu_m_s(self, t_s: np.ndarray) -> np.ndarray:
         t = np.asarray(t_s, dtype=float)
-        # a steady mean speed stays a number: numpy broadcasts it, value for value as the full array
         steady = self._steady_speed(t)
+        kernel = sim_kernel.module()
+        if steady is not None and kernel is not None:  # the same arithmetic in C, bit for bit
+            out = np.empty((len(t), 3))
+            turbulent = self.turbulence is not None and self.top_m_s > 0.0
+            kernel.steady_wind(
+                out,
+                np.ascontiguousarray(t),
+                steady,
+                self.top_m_s,
+                self._unit[0],
+                self._unit[1],
+                self.turbulence.samples if self.turbulence is not None and turbulent else None,
+                self.turbulence.dt_s if self.turbulence is not None and turbulent else 1.0,
+            )
+            return out
+        # a steady mean speed stays a number: numpy broadcasts it, value for value as the full array
         speed: float | np.ndarray = self._speeds_any(t) if steady is None else steady
         if self.turbulence is not None and self.top_m_s > 0.0:
             speed = np.maximum(speed + self.turbulence.at_many(t) * speed / self.top_m_s, 0.0)

@@ -60,6 +60,23 @@ def test_a_leased_vehicle_after_a_crash_flies_as_a_new_one():
     release_quadrotor(again)
 
 
+def test_a_leased_vehicle_flies_its_own_flights_wind():
+    """The physics kernel holds the gust it evaluates: a new flight's gust replaces the last one's."""
+    cfg = load_config()
+    first = StepGust(start_s=0.2, base_m_s=0.0, top_m_s=8.0, slope_m_s2=8.0, direction_deg=90.0)
+    second = StepGust(start_s=0.1, base_m_s=2.0, top_m_s=5.0, slope_m_s2=6.0, direction_deg=200.0)
+    with build_quadrotor(cfg, second) as fresh:
+        expected = _script(fresh)
+    a = lease_quadrotor(cfg, first)
+    _script(a)
+    release_quadrotor(a)
+    del first
+    b = lease_quadrotor(cfg, second)
+    assert b is a
+    assert _script(b) == expected
+    release_quadrotor(b)
+
+
 def test_the_pool_keeps_airframes_apart_and_takes_no_grounded_world():
     cfg = load_config()
     heavy = load_config(overrides=["sim.mass_scale=1.2"])

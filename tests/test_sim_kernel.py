@@ -174,7 +174,7 @@ def test_mast_voltages_match_numpy(noise):
     assert diff.max() <= LSB_V * 1.0001, "at most one ADC count apart"
     assert np.count_nonzero(diff) <= 0.001 * diff.size, "a count apart only on a count's boundary"
     # the filter's history holds the static response: equal to rounding
-    np.testing.assert_allclose(c._history, ref._history, rtol=1e-13, atol=0.0)
+    np.testing.assert_allclose(c.history, ref.history, rtol=1e-13, atol=0.0)
     assert (a.max(), a.min()) == (b.max(), b.min())
     assert a.max() == pytest.approx(ADC_RANGE_V - LSB_V), "the scenario reaches the upper rail"
     # the generator is drawn alike: the next draw of both is the same
@@ -199,27 +199,83 @@ def test_mast_edge_inputs_match_numpy():
 
 
 @needs_kernel
+def test_gust_in_the_physics_kernel_is_velocity_xyz_bit_for_bit():
+    rng = np.random.default_rng(9)
+    k = sim_kernel.module().Onboard(
+        (1, 1, 1), (0, 0, 0), (0, 0, 0), (1, 1, 1), 30.0, 7.0, 1e-5, 1e-7, 1000.0, 100.0, 0.1,
+        (0.1, -0.1, 0.1, -0.1), (0.1, -0.1, -0.1, 0.1), (1, 1, -1, -1), (0.04, 1e-4),
+    )  # fmt: skip
+    times = np.concatenate([rng.uniform(-1.0, 40.0, 20_000), np.arange(0, 3100) * 0.01, [0.0, -0.0]])
+    for turbulence in (None, Turbulence.sample(rng, 0.9, 0.5, 30.0)):
+        for top, base in ((6.0, 1.5), (0.0, 0.0), (3.0, 4.0)):  # a gust, none, a lull
+            gust = StepGust(
+                start_s=5.0, base_m_s=base, top_m_s=top, slope_m_s2=5.0, direction_deg=-71.0,
+                dip_start_after_high_s=3.0, dip_depth_m_s=2.5, dip_duration_s=0.8, end_s=25.0,
+                turbulence=turbulence,
+            )  # fmt: skip
+            k.set_gust(gust.kernel_spec())
+            for t in times.tolist():
+                assert k.wind(t) == gust.velocity_xyz(t), t
+    k.set_gust(None)
+    with pytest.raises(RuntimeError):
+        k.wind(1.0)
+
+
+@needs_kernel
 def test_mast_rejects_wrong_arrays():
     k = sim_kernel.module()
-    out = np.empty((3, 5))
-    good = dict(
-        air=np.zeros((3, 3)),
-        consts=np.ones((7, 5)),
-        taps=np.array([0.5, 0.3, 0.2]),
-        hist=np.zeros((2, 5)),
-        offset=np.zeros(5),
-        noise=np.zeros((3, 5)),
-    )
-    k.mast_volts(out, *good.values(), LSB_V, ADC_RANGE_V, False)
-    for name, bad in (
-        ("air", np.zeros((3, 2))),
-        ("noise", np.zeros((2, 5))),
-        ("consts", np.ones((7, 5), dtype=np.float32)),
+    mast = k.Mast(np.ones((7, 5)), [0.5, 0.3, 0.2], LSB_V, ADC_RANGE_V)
+    assert mast.history is None
+    out, air, noise = np.empty((3, 5)), np.zeros((3, 3)), np.zeros((3, 5))
+    mast.volts(out, air, [0.0] * 5, noise)
+    assert len(mast.history) == 2
+    for args, name in (
+        ((out, np.zeros((3, 2)), [0.0] * 5, noise), "air"),
+        ((out, air, [0.0] * 5, np.zeros((2, 5))), "noise"),
+        ((out, air.astype(np.float32), [0.0] * 5, noise), "air"),
+        ((out, air, [0.0] * 4, noise), "offset"),
     ):
         with pytest.raises((ValueError, TypeError), match=name):
-            k.mast_volts(out, *{**good, name: bad}.values(), LSB_V, ADC_RANGE_V, False)
+            mast.volts(*args)
     with pytest.raises(TypeError):
-        k.mast_volts(out, *good.values(), LSB_V, ADC_RANGE_V)  # an argument short
+        mast.volts(out, air, [0.0] * 5)  # an argument short
+    with pytest.raises(ValueError, match="consts"):
+        k.Mast(np.ones((6, 5)), [0.5, 0.3, 0.2], LSB_V, ADC_RANGE_V)
+
+
+@needs_kernel
+@pytest.mark.parametrize("turbulence_m_s", [0.0, 0.8])
+def test_gust_wind_at_many_times_is_numpy_bit_for_bit(turbulence_m_s):
+    """The DAQ's 25 instants a tick: the kernel's steady-phase wind is numpy's (np.interp's arithmetic)."""
+    rng = np.random.default_rng(4)
+    gust = StepGust(
+        start_s=5.0,
+        base_m_s=1.5,
+        top_m_s=6.0,
+        slope_m_s2=5.0,
+        direction_deg=123.0,
+        dip_start_after_high_s=3.0,
+        dip_depth_m_s=1.0,
+        dip_duration_s=0.8,
+        end_s=25.0,
+        turbulence=Turbulence.sample(rng, turbulence_m_s, 0.5, 30.0),
+    )
+    blocks = [np.arange(1, 26) / 1000.0 + 0.025 * k for k in range(0, 1300, 7)]  # the DAQ's grid
+    blocks += [rng.uniform(-1.0, 35.0, 25) for _ in range(200)]  # anywhere, unsorted, past both ends
+    blocks += [
+        np.arange(1000, 1025) * 0.01,  # on the turbulence's grid points (High)
+        np.array([25.0, 29.99, 30.0, 30.005, 30.01, 30.02, 34.0]),  # Low again, up to and past the grid
+        np.array([-0.5, -0.01, 0.0, 0.005]),  # Low, before the grid
+        np.array([30.0]),
+        np.array([12.0, np.nan]),
+    ]
+    steady = sum(gust._steady_speed(t) is not None for t in blocks)
+    assert steady > 150, "most blocks take the kernel's steady path"
+    for t in blocks:
+        a = gust.velocities_enu_m_s(t)
+        with sim_kernel.disabled():
+            b = gust.velocities_enu_m_s(t)
+        np.testing.assert_array_equal(a, b, err_msg=str(t[:3]))
 
 
 def _state(t_s: float, rng: np.random.Generator) -> VehicleState:

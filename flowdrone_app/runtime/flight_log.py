@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import functools
 import json
 import logging
 import math
@@ -90,6 +91,12 @@ _ROW_FORMAT = ",".join(["%.7g"] * _N_COLUMNS) + "\n"
 
 
 def software_versions() -> dict[str, str]:
+    """The versions the sidecar records (a copy: the lookup is made once per process, ~3 ms)."""
+    return dict(_software_versions())
+
+
+@functools.cache
+def _software_versions() -> dict[str, str]:
     from importlib import metadata
 
     out = {"python": platform.python_version()}
