@@ -2,13 +2,14 @@
  *
  * Two twins, each beside its Python original and held to it by tests:
  *
- *   Onboard      one physics step's arithmetic of sim/quadrotor.py (QuadrotorSim.step): body rates
+ *   Onboard      the physics steps of sim/quadrotor.py (QuadrotorSim._step_python): body rates
  *                from pybullet's state, PX4's rate controller and control allocation (sim/px4_onboard.py:
  *                RateController.step, allocate, saturation_flags), the first-order motors, the rotor
  *                forces and torques, Craig et al.'s drag (flowdrone_app/core/aero.py), rotated into the
  *                world. The same IEEE double operations in the same order as the Python, no fused
  *                multiply-add (setup.py builds it with -ffp-contract=off): the results are the Python's,
- *                bit for bit (tests/test_sim_kernel.py). pybullet's own calls stay in Python.
+ *                bit for bit (tests/test_sim_kernel.py). run() makes the loop's pybullet calls itself,
+ *                the same calls with the same arguments in the same order, through their Python API.
  *   steady_wind, relative_air and Mast
  *                SimDaq.read_new's 1 kHz block: StepGust's wind at the sample instants where its mean
  *                speed is steady (numpy.interp's arithmetic, bit for bit), the relative air at the MAST,
@@ -459,47 +460,110 @@ static PyObject *Onboard_save(Onboard *self, PyObject *unused) {
     return out;
 }
 
-/* step(orn, vel, ang, wind) -> (force_world, torque_world); wind: the wind (world), or with a gust set
- * the time at which the kernel evaluates it; ignored without drag */
-static PyObject *Onboard_step(Onboard *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 4) {
-        PyErr_SetString(PyExc_TypeError, "step() takes 4 arguments: orn, vel, ang, wind");
+/* the two items of a pybullet pair result ((pos, orn) or (vel, ang)); borrowed references */
+static int unpack_pair(PyObject *r, PyObject **a, PyObject **b, const char *what) {
+    if (!PyTuple_Check(r) || PyTuple_GET_SIZE(r) != 2) {
+        PyErr_Format(PyExc_TypeError, "%s: expected a pair", what);
+        return -1;
+    }
+    *a = PyTuple_GET_ITEM(r, 0);
+    *b = PyTuple_GET_ITEM(r, 1);
+    return 0;
+}
+
+/* run(n, t_s, body, client, get_pose, get_velocity, apply_force, apply_torque, step_simulation,
+ *     world_frame, wind_at or None) -> t_s after n steps: QuadrotorSim._step_python's loop, its pybullet
+ * calls made from here (the same calls with the same arguments, in the same order) and its arithmetic
+ * in onboard_step. The wind: the set gust, else wind_at(t) (a 3-tuple), else none (no drag). */
+static PyObject *Onboard_run(Onboard *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 11) {
+        PyErr_SetString(PyExc_TypeError, "run() takes 11 arguments");
         return NULL;
     }
     if (!(self->dt > 0.0)) {
-        PyErr_SetString(PyExc_RuntimeError, "step() before load()");
+        PyErr_SetString(PyExc_RuntimeError, "run() before load()");
         return NULL;
     }
-    double q[4], vel[3], ang[3], wind[3], f[3], t[3];
-    if (read_floats(args[0], q, 4, "orn") || read_floats(args[1], vel, 3, "vel") ||
-        read_floats(args[2], ang, 3, "ang"))
-        return NULL;
-    const double *wp = NULL;
-    if (self->has_drag) {
-        if (self->has_gust) {
-            double t = PyFloat_AsDouble(args[3]);
-            if (t == -1.0 && PyErr_Occurred()) return NULL;
-            if (!isfinite(t)) {
-                PyErr_SetString(PyExc_ValueError, "step(): the time must be finite");
-                return NULL;
-            }
-            gust_at(self, t, wind);
-        } else if (read_floats(args[3], wind, 3, "wind")) {
-            return NULL;
+    Py_ssize_t n = PyLong_AsSsize_t(args[0]);
+    if (n == -1 && PyErr_Occurred()) return NULL;
+    double t = PyFloat_AsDouble(args[1]);
+    if (t == -1.0 && PyErr_Occurred()) return NULL;
+    PyObject *body = args[2], *client = args[3], *get_pose = args[4], *get_velocity = args[5];
+    PyObject *apply_force = args[6], *apply_torque = args[7], *step_sim = args[8], *world = args[9];
+    PyObject *wind_at = args[10];
+    PyObject *minus_one = PyLong_FromLong(-1);
+    if (minus_one == NULL) return NULL;
+    for (Py_ssize_t s = 0; s < n; s++) {
+        PyObject *pair_args[2] = {body, client};
+        PyObject *pose = PyObject_Vectorcall(get_pose, pair_args, 2, NULL);
+        if (pose == NULL) goto fail;
+        PyObject *velocity = PyObject_Vectorcall(get_velocity, pair_args, 2, NULL);
+        if (velocity == NULL) {
+            Py_DECREF(pose);
+            goto fail;
         }
-        wp = wind;
+        PyObject *pos, *orn, *vel_o, *ang_o;
+        double q[4], vel[3], ang[3], wind[3], f[3], tq[3];
+        const double *wp = NULL;
+        int bad = unpack_pair(pose, &pos, &orn, "pose") || unpack_pair(velocity, &vel_o, &ang_o, "velocity") ||
+                  read_floats(orn, q, 4, "orn") || read_floats(vel_o, vel, 3, "vel") ||
+                  read_floats(ang_o, ang, 3, "ang");
+        if (!bad && self->has_drag) {
+            if (self->has_gust) {
+                gust_at(self, t, wind);
+            } else {
+                PyObject *t_obj = PyFloat_FromDouble(t), *w = NULL;
+                if (t_obj != NULL) {
+                    w = PyObject_CallOneArg(wind_at, t_obj);
+                    Py_DECREF(t_obj);
+                }
+                bad = w == NULL || read_floats(w, wind, 3, "wind");
+                Py_XDECREF(w);
+            }
+            wp = wind;
+        }
+        Py_DECREF(velocity);
+        if (bad) {
+            Py_DECREF(pose);
+            goto fail;
+        }
+        onboard_step(self, q, vel, ang, wp, f, tq);
+        PyObject *force = tuple3(f), *torque = tuple3(tq), *r1 = NULL, *r2 = NULL, *r3 = NULL;
+        if (force != NULL && torque != NULL) {
+            PyObject *fa[6] = {body, minus_one, force, pos, world, client};
+            r1 = PyObject_Vectorcall(apply_force, fa, 6, NULL);
+            if (r1 != NULL) {
+                PyObject *ta[5] = {body, minus_one, torque, world, client};
+                r2 = PyObject_Vectorcall(apply_torque, ta, 5, NULL);
+                if (r2 != NULL) {
+                    PyObject *sa[1] = {client};
+                    r3 = PyObject_Vectorcall(step_sim, sa, 1, NULL);
+                }
+            }
+        }
+        Py_XDECREF(force);
+        Py_XDECREF(torque);
+        Py_XDECREF(r1);
+        Py_XDECREF(r2);
+        Py_DECREF(pose);
+        if (r3 == NULL) goto fail;
+        Py_DECREF(r3);
+        t += self->dt;
     }
-    onboard_step(self, q, vel, ang, wp, f, t);
-    return Py_BuildValue("((ddd)(ddd))", f[0], f[1], f[2], t[0], t[1], t[2]);
+    Py_DECREF(minus_one);
+    return PyFloat_FromDouble(t);
+fail:
+    Py_DECREF(minus_one);
+    return NULL;
 }
 
 static PyMethodDef Onboard_methods[] = {
     {"load", (PyCFunction)(void (*)(void))Onboard_load, METH_FASTCALL, "Load the Python objects' state."},
     {"save", (PyCFunction)Onboard_save, METH_NOARGS, "The state, for the Python objects."},
     {"set_gust", (PyCFunction)Onboard_set_gust, METH_O, "The StepGust the steps evaluate (or None)."},
+    {"run", (PyCFunction)(void (*)(void))Onboard_run, METH_FASTCALL,
+     "n physics steps, pybullet's calls included; returns the time after them."},
     {"wind", (PyCFunction)Onboard_wind, METH_O, "The set gust's wind at a time."},
-    {"step", (PyCFunction)(void (*)(void))Onboard_step, METH_FASTCALL,
-     "One physics step: (orn, vel, ang, wind) -> (force_world, torque_world)."},
     {NULL, NULL, 0, NULL},
 };
 

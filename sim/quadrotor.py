@@ -6,9 +6,9 @@ motor response with saturation, rotor thrusts and drag torques, Craig et al. dra
 air velocity, apply all as one world-frame force and torque, step.
 
 Synchronous and deterministic; the async backend (``sim.backend``) and the Gymnasium env drive it.
-Where the simulator's C kernel is built (``sim.sim_kernel``) it runs each step's arithmetic, bit for bit
-the Python loop's (which stays the reference, and runs where it is not built); pybullet's calls are the
-same either way.
+Where the simulator's C kernel is built (``sim.sim_kernel``) it runs the steps, bit for bit the Python
+loop's (which stays the reference, and runs where it is not built); pybullet's calls are the same either
+way, made from C.
 """
 
 from __future__ import annotations
@@ -215,8 +215,9 @@ class QuadrotorSim:
         return self._kernel
 
     def _step_kernel(self, n_steps: int) -> None:
-        """:meth:`_step_python`'s loop with its arithmetic in C: the onboard objects' state goes in
-        before the steps and comes back after, so both paths leave the same state behind."""
+        """:meth:`_step_python`'s loop in C (its arithmetic, and its pybullet calls made from C): the
+        onboard objects' state goes in before the steps and comes back after, so both paths leave the
+        same state behind."""
         k = self._onboard_kernel()
         rc, onboard, cmd = self.onboard.rate_controller, self.onboard, self.command
         k.load(  # type: ignore[attr-defined]
@@ -231,23 +232,22 @@ class QuadrotorSim:
             cmd.thrust_norm,
             self.dt_s,
         )
-        kstep = k.step  # type: ignore[attr-defined]
-        cid, body, dt = self._client, self._body, self.dt_s
         gust_in_kernel = isinstance(self.wind, StepGust)
         wind_at = self.wind.velocity_xyz if self.drag is not None and not gust_in_kernel else None
-        get_pose, get_velocity = p.getBasePositionAndOrientation, p.getBaseVelocity
-        apply_force, apply_torque, step = p.applyExternalForce, p.applyExternalTorque, p.stepSimulation
-        world = p.WORLD_FRAME
-        t_s = self.t_s
-        for _ in range(n_steps):
-            pos, orn = get_pose(body, cid)
-            vel, ang = get_velocity(body, cid)
-            force_w, torque_w = kstep(orn, vel, ang, t_s if wind_at is None else wind_at(t_s))
-            apply_force(body, -1, force_w, pos, world, cid)
-            apply_torque(body, -1, torque_w, world, cid)
-            step(cid)
-            t_s += dt
-            self.t_s = t_s
+        # the loop itself runs in C too, calling pybullet as the Python loop does (same calls, same order)
+        self.t_s = k.run(  # type: ignore[attr-defined]
+            n_steps,
+            self.t_s,
+            self._body,
+            self._client,
+            p.getBasePositionAndOrientation,
+            p.getBaseVelocity,
+            p.applyExternalForce,
+            p.applyExternalTorque,
+            p.stepSimulation,
+            p.WORLD_FRAME,
+            wind_at,
+        )
         integral, prev, rate_dot, sat_pos, sat_neg, unallocated, omega = k.save()  # type: ignore[attr-defined]
         rc.integral = list(integral)
         rc._rate_prev = prev

@@ -23,7 +23,7 @@ from sim import sim_kernel
 from sim.build import build_quadrotor
 from sim.mast import ADC_BITS, ADC_RANGE_V, MastNoise, SyntheticMast
 from sim.px4_onboard import OnboardCommand
-from sim.wind import NoWind, StepGust, Turbulence
+from sim.wind import ConstantWind, NoWind, StepGust, Turbulence
 
 needs_kernel = pytest.mark.skipif(not sim_kernel.available(), reason="the C kernel is not built here")
 LSB_V = 2 * ADC_RANGE_V / 2**ADC_BITS
@@ -91,9 +91,10 @@ def _fly_physics(cfg, kernel: bool, wind, n_ticks: int = 300, drag_scales=(1.0,)
 
 
 @needs_kernel
-@pytest.mark.parametrize("wind", ["gust", "calm"])
+@pytest.mark.parametrize("wind", ["gust", "calm", "constant"])
 def test_physics_step_is_the_python_step_bit_for_bit(cfg, wind):
-    profile = _gust() if wind == "gust" else NoWind()
+    """A StepGust is evaluated in the kernel; any other wind through its ``velocity_xyz``."""
+    profile = {"gust": _gust(), "calm": NoWind(), "constant": ConstantWind((3.0, -1.5, 0.2))}[wind]
     c, kind_c = _fly_physics(cfg, True, profile, drag_scales=(1.0, 0.6, 1.4))
     py, kind_py = _fly_physics(cfg, False, profile, drag_scales=(1.0, 0.6, 1.4))
     assert (kind_c, kind_py) == ("c", "python")
@@ -131,6 +132,24 @@ def test_physics_kernel_state_survives_reset_and_python_steps(cfg):
                 sim.step(6)
             assert mixed.state().pos_enu_m.tolist() == ref.state().pos_enu_m.tolist()
             assert mixed.onboard.rate_controller.integral == ref.onboard.rate_controller.integral
+
+
+class _BrokenWind(NoWind):
+    def velocity_xyz(self, t_s: float) -> tuple[float, float, float]:
+        raise RuntimeError("anemometer on fire")
+
+
+@needs_kernel
+def test_physics_kernel_errors_reach_the_caller(cfg):
+    with build_quadrotor(cfg, _BrokenWind()) as sim:
+        with pytest.raises(RuntimeError, match="anemometer on fire"):
+            sim.step(6)
+    sim = build_quadrotor(cfg, NoWind())
+    sim.close()  # pybullet's client is gone: pybullet's own error, not a crash
+    sim._closed = False
+    with pytest.raises(Exception, match=r"physics server|Not connected"):
+        sim.step(1)
+    sim._closed = True
 
 
 @needs_kernel
