@@ -4,7 +4,9 @@
 
 Reports the in-process flight time (``flowdrone_app.app.fly``: backend set-up, the 1200-tick loop,
 log writing) for N flights, and the cost of one whole ``flowdrone fly --json`` process (Python start,
-imports included), and the per-tick loop cost the flights measured.
+imports included), and the per-tick loop cost the flights measured. The three configurations (no sensing
+pipeline; the default MAST pipeline; the same with the simulator's C kernel off, as an install without a
+compiler flies it) are interleaved flight by flight, so that all see the same machine.
 """
 
 from __future__ import annotations
@@ -16,12 +18,14 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
 
 from flowdrone_app.app import FlightRequest, fly
 from flowdrone_app.config import load_config
+from sim import sim_kernel
 
 
 def main() -> None:
@@ -29,18 +33,27 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=10)
     args = ap.parse_args()
     cfg = load_config()
+    configs = (
+        ("no sensing pipeline (--daq none)", "none", True),
+        ("default: MAST pipeline", None, True),
+        ("default, simulator's C kernel off (sim_kernel.disabled)", None, False),
+    )
     with tempfile.TemporaryDirectory() as tmp:
-        for label, daq in (("no sensing pipeline (--daq none)", "none"), ("default: MAST pipeline", None)):
-            walls, p99s = [], []
-            for seed in range(args.repeats):
-                res = asyncio.run(fly(FlightRequest(seed=seed, log_dir=Path(tmp), daq=daq), cfg))
-                walls.append(res.wall_time_s)
-                p99s.append(res.loop["compute_us_p99"])
-            w = np.array(walls)
+        asyncio.run(fly(FlightRequest(seed=99, log_dir=Path(tmp)), cfg))  # warm: imports, first calls
+        walls: dict[str, list[float]] = {c[0]: [] for c in configs}
+        p99s: dict[str, list[float]] = {c[0]: [] for c in configs}
+        for seed in range(args.repeats):
+            for label, daq, kernel in configs:
+                with nullcontext() if kernel else sim_kernel.disabled():
+                    res = asyncio.run(fly(FlightRequest(seed=seed, log_dir=Path(tmp), daq=daq), cfg))
+                walls[label].append(res.wall_time_s)
+                p99s[label].append(res.loop["compute_us_p99"])
+        for label, _, _ in configs:
+            w = np.array(walls[label])
             print(
                 f"{label}: in-process mission wall time over {len(w)} flights: median {np.median(w):.3f} s "
                 f"(min {w.min():.3f}, max {w.max():.3f}) -> {30.0 / np.median(w):.0f}x real time; "
-                f"per-tick loop cost p99 (median over flights) {np.median(p99s):.0f} us"
+                f"per-tick loop cost p99 (median over flights) {np.median(p99s[label]):.0f} us"
             )
         t0 = time.perf_counter()
         out = subprocess.run(
