@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/bench_speedup.py [--before DIR] [--peer-python PY] [--repeats N]
 
 Each round flies, in this order: this checkout's default 30 s hover-gust mission (baseline controller,
-synthetic MAST -> sensor model -> estimator -> recording) in this process; the same mission from the
-checkout in ``--before`` (a ``git worktree`` with its C kernel built in place: ``python setup.py
-build_ext --inplace``), in a subprocess with that folder first on ``sys.path``; and the peer's hover
+synthetic MAST -> sensor model -> estimator -> recording) three times in this process, the first not
+counted; the same mission three times from the checkout in ``--before`` (a ``git worktree`` with its C
+kernel built in place: ``python setup.py build_ext --inplace``), in a subprocess with that folder first on
+``sys.path``, the first not counted either; and the peer's hover
 (``../shared/peers/gym-pybullet-drones/hover_30s.py --once``: ``CtrlAviary`` + ``DSLPIDControl``,
 ``Physics.PYB_DRAG``, 240 Hz physics, 48 Hz control, 30 s) with the peer's own interpreter. Interleaving
 lets all three see the same machine; the medians over the rounds and their ratios per simulated second
@@ -67,13 +68,20 @@ def main() -> None:
     args = ap.parse_args()
     cfg = load_config()
     now: list[float] = []
+    first: list[float] = []  # each round's first flight of this checkout, after the other programs ran
     before: list[float] = []
     peer: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         asyncio.run(fly(FlightRequest(seed=99, log_dir=Path(tmp)), cfg))  # warm: imports, first-call costs
         for r in range(args.repeats):
-            for seed in (2 * r, 2 * r + 1):  # two flights a round, as the earlier checkout's subprocess
-                now.append(asyncio.run(fly(FlightRequest(seed=seed, log_dir=Path(tmp)), cfg)).wall_time_s)
+            # three flights a round, the first not counted, as the earlier checkout's subprocess: each
+            # side's counted flights follow one of its own (not the other programs' cache footprint)
+            for k, seed in enumerate((1000 + r, 2 * r, 2 * r + 1)):
+                wall = asyncio.run(fly(FlightRequest(seed=seed, log_dir=Path(tmp)), cfg)).wall_time_s
+                if k:
+                    now.append(wall)
+                else:
+                    first.append(wall)
             if args.before:
                 before.extend(_before(args.before, 3)[1:])  # its first flight pays the imports' first calls
             if args.peer_python:
@@ -84,6 +92,7 @@ def main() -> None:
         f"this checkout, default mission: median {med:.3f} s over {len(now)} flights "
         f"= {30 / med:.0f}x real time"
     )
+    print(f"  (each round's uncounted first flight: median {float(np.median(first)):.3f} s)")
     if before:
         mb = float(np.median(before))
         print(
