@@ -115,6 +115,17 @@ def _sensor_kernel() -> tuple[str, str]:
     return "ok", f"{kernel} (flowdrone_app/sensing/_mast_net.c)"
 
 
+def _sim_kernel() -> tuple[str, str]:
+    from sim import sim_kernel
+
+    if not sim_kernel.available():
+        return "warn", (
+            "the simulator's C kernel is not built (no C compiler at install time?): simulated flights "
+            "run its Python/numpy paths, ~1.7x slower; install gcc and reinstall (pip install -e .)"
+        )
+    return "ok", "c (sim/_sim_kernel.c: the physics step and the synthetic MAST)"
+
+
 def _controllers() -> tuple[str, str]:
     from flowdrone_app.flight_setup import CONTROLLERS, build_controller
     from flowdrone_app.config import load_config
@@ -180,6 +191,7 @@ def run_checks(sensor_model: Path | None = None, with_torch: bool = True) -> lis
         ("sensor kernel", _sensor_kernel, frozenset({"sim", "vehicle"})),
         ("controllers", _controllers, frozenset({"sim", "vehicle"})),
         ("pybullet", _pybullet, frozenset({"sim", "training"})),
+        ("simulator kernel", _sim_kernel, frozenset({"sim"})),
         ("mavsdk", _mavsdk, frozenset({"vehicle"})),
         ("daqhats", _daqhats, frozenset({"vehicle"})),
     ]

@@ -57,6 +57,7 @@ def build_quadrotor(cfg: FlowdroneConfig, wind: WindProfile | None = None) -> Qu
 
 
 _IDLE_MAX = 2  # vehicles kept per airframe (one flight at a time per process, one spare)
+_IDLE_TOTAL = 4  # vehicles kept in all
 _idle: dict[tuple[object, ...], list[QuadrotorSim]] = {}
 _idle_lock = threading.Lock()
 
@@ -86,16 +87,25 @@ def lease_quadrotor(cfg: FlowdroneConfig, wind: WindProfile | None = None) -> Qu
 
 
 def release_quadrotor(sim: QuadrotorSim) -> None:
-    """A leased vehicle's flight is over: keep it for the next (or close it, when enough are idle)."""
+    """A leased vehicle's flight is over: keep it for the next (or close it, when enough are idle: at
+    most ``_IDLE_MAX`` of one airframe and ``_IDLE_TOTAL`` in all, the longest idle closed first, so that
+    a campaign sweeping many airframes does not pile up worlds)."""
     key = getattr(sim, "pool_key", None)
-    keep = False
-    if key is not None and not sim.closed and sim.collisions:
-        with _idle_lock:
-            idle = _idle.setdefault(key, [])
-            if any(s is sim for s in idle):  # released twice: it is idle already
-                return
-            if len(idle) < _IDLE_MAX:
-                idle.append(sim)
-                keep = True
-    if not keep:
+    if key is None or sim.closed or not sim.collisions:
         sim.close()
+        return
+    evicted: list[QuadrotorSim] = []
+    with _idle_lock:
+        idle = _idle.setdefault(key, [])
+        if any(s is sim for s in idle):  # released twice: it is idle already
+            return
+        if len(idle) >= _IDLE_MAX:
+            evicted.append(sim)
+        else:
+            idle.append(sim)
+            _idle[key] = _idle.pop(key)  # this airframe is the most recently used
+            while sum(len(v) for v in _idle.values()) > _IDLE_TOTAL:
+                oldest = next(k for k, v in _idle.items() if v)
+                evicted.append(_idle[oldest].pop(0))
+    for s in evicted:
+        s.close()

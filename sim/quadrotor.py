@@ -182,8 +182,8 @@ class QuadrotorSim:
             self._step_python(n_steps)
 
     def _onboard_kernel(self) -> object:
-        """The C kernel's onboard object for the current gains and drag (the Gymnasium env changes the
-        drag between episodes: a new one is made then)."""
+        """The C kernel's onboard object for the current gains, drag and wind (the Gymnasium env changes
+        the drag between episodes, a leased world gets a new flight's wind: a new one is made then)."""
         rc = self.onboard.rate_controller
         key = (rc.gains, rc.dterm_cutoff_hz, self.drag)
         if self._kernel is None or key != self._kernel_key or self.wind is not self._kernel_wind:

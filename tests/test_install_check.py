@@ -16,6 +16,7 @@ NAMES = [
     "sensor kernel",
     "controllers",
     "pybullet",
+    "simulator kernel",
     "mavsdk",
     "daqhats",
 ]
@@ -33,8 +34,9 @@ def test_this_installation_is_ready_for_simulated_flights_and_the_vehicle():
     assert rc == 0 and doc["ok"] and doc["role"] == "sim"
     by_name = {c["name"]: c for c in doc["checks"]}
     assert list(by_name) == NAMES  # torch only when training is asked about
-    assert all(by_name[n]["status"] == "ok" for n in NAMES if n not in ("sensor kernel", "daqhats"))
-    assert by_name["sensor kernel"]["status"] in ("ok", "warn")
+    kernels = ("sensor kernel", "simulator kernel")
+    assert all(by_name[n]["status"] == "ok" for n in NAMES if n not in (*kernels, "daqhats"))
+    assert all(by_name[n]["status"] in ("ok", "warn") for n in kernels)
     assert "wind-aware" in by_name["controllers"]["detail"]
     rc, doc = _check_json("--for", "vehicle")
     assert rc == 0, doc  # daqhats missing is a warning: only --daq mcc118 needs it

@@ -126,3 +126,13 @@ def test_released_twice_or_closed_is_harmless():
     release_quadrotor(b)
     assert b.closed
     np.testing.assert_equal(len(build._idle), 0)
+
+
+def test_a_campaign_over_many_airframes_keeps_only_a_few_worlds():
+    sims = []
+    for k in range(8):
+        sim = lease_quadrotor(load_config(overrides=[f"sim.mass_scale={0.8 + 0.05 * k}"]))
+        release_quadrotor(sim)
+        sims.append(sim)
+    assert sum(len(v) for v in build._idle.values()) == build._IDLE_TOTAL
+    assert all(s.closed for s in sims[:4]) and not any(s.closed for s in sims[4:]), "the oldest go first"

@@ -324,7 +324,12 @@ def test_a_short_daq_write_loses_the_partial_row(tmp_path, monkeypatch):
     assert np.load(path).shape == (1, 8) and path.stat().st_size == 128 + 64
 
 
-def test_a_whole_flight_on_a_disk_that_fills_flies_its_mission_and_returns_0(tmpfs):
+def test_a_whole_flight_on_a_disk_that_fills_flies_its_mission_and_returns_0(tmpfs, monkeypatch):
+    from flowdrone_app.runtime import flight
+
+    # the log writer flushes on a wall-clock period: a simulated flight takes ~0.25 s, so flush often
+    # enough that the log and the DAQ recording fill the disk together, mid-flight, however fast it runs
+    monkeypatch.setattr(flight, "FLUSH_PERIOD_S", 0.005)
     disk = tmpfs("1200k")  # passes the 1 MiB check; the flight writes ~2.5 MB
     logs = disk / "logs"
     buf = StringIO()
