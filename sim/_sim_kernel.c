@@ -357,6 +357,7 @@ static int Onboard_init(Onboard *self, PyObject *args, PyObject *kwds) {
     }
     self->dt = 0.0;
     self->has_gust = 0;
+    PyMem_Free(self->g_turb); /* NULL from tp_new, or an earlier __init__'s */
     self->g_turb = NULL;
     return 0;
 }
@@ -367,8 +368,8 @@ static void Onboard_dealloc(Onboard *self) {
 }
 
 /* set_gust(spec or None): spec = (start, base, top, slope, high_start, dip_start_after_high, dip_depth,
- * dip_duration, end, unit_x, unit_y, turbulence samples or None, turbulence dt), StepGust.kernel_spec();
- * step() then takes the time instead of the wind. None: step() takes the wind. */
+ * dip_duration, end, unit_x, unit_y, turbulence samples or None, turbulence dt), StepGust.kernel_spec():
+ * run() then evaluates that gust itself. None: run() asks its wind_at for the wind. */
 static PyObject *Onboard_set_gust(Onboard *self, PyObject *spec) {
     PyMem_Free(self->g_turb);
     self->g_turb = NULL;
