@@ -4,10 +4,11 @@
 hot paths of a simulated flight, each beside its Python original, which stays the reference and runs
 wherever the kernel is not built:
 
-* the physics step's arithmetic (``QuadrotorSim.step``: PX4's rate loop and allocation, motors, rotor
-  forces, drag), bit for bit the Python's;
-* the synthetic MAST's block (``SimDaq.read_new``'s relative air, ``SyntheticMast.sample``), to rounding:
-  libm's transcendental functions against numpy's vectorized ones (tests/test_sim_kernel.py).
+* the physics loop (``QuadrotorSim.step``: PX4's rate loop and allocation, motors, rotor forces, drag,
+  a ``StepGust``'s wind, and the loop's pybullet calls made from C), bit for bit the Python's;
+* the synthetic MAST's block (``SimDaq.read_new``: the gust at the sample instants, bit for bit; the
+  relative air; ``SyntheticMast.sample``, to rounding: libm's transcendental functions against numpy's
+  vectorized ones). tests/test_sim_kernel.py holds each to its original.
 
 ``available()`` says whether it is built; ``disabled()`` turns it off for a block of code (the tests
 and ``benchmarks/flight_fingerprint.py --no-sim-kernel`` compare the two).
