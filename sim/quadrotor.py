@@ -14,6 +14,8 @@ way, made from C.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+
 import numpy as np
 
 from flowdrone_app.core.types import VehicleState
@@ -106,6 +108,7 @@ class QuadrotorSim:
         self._kernel: object | None = None
         self._kernel_key: tuple[object, ...] = ()
         self._kernel_wind: object = None
+        self._kernel_wind_at: Callable[[float], tuple[float, float, float]] | None = None
         self.reset()
 
     @property
@@ -210,6 +213,7 @@ class QuadrotorSim:
             # a StepGust is evaluated in the kernel too (the same arithmetic); other winds come per step
             gust = self.wind if isinstance(self.wind, StepGust) else None
             self._kernel.set_gust(None if gust is None else gust.kernel_spec())  # type: ignore[attr-defined]
+            self._kernel_wind_at = self.wind.velocity_xyz if gust is None and self.drag is not None else None
             self._kernel_key = key
             self._kernel_wind = self.wind  # held: compared by identity, never by value
         return self._kernel
@@ -232,8 +236,6 @@ class QuadrotorSim:
             cmd.thrust_norm,
             self.dt_s,
         )
-        gust_in_kernel = isinstance(self.wind, StepGust)
-        wind_at = self.wind.velocity_xyz if self.drag is not None and not gust_in_kernel else None
         # the loop itself runs in C too, calling pybullet as the Python loop does (same calls, same order)
         self.t_s = k.run(  # type: ignore[attr-defined]
             n_steps,
@@ -246,7 +248,7 @@ class QuadrotorSim:
             p.applyExternalTorque,
             p.stepSimulation,
             p.WORLD_FRAME,
-            wind_at,
+            self._kernel_wind_at,
         )
         integral, prev, rate_dot, sat_pos, sat_neg, unallocated, omega = k.save()  # type: ignore[attr-defined]
         rc.integral = list(integral)

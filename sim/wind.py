@@ -189,7 +189,7 @@ class StepGust:
             self.end_s,
             self._unit[0],
             self._unit[1],
-            None if turb is None else turb._list,  # type: ignore[attr-defined]
+            None if turb is None else turb.samples,
             1.0 if turb is None else turb.dt_s,
         )
 

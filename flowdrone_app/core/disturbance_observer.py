@@ -60,6 +60,15 @@ class ObserverGains:
         if not (math.isfinite(lo) and math.isfinite(hi) and 0.1 <= lo < 1.0 < hi <= 10.0):
             raise ValueError(f"kappa_range = {self.kappa_range}: must hold 1 within [0.1, 10]")
 
+    def step_coefficients(self, dt_s: float, motor_time_constant_s: float) -> tuple[float, float, float]:
+        """The first-order steps per tick of ``dt_s``: (the motors' lag, the estimate's low-pass, the
+        thrust effectiveness's low-pass), for the observer and its batched twin alike."""
+        return (
+            1.0 - math.exp(-dt_s / motor_time_constant_s),
+            1.0 - math.exp(-2.0 * math.pi * self.cutoff_hz * dt_s),
+            1.0 - math.exp(-2.0 * math.pi * self.kappa_cutoff_hz * dt_s),
+        )
+
 
 class DisturbanceObserver:
     """``update(state, thrust_n)`` once per tick -> the external acceleration ``d`` (m/s^2, ENU).
@@ -78,9 +87,9 @@ class DisturbanceObserver:
         self.mass_kg = mass_kg
         self.dt_s = dt_s
         self.gains = gains or ObserverGains()
-        self._motor_alpha = 1.0 - math.exp(-dt_s / motor_time_constant_s)
-        self._lpf_alpha = 1.0 - math.exp(-2.0 * math.pi * self.gains.cutoff_hz * dt_s)
-        self._kappa_alpha = 1.0 - math.exp(-2.0 * math.pi * self.gains.kappa_cutoff_hz * dt_s)
+        self._motor_alpha, self._lpf_alpha, self._kappa_alpha = self.gains.step_coefficients(
+            dt_s, motor_time_constant_s
+        )
         self.reset()
 
     def reset(self) -> None:

@@ -9,8 +9,6 @@ operations in the same order, per vehicle (``tests/test_wind_prior.py`` holds th
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from flowdrone_app.core.aero import DragModel
@@ -44,9 +42,9 @@ class BatchedDisturbanceObserver:
         self.mass_kg = mass_kg
         self.dt_s = dt_s
         self.gains = gains or ObserverGains()
-        self._motor_alpha = 1.0 - math.exp(-dt_s / motor_time_constant_s)
-        self._lpf_alpha = 1.0 - math.exp(-2.0 * math.pi * self.gains.cutoff_hz * dt_s)
-        self._kappa_alpha = 1.0 - math.exp(-2.0 * math.pi * self.gains.kappa_cutoff_hz * dt_s)
+        self._motor_alpha, self._lpf_alpha, self._kappa_alpha = self.gains.step_coefficients(
+            dt_s, motor_time_constant_s
+        )
         self._v_prev = np.zeros((3, n))
         self._z_prev = np.zeros((3, n))
         self._act = np.zeros(n)
