@@ -120,8 +120,9 @@ def _sim_kernel() -> tuple[str, str]:
 
     if not sim_kernel.available():
         return "warn", (
-            "the simulator's C kernel is not built (no C compiler at install time?): simulated flights "
-            "run its Python/numpy paths, ~1.7x slower; install gcc and reinstall (pip install -e .)"
+            f"the simulator's C kernel does not load ({sim_kernel.import_error}; no C compiler at install "
+            "time?): simulated flights run its Python/numpy paths, ~1.7x slower; install gcc and "
+            "reinstall (pip install -e .)"
         )
     return "ok", "c (sim/_sim_kernel.c: the physics step and the synthetic MAST)"
 

@@ -22,8 +22,11 @@ from types import ModuleType
 
 try:  # optional: depends on the build
     from sim import _sim_kernel as _kernel
-except ImportError:  # pragma: no cover - depends on the build
+
+    import_error = ""
+except ImportError as exc:  # pragma: no cover - depends on the build
     _kernel = None
+    import_error = str(exc)  # not built, or a broken file: what flowdrone check says
 
 _enabled = True
 
