@@ -157,7 +157,7 @@ class SimVehicle:
         """The simulator's wind at the last state read (the same instant the controller sees)."""
         sim = self.sim
         st = self._last_state if self._last_state is not None else sim.state()
-        w = sim.wind.velocity_xyz(st.t_s)
+        w = sim.wind_xyz(st.t_s)
         v = st.vel_enu_m_s.tolist()
         air_rel_flu = st.kinematics.to_body((w[0] - v[0], w[1] - v[1], w[2] - v[2]))
         return WindEstimate(

@@ -81,7 +81,10 @@ class SyntheticMast:
         self._taps = fir_taps(bandwidth_hz, sample_rate_hz)
         self._history: np.ndarray | None = None  # last (n_taps - 1) static samples
         n = self.noise
-        self._drift = rng.normal(0.0, n.drift_v, N_ELEMENTS) if n.drift_v > 0 else np.zeros(N_ELEMENTS)
+        # the channels' offsets, plain floats (five of them, advanced once a block: cheaper than an array)
+        self._drift: list[float] = (
+            rng.normal(0.0, n.drift_v, N_ELEMENTS).tolist() if n.drift_v > 0 else [0.0] * N_ELEMENTS
+        )
         self._drift_a = math.exp(-1.0 / (sample_rate_hz * n.drift_time_s))
         self._lsb_v = 2 * ADC_RANGE_V / 2**ADC_BITS
         kmod = sim_kernel.module() if kernel and len(self._taps) == 3 else None
@@ -150,7 +153,7 @@ class SyntheticMast:
         drift = self._advance_drift(n)
         noise = self._rng.normal(0.0, self.noise.noise_v, (n, N_ELEMENTS))
         out = np.empty((n, N_ELEMENTS))
-        self._kernel.volts(out, air, drift.tolist(), noise)  # type: ignore[union-attr]
+        self._kernel.volts(out, air, drift, noise)  # type: ignore[union-attr]
         return out
 
     @property
@@ -161,16 +164,16 @@ class SyntheticMast:
             return None if h is None else np.array(h)
         return None if self._history is None else self._history.copy()
 
-    def _advance_drift(self, n: int) -> np.ndarray:
+    def _advance_drift(self, n: int) -> list[float]:
         """The channels' offsets for a block of ``n`` samples (the Ornstein-Uhlenbeck drift, advanced once
         per block: its time constant, 60 s, is so much longer than a block, 25 ms, that holding it within
         the block changes nothing)."""
         nz = self.noise
         if nz.drift_v > 0:
             an = self._drift_a**n
-            self._drift = an * self._drift + self._rng.normal(
-                0.0, nz.drift_v * math.sqrt(1 - an * an), N_ELEMENTS
-            )
+            step = self._rng.normal(0.0, nz.drift_v * math.sqrt(1 - an * an), N_ELEMENTS).tolist()
+            # numpy's elementwise operations, one by one: the same bits
+            self._drift = [an * d + s for d, s in zip(self._drift, step, strict=True)]
         return self._drift
 
     def _measure(self, static: np.ndarray) -> np.ndarray:

@@ -341,6 +341,13 @@ class QuadrotorSim:
     def wind_enu_m_s(self) -> np.ndarray:
         return self.wind.velocity_enu_m_s(self.t_s)
 
+    def wind_xyz(self, t_s: float) -> tuple[float, float, float]:
+        """The wind at ``t_s`` as three floats: from the C kernel where it evaluates the gust (the same
+        arithmetic, the same bits: tests/test_sim_kernel.py), else from the wind itself."""
+        if self._kernel_module is not None and isinstance(self.wind, StepGust):
+            return self._onboard_kernel().wind(t_s)  # type: ignore[attr-defined,no-any-return]
+        return self.wind.velocity_xyz(t_s)
+
 
 def _rotmat_xyzw(x: float, y: float, z: float, w: float) -> np.ndarray:
     return np.array(

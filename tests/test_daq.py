@@ -76,6 +76,40 @@ def test_samples_between_is_the_1khz_grid():
     assert len(samples_between(0.025, 0.05)) == 25 and len(samples_between(0.05, 0.05)) == 0
 
 
+def test_samples_between_from_its_grid_is_k_over_rate_bit_for_bit():
+    """The instants copied from the precomputed grid are the k / rate computed each time, everywhere:
+    within the grid, across its end, before time 0, backwards, and at another rate."""
+    rng = np.random.default_rng(0)
+    starts = np.concatenate([rng.uniform(-0.1, 70.0, 3000), [0.0, 65.5, 65.536 - 0.01, 65.536]])
+    for a in starts.tolist():
+        for b in (a + 0.025, a + 0.0004, a - 0.01, a + 1.0):
+            for rate in (1000.0, 500.0):
+                k0, k1 = int(np.floor(a * rate + 1e-9)) + 1, int(np.floor(b * rate + 1e-9))
+                got, want = samples_between(a, b, rate), np.arange(k0, k1 + 1) / rate
+                assert got.dtype == want.dtype and got.tobytes() == want.tobytes(), (a, b, rate)
+    t = samples_between(1.0, 1.025)
+    t[0] = -1.0  # a copy: the next block's instants are not changed by a caller's writes
+    assert samples_between(1.0, 1.025)[0] == 1.001
+
+
+def test_recording_assembles_many_blocks_at_the_flush_as_it_received_them(tmp_path):
+    """Blocks are kept until the flush and assembled there: each row is its block's time, sequence
+    number, voltages and overrun flag, in the order appended, uneven block lengths included; a block
+    whose voltages have the wrong shape is refused at once, and the blocks before it are still written."""
+    rec = DaqRecorder(tmp_path / "r.daq.npy")
+    blocks = [_block(k, k * 0.03, n=(25, 1, 30, 7)[k % 4], overrun=(k % 5 == 3)) for k in range(23)]
+    for b in blocks:
+        rec.append(b)
+    bad = DaqBlock(seq=99, t_s=np.arange(3) / 1000.0, volts=np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="DAQ block 99: volts \\(3, 4\\), expected \\(3, 5\\)"):
+        rec.append(bad)
+    rec.close()
+    rows = np.load(tmp_path / "r.daq.npy")
+    columns = [[b.t_s, np.full(b.n, b.seq), b.volts, np.full(b.n, float(b.overrun))] for b in blocks]
+    want = np.concatenate([np.column_stack(c) for c in columns])
+    assert rows.shape == want.shape and rows.tobytes() == want.tobytes()
+
+
 # --- a fake of MCC's daqhats, following its documented calls -------------------------------------
 ScanRead = namedtuple(
     "MCC118ScanRead", ["running", "hardware_overrun", "buffer_overrun", "triggered", "timeout", "data"]

@@ -35,6 +35,9 @@ def test_angles_rotation_and_world_rate(roll, pitch, yaw):
 def test_computed_once_per_state_and_anew_for_a_new_one():
     st = _state(quat_from_euler(0.1, 0.2, 0.3))
     assert st.kinematics is st.kinematics
+    kin = st.kinematics  # the array forms are made on first use, then kept
+    assert kin.rotmat is kin.rotmat and kin.rate_enu_rad_s is kin.rate_enu_rad_s
+    assert kin.rotmat.tolist() == [list(r) for r in kin.rot_rows]
     moved = dataclasses.replace(st, quat_enu_flu=quat_from_euler(0.0, 0.0, 1.0))
     assert moved.kinematics.euler_rad == pytest.approx((0.0, 0.0, 1.0), abs=1e-12)
     assert st == dataclasses.replace(st)  # the cache takes no part in equality

@@ -92,7 +92,7 @@ class DaqRecorder:
         self._lost_in_append = 0  # samples appended after the stop (the appending thread only)
         self._lost_in_flush = 0  # samples whose write failed, or taken after the stop (under the lock)
         self._fd: int | None = None
-        self._buf: list[np.ndarray] = []
+        self._buf: list[tuple[np.ndarray, int, np.ndarray, bool]] = []  # (t_s, seq, volts, overrun)
         self._buf_rows = 0
         self._lock = threading.Lock()  # append and flush may run in different threads
         self._disk = DiskRecord("DAQ recording", str(path))
@@ -123,28 +123,40 @@ class DaqRecorder:
         write_all(self._fd, self._header(), 0)
 
     def append(self, block: DaqBlock) -> None:
-        if block.n == 0:
+        """Queues the block for the next :meth:`flush` (its arrays are kept, not copied: a block is never
+        changed once delivered; the rows are assembled at the flush, for all queued blocks at once)."""
+        n = len(block.t_s)
+        if n == 0:
             return
         if self._disk.stopped:
-            self._lost_in_append += block.n
+            self._lost_in_append += n
             return
-        rows = np.empty((block.n, len(RECORD_COLUMNS)), dtype="<f8")
-        rows[:, 0] = block.t_s
-        rows[:, 1] = block.seq
-        rows[:, 2:7] = block.volts
-        rows[:, 7] = FLAG_OVERRUN if block.overrun else 0
+        if block.volts.shape != (n, N_CHANNELS):  # refused here, not at the flush with the others
+            shape = block.volts.shape
+            raise ValueError(f"DAQ block {block.seq}: volts {shape}, expected ({n}, {N_CHANNELS})")
         with self._lock:
-            self._buf.append(rows)
-            self._buf_rows += block.n
+            self._buf.append((block.t_s, block.seq, block.volts, block.overrun))
+            self._buf_rows += n
         if self._buf_rows >= self._MAX_BUFFERED_ROWS:
             self.flush()
+
+    def _rows(self) -> np.ndarray:
+        """The queued blocks as one (n, 8) array of :data:`RECORD_COLUMNS` (under the lock)."""
+        buf = self._buf
+        lengths = [len(t) for t, _seq, _v, _o in buf]
+        rows = np.empty((sum(lengths), len(RECORD_COLUMNS)), dtype="<f8")
+        rows[:, 0] = np.concatenate([t for t, _seq, _v, _o in buf])
+        rows[:, 1] = np.repeat([seq for _t, seq, _v, _o in buf], lengths)
+        rows[:, 2:7] = np.concatenate([v for _t, _seq, v, _o in buf])
+        rows[:, 7] = np.repeat([FLAG_OVERRUN if o else 0 for _t, _seq, _v, o in buf], lengths)
+        return rows
 
     def flush(self) -> None:
         """Write the buffered rows, whole rows only, and the header's new row count."""
         with self._lock:
             if not self._buf:
                 return
-            rows = np.concatenate(self._buf) if len(self._buf) > 1 else self._buf[0]
+            rows = self._rows()
             self._buf, self._buf_rows = [], 0
             if self._disk.stopped or self._fd is None:
                 self._lost_in_flush += len(rows)
@@ -366,8 +378,19 @@ class ReplayDaq:
         )
 
 
+_GRID_SAMPLES = 1 << 16  # the first 65 s of the default rate's instants, made once (0.5 MB)
+_grid: np.ndarray | None = None
+
+
 def samples_between(t_prev_s: float, t_now_s: float, rate_hz: float = SAMPLE_RATE_HZ) -> np.ndarray:
-    """Sample instants k / rate in (t_prev, t_now] (the hardware clock's grid)."""
+    """Sample instants k / rate in (t_prev, t_now] (the hardware clock's grid). At the default rate,
+    within the first ``_GRID_SAMPLES``, they are copied from a grid computed once: the same k / rate,
+    bit for bit, without a division per sample each tick."""
+    global _grid
     k0 = math.floor(t_prev_s * rate_hz + 1e-9) + 1
     k1 = math.floor(t_now_s * rate_hz + 1e-9)
+    if rate_hz == SAMPLE_RATE_HZ and 0 <= k0 <= k1 < _GRID_SAMPLES:  # (a negative index would wrap)
+        if _grid is None:
+            _grid = np.arange(_GRID_SAMPLES) / SAMPLE_RATE_HZ
+        return _grid[k0 : k1 + 1].copy()
     return np.arange(k0, k1 + 1) / rate_hz
