@@ -9,7 +9,7 @@ cd "$(dirname "$0")"
 VENV=.venv
 PY=${PYTHON:-python3}
 # the install's inputs: the metadata and the C kernels that setup.py builds
-stamp="$VENV/.installed-$(cat pyproject.toml setup.py flowdrone_app/sensing/_mast_net*.[ch] sim/_sim_kernel.c | sha256sum | cut -c1-16)"
+stamp="$VENV/.installed-$(cat pyproject.toml setup.py flowdrone_app/sensing/_mast_net*.[ch] flowdrone_app/runtime/_log_format.c sim/_sim_kernel.c | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   echo "run.sh: setting up $VENV (first run or pyproject.toml changed)..." >&2
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"

@@ -1,5 +1,6 @@
-"""Builds the optional C accelerators: the MAST sensor networks' (flowdrone_app/sensing/_mast_net.c) and
-the simulator's (sim/_sim_kernel.c: the onboard physics step and the synthetic MAST).
+"""Builds the optional C accelerators: the MAST sensor networks' (flowdrone_app/sensing/_mast_net.c), the
+flight log's number formatting (flowdrone_app/runtime/_log_format.c) and the simulator's
+(sim/_sim_kernel.c: the onboard physics step and the synthetic MAST).
 
 Everything else about the package is in pyproject.toml. Where no C compiler is found the build goes on
 without them (``optional=True``) and the Python / numpy implementations run: the same results (the
@@ -15,6 +16,12 @@ setup(
             ["flowdrone_app/sensing/_mast_net.c"],
             depends=["flowdrone_app/sensing/_mast_net_pass.h"],
             extra_compile_args=["-O3", "-std=gnu11"],
+            optional=True,
+        ),
+        Extension(
+            "flowdrone_app.runtime._log_format",
+            ["flowdrone_app/runtime/_log_format.c"],
+            extra_compile_args=["-O2", "-std=gnu11"],
             optional=True,
         ),
         Extension(

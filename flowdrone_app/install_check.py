@@ -127,6 +127,18 @@ def _sim_kernel() -> tuple[str, str]:
     return "ok", "c (sim/_sim_kernel.c: the physics step and the synthetic MAST)"
 
 
+def _log_formatter() -> tuple[str, str]:
+    from flowdrone_app.runtime import log_format
+
+    if not log_format.available():
+        return "warn", (
+            f"the flight log's C formatter does not load ({log_format.import_error}; no C compiler at "
+            "install time?): logs are formatted in Python, the same bytes, ~4x the cost; install gcc and "
+            "reinstall (pip install -e .)"
+        )
+    return "ok", "c (flowdrone_app/runtime/_log_format.c)"
+
+
 def _controllers() -> tuple[str, str]:
     from flowdrone_app.flight_setup import CONTROLLERS, build_controller
     from flowdrone_app.config import load_config
@@ -190,6 +202,7 @@ def run_checks(sensor_model: Path | None = None, with_torch: bool = True) -> lis
         ("configuration", _config, frozenset({"sim", "vehicle"})),
         ("sensor model", _sensor_model(sensor_model), frozenset({"sim", "vehicle"})),
         ("sensor kernel", _sensor_kernel, frozenset({"sim", "vehicle"})),
+        ("log formatter", _log_formatter, frozenset({"sim", "vehicle"})),
         ("controllers", _controllers, frozenset({"sim", "vehicle"})),
         ("pybullet", _pybullet, frozenset({"sim", "training"})),
         ("simulator kernel", _sim_kernel, frozenset({"sim"})),

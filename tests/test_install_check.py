@@ -14,6 +14,7 @@ NAMES = [
     "configuration",
     "sensor model",
     "sensor kernel",
+    "log formatter",
     "controllers",
     "pybullet",
     "simulator kernel",
@@ -34,7 +35,7 @@ def test_this_installation_is_ready_for_simulated_flights_and_the_vehicle():
     assert rc == 0 and doc["ok"] and doc["role"] == "sim"
     by_name = {c["name"]: c for c in doc["checks"]}
     assert list(by_name) == NAMES  # torch only when training is asked about
-    kernels = ("sensor kernel", "simulator kernel")
+    kernels = ("sensor kernel", "log formatter", "simulator kernel")
     assert all(by_name[n]["status"] == "ok" for n in NAMES if n not in (*kernels, "daqhats"))
     assert all(by_name[n]["status"] in ("ok", "warn") for n in kernels)
     assert "wind-aware" in by_name["controllers"]["detail"]

@@ -34,6 +34,7 @@ from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.core.controllers import ControlOutput
 from flowdrone_app.core.storage import DiskRecord
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
+from flowdrone_app.runtime.log_format import format_rows
 
 FORMAT_VERSION = 1
 FLUSH_PERIOD_S = 0.2
@@ -87,7 +88,6 @@ COLUMNS: list[tuple[str, str]] = [
 ]
 COLUMN_NAMES = [name for name, _ in COLUMNS]
 _N_COLUMNS = len(COLUMN_NAMES)
-_ROW_FORMAT = ",".join(["%.7g"] * _N_COLUMNS) + "\n"
 
 
 def software_versions() -> dict[str, str]:
@@ -328,7 +328,7 @@ class FlightLog:
                 if self._disk.stop_t is None:
                     self._disk.stop_t = float(rows[0][0])
                 return
-            data = "".join(_ROW_FORMAT % tuple(row) for row in rows).encode()
+            data = format_rows(rows, _N_COLUMNS)
             written = 0
             try:
                 written = write_all(self._fd, data)
