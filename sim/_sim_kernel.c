@@ -776,15 +776,26 @@ static int Mast_init(Mast *self, PyObject *args, PyObject *kwds) {
     return 0;
 }
 
-/* volts(out (n, 5), air (n, 3), offset (5 floats), noise (n, 5)): the voltages of consecutive samples
- * of the relative air; the first sample ever seeds the filter's history (SyntheticMast's first block). */
+/* volts(out (n, 5), air (n, 3), drift (5 floats), an, drift_scale or None, noise_scale, z): the voltages
+ * of consecutive samples of the relative air, and the channels' new drift (returned, 5 floats).
+ *
+ * z holds the block's standard normal draws, in the order SyntheticMast's numpy path draws its normals:
+ * first the drift's five (when drift_scale is not None), then the noise's n x 5, row by row. A normal
+ * of scale s is 0.0 + s z, draw for draw (numpy's Generator.normal is loc + scale * standard_normal), so
+ * one draw call here gives the numpy path's two, bit for bit. The drift advances once per block:
+ * drift' = an drift + (0.0 + drift_scale z). The first sample ever seeds the filter's history
+ * (SyntheticMast's first block). */
 static PyObject *Mast_volts(Mast *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 4) {
-        PyErr_SetString(PyExc_TypeError, "volts() takes 4 arguments: out, air, offset, noise");
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError,
+                        "volts() takes 7 arguments: out, air, drift, an, drift_scale, noise_scale, z");
         return NULL;
     }
-    double offset[N_EL];
-    if (read_floats(args[2], offset, N_EL, "offset") < 0) return NULL;
+    double offset[N_EL], an, drift_scale = 0.0, noise_scale;
+    const int drifting = args[4] != Py_None;
+    if (read_floats(args[2], offset, N_EL, "drift") < 0 || read_double(args[3], &an) ||
+        (drifting && read_double(args[4], &drift_scale)) || read_double(args[5], &noise_scale))
+        return NULL;
     Py_buffer bo, ba, bn;
     if (get_f64(args[0], &bo, "out", 1, -1, N_EL) < 0) return NULL;
     Py_ssize_t n = bo.len / (8 * N_EL);
@@ -792,13 +803,18 @@ static PyObject *Mast_volts(Mast *self, PyObject *const *args, Py_ssize_t nargs)
         PyBuffer_Release(&bo);
         return NULL;
     }
-    if (get_f64(args[3], &bn, "noise", 0, n, N_EL) < 0) {
+    if (get_f64(args[6], &bn, "z", 0, N_EL * (n + drifting), 1) < 0) {
         PyBuffer_Release(&bo);
         PyBuffer_Release(&ba);
         return NULL;
     }
+    const double *z = bn.buf;
+    if (drifting) {
+        for (int e = 0; e < N_EL; e++) offset[e] = an * offset[e] + (0.0 + drift_scale * z[e]);
+        z += N_EL;
+    }
     double *out = bo.buf;
-    const double *air = ba.buf, *noise = bn.buf;
+    const double *air = ba.buf;
     const double lsb = self->lsb, adc_range = self->adc_range, top = adc_range - lsb;
     const double *taps = self->taps;
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -824,7 +840,7 @@ static PyObject *Mast_volts(Mast *self, PyObject *const *args, Py_ssize_t nargs)
             double filtered = taps[0] * stat[e] + taps[1] * self->hist[1][e] + taps[2] * self->hist[0][e];
             self->hist[0][e] = self->hist[1][e];
             self->hist[1][e] = stat[e];
-            double v = filtered + offset[e] + noise[N_EL * i + e];
+            double v = filtered + offset[e] + (0.0 + noise_scale * z[N_EL * i + e]);
             v = nearbyint(v / lsb) * lsb;
             v = v < -adc_range ? -adc_range : v; /* the rails, NaN kept as numpy's */
             out[N_EL * i + e] = v > top ? top : v;
@@ -833,7 +849,7 @@ static PyObject *Mast_volts(Mast *self, PyObject *const *args, Py_ssize_t nargs)
     PyBuffer_Release(&bo);
     PyBuffer_Release(&ba);
     PyBuffer_Release(&bn);
-    Py_RETURN_NONE;
+    return Py_BuildValue("(ddddd)", offset[0], offset[1], offset[2], offset[3], offset[4]);
 }
 
 /* history: ((older five), (newer five)) static samples, or None before the first sample */
@@ -853,7 +869,7 @@ static PyObject *Mast_history(Mast *self, void *closure) {
 
 static PyMethodDef Mast_methods[] = {
     {"volts", (PyCFunction)(void (*)(void))Mast_volts, METH_FASTCALL,
-     "volts(out, air, offset, noise): the voltages of a block of relative air."},
+     "volts(out, air, drift, an, drift_scale, noise_scale, z) -> new drift: a block's voltages."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -23,6 +23,7 @@ generator in the same order; numpy stays the reference (tests/test_sim_kernel.py
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,7 +83,7 @@ class SyntheticMast:
         self._history: np.ndarray | None = None  # last (n_taps - 1) static samples
         n = self.noise
         # the channels' offsets, plain floats (five of them, advanced once a block: cheaper than an array)
-        self._drift: list[float] = (
+        self._drift: Sequence[float] = (
             rng.normal(0.0, n.drift_v, N_ELEMENTS).tolist() if n.drift_v > 0 else [0.0] * N_ELEMENTS
         )
         self._drift_a = math.exp(-1.0 / (sample_rate_hz * n.drift_time_s))
@@ -145,15 +146,22 @@ class SyntheticMast:
         return self._measure(static)
 
     def _sample_kernel(self, air: np.ndarray) -> np.ndarray:
-        """:meth:`sample` in the C kernel: static response, filter, drift, noise and ADC in one pass (the
-        same draws from the generator, in the same order)."""
+        """:meth:`sample` in the C kernel: drift, static response, filter, noise and ADC in one pass.
+
+        The numpy path draws the drift's five normals, then the block's noise; a normal of scale ``s``
+        is ``0.0 + s z`` draw for draw (``Generator.normal``), so the same standard normals, drawn here
+        in one call and scaled in the kernel, give the same bits from the same generator state."""
         n = len(air)
         if n == 0:  # nothing sampled: the filter's history waits for the first real sample
             return np.zeros((0, N_ELEMENTS))
-        drift = self._advance_drift(n)
-        noise = self._rng.normal(0.0, self.noise.noise_v, (n, N_ELEMENTS))
+        nz = self.noise
+        an, drift_scale = 1.0, None
+        if nz.drift_v > 0:  # as _advance_drift
+            an = self._drift_a**n
+            drift_scale = nz.drift_v * math.sqrt(1 - an * an)
+        z = self._rng.standard_normal(N_ELEMENTS * (n + 1) if drift_scale is not None else N_ELEMENTS * n)
         out = np.empty((n, N_ELEMENTS))
-        self._kernel.volts(out, air, drift, noise)  # type: ignore[union-attr]
+        self._drift = self._kernel.volts(out, air, self._drift, an, drift_scale, nz.noise_v, z)  # type: ignore[union-attr]
         return out
 
     @property
@@ -164,7 +172,7 @@ class SyntheticMast:
             return None if h is None else np.array(h)
         return None if self._history is None else self._history.copy()
 
-    def _advance_drift(self, n: int) -> list[float]:
+    def _advance_drift(self, n: int) -> Sequence[float]:
         """The channels' offsets for a block of ``n`` samples (the Ornstein-Uhlenbeck drift, advanced once
         per block: its time constant, 60 s, is so much longer than a block, 25 ms, that holding it within
         the block changes nothing)."""

@@ -175,7 +175,10 @@ def _air(n: int, seed: int = 0) -> np.ndarray:
 
 
 @needs_kernel
-@pytest.mark.parametrize("noise", [MastNoise(), MastNoise(noise_v=0.0, drift_v=0.0)])
+@pytest.mark.parametrize(
+    "noise",
+    [MastNoise(), MastNoise(noise_v=0.0, drift_v=0.0), MastNoise(drift_v=0.0), MastNoise(noise_v=0.0)],
+)
 def test_mast_voltages_match_numpy(noise):
     air = _air(10_000)
     c = SyntheticMast.unit(np.random.default_rng(5), noise=noise)
@@ -196,8 +199,9 @@ def test_mast_voltages_match_numpy(noise):
     np.testing.assert_allclose(c.history, ref.history, rtol=1e-13, atol=0.0)
     assert (a.max(), a.min()) == (b.max(), b.min())
     assert a.max() == pytest.approx(ADC_RANGE_V - LSB_V), "the scenario reaches the upper rail"
-    # the generator is drawn alike: the next draw of both is the same
+    # the generator is drawn alike: the next draw of both is the same; the drift is the same, bit for bit
     assert c._rng.random() == ref._rng.random()
+    assert list(c._drift) == list(ref._drift)
 
 
 @needs_kernel
@@ -245,19 +249,21 @@ def test_mast_rejects_wrong_arrays():
     k = sim_kernel.module()
     mast = k.Mast(np.ones((7, 5)), [0.5, 0.3, 0.2], LSB_V, ADC_RANGE_V)
     assert mast.history is None
-    out, air, noise = np.empty((3, 5)), np.zeros((3, 3)), np.zeros((3, 5))
-    mast.volts(out, air, [0.0] * 5, noise)
+    out, air, z = np.empty((3, 5)), np.zeros((3, 3)), np.zeros(20)
+    assert mast.volts(out, air, [0.0] * 5, 0.5, 0.001, 0.003, z) == (0.0,) * 5
+    assert mast.volts(out, air, [1.0] * 5, 0.5, None, 0.003, z[:15]) == (1.0,) * 5  # no drift: held
     assert len(mast.history) == 2
     for args, name in (
-        ((out, np.zeros((3, 2)), [0.0] * 5, noise), "air"),
-        ((out, air, [0.0] * 5, np.zeros((2, 5))), "noise"),
-        ((out, air.astype(np.float32), [0.0] * 5, noise), "air"),
-        ((out, air, [0.0] * 4, noise), "offset"),
+        ((out, np.zeros((3, 2)), [0.0] * 5, 0.5, 0.001, 0.003, z), "air"),
+        ((out, air, [0.0] * 5, 0.5, 0.001, 0.003, z[:15]), "z"),  # the drift's five draws missing
+        ((out, air, [0.0] * 5, 0.5, None, 0.003, z), "z"),  # five too many
+        ((out, air.astype(np.float32), [0.0] * 5, 0.5, 0.001, 0.003, z), "air"),
+        ((out, air, [0.0] * 4, 0.5, 0.001, 0.003, z), "drift"),
     ):
         with pytest.raises((ValueError, TypeError), match=name):
             mast.volts(*args)
     with pytest.raises(TypeError):
-        mast.volts(out, air, [0.0] * 5)  # an argument short
+        mast.volts(out, air, [0.0] * 5, 0.5, 0.001, 0.003)  # an argument short
     with pytest.raises(ValueError, match="consts"):
         k.Mast(np.ones((6, 5)), [0.5, 0.3, 0.2], LSB_V, ADC_RANGE_V)
 
