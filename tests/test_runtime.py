@@ -1,6 +1,8 @@
 """The asyncio runtime: lockstep virtual time, wall-clock time, and failure handling."""
 
 import asyncio
+import math
+
 import numpy as np
 import pytest
 
@@ -20,6 +22,39 @@ def test_virtual_clock_jumps_and_never_goes_back():
         assert c.now() == 5.0
 
     asyncio.run(go())
+
+
+def test_virtual_clock_lets_other_tasks_run_every_yield_period():
+    """Between its yields the clock returns at once; another task still runs at least every
+    ``yield_period_s`` of wall time (and at every call with a period of 0)."""
+    import time
+
+    async def go(period_s: float, calls: int) -> int:
+        c = VirtualClock(yield_period_s=period_s)
+        runs = 0
+
+        async def other() -> None:
+            nonlocal runs
+            while True:
+                runs += 1
+                await asyncio.sleep(0)
+
+        task = asyncio.create_task(other())
+        for k in range(calls):
+            await c.sleep_until(k * 0.025)
+            t = time.perf_counter()
+            while time.perf_counter() - t < 20e-6:  # a tick's work
+                pass
+        task.cancel()
+        return runs
+
+    assert asyncio.run(go(0.0, 200)) >= 199  # every call
+    # 5000 ticks of 20 us (0.1 s) with a 2 ms period: ~50 turns, far fewer than one a tick, but not starved
+    assert 10 <= asyncio.run(go(0.002, 5000)) < 2500
+    assert VirtualClock().yield_period_s == 0.001
+    for bad in (-0.1, math.nan, math.inf, 5.0):
+        with pytest.raises(ValueError, match="yield_period_s"):
+            VirtualClock(yield_period_s=bad)
 
 
 def test_realtime_flight_runs_in_wall_clock_at_40hz(tmp_path):

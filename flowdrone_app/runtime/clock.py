@@ -8,6 +8,7 @@ the CPU allows.
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 
 from flowdrone_app.core.clock import Clock
@@ -16,19 +17,32 @@ __all__ = ["Clock", "VirtualClock", "WallClock"]
 
 
 class VirtualClock:
-    """Time that jumps to each deadline at once. Lockstep: the sim advances its physics to ``now()``."""
+    """Time that jumps to each deadline at once. Lockstep: the sim advances its physics to ``now()``.
+
+    ``sleep_until`` hands the event loop to the other tasks (the log writer, the dashboard, the web
+    page's senders: all paced by wall time) at least every ``yield_period_s`` of wall time, and at the
+    first call; between those it returns at once. A simulated flight ticks every ~0.2 ms, so the others
+    still run within a millisecond of wall time, while the ~4 us a round trip through the loop costs is
+    not paid on every tick. ``yield_period_s=0`` yields on every call.
+    """
 
     virtual = True
 
-    def __init__(self, start_s: float = 0.0) -> None:
+    def __init__(self, start_s: float = 0.0, yield_period_s: float = 0.001) -> None:
+        if not (math.isfinite(yield_period_s) and 0.0 <= yield_period_s <= 1.0):
+            raise ValueError(f"yield_period_s must be within 0 .. 1 s, got {yield_period_s}")
         self._now = start_s
+        self.yield_period_s = yield_period_s
+        self._next_yield_wall_s = -math.inf  # the first call yields
 
     def now(self) -> float:
         return self._now
 
     async def sleep_until(self, t_s: float) -> None:
-        # yield first, so other tasks see the loop's last tick before time moves on
-        await asyncio.sleep(0)
+        # yield first (when due), so other tasks see the loop's last tick before time moves on
+        if time.perf_counter() >= self._next_yield_wall_s:
+            await asyncio.sleep(0)
+            self._next_yield_wall_s = time.perf_counter() + self.yield_period_s
         if t_s > self._now:
             self._now = t_s
 
