@@ -46,6 +46,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from flowdrone_app.core.slot_init import slot_init
 
 _D = 1.0 / math.sqrt(2.0)
 MOTOR_POSITIONS_FRD_UNIT = np.array([[_D, _D, 0.0], [-_D, -_D, 0.0], [_D, -_D, 0.0], [-_D, _D, 0.0]])
@@ -262,6 +263,7 @@ def mix(torque_norm_frd: Sequence[float], thrust_norm: float) -> tuple[list[floa
     return u, x * x + y * y + z * z >= TORQUE_ACHIEVED_NORM_SQ or t * t >= TORQUE_ACHIEVED_NORM_SQ
 
 
+@slot_init  # built every tick: the cheaper __init__ (core.slot_init)
 @dataclass(frozen=True, slots=True)
 class OnboardCommand:
     """The offboard attitude-rate setpoint as PX4 receives it (MAVLink SET_ATTITUDE_TARGET)."""

@@ -21,12 +21,14 @@ from flowdrone_app.core.px4_control import Px4Controller, Px4Output
 from flowdrone_app.core.residual import ResidualSpec, compose, residual_from_action
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
 from flowdrone_app.core.wind_prior import PRIOR_NAME, WindModelPrior, drag_feedforward
+from flowdrone_app.core.slot_init import slot_init
 
 
 # every controller a flight can fly, by the name ``flowdrone fly --controller`` and campaign files take
 CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward", "disturbance-observer")
 
 
+@slot_init  # built every tick: the cheaper __init__ (core.slot_init)
 @dataclass(frozen=True, slots=True)
 class ControlOutput:
     command: RateThrustCommand

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flowdrone_app.core.frames import quat_to_euler, tilt_rad
+from flowdrone_app.core.slot_init import slot_init
 
 UNIT_TOLERANCE = 1e-9  # |norm^2 - 1| below this: used as it is (bit for bit what the backend gave)
 _NAN3 = (math.nan, math.nan, math.nan)
@@ -27,6 +28,7 @@ _NAN4 = (math.nan, math.nan, math.nan, math.nan)
 Rows3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
 
+@slot_init  # built every tick: the cheaper __init__ (core.slot_init)
 @dataclass(frozen=True, slots=True)
 class Kinematics:
     rot_rows: Rows3  # body FLU -> world ENU, row by row, plain floats (the scalar code's form)

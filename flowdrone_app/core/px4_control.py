@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
+from flowdrone_app.core.slot_init import slot_init
 
 GRAVITY_M_S2 = 9.80665
 FLT_EPSILON = 1.1920929e-07  # float32 epsilon: PX4's matrix::Quaternion::canonical threshold
@@ -80,6 +81,7 @@ class Px4Gains:
         return cls(**{name: float(params[name]) for name in cls.__dataclass_fields__})
 
 
+@slot_init  # built every tick: the cheaper __init__ (core.slot_init)
 @dataclass(frozen=True, slots=True)
 class Px4Output:
     """One step of the controller: the rate+thrust setpoint and the intermediate setpoints."""

@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flowdrone_app.core.kinematics import Kinematics
+from flowdrone_app.core.slot_init import slot_init
 
 
+@slot_init  # built every tick: the cheaper __init__ (core.slot_init)
 @dataclass(frozen=True, slots=True)
 class VehicleState:
     """State estimate of the vehicle, world ENU, body FLU."""
@@ -60,6 +62,7 @@ class PositionSetpoint:
     acc_ff_enu_m_s2: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
+@slot_init  # built every tick: the cheaper __init__ (core.slot_init)
 @dataclass(frozen=True, slots=True)
 class RateThrustCommand:
     """What the companion computer sends the autopilot: body rates (FLU) and collective thrust (N).
@@ -77,6 +80,7 @@ class RateThrustCommand:
         return math.isfinite(sum(values)) or all(map(math.isfinite, values))
 
 
+@slot_init  # built every tick: the cheaper __init__ (core.slot_init)
 @dataclass(frozen=True, slots=True)
 class WindEstimate:
     """Wind as the controllers see it.
@@ -100,6 +104,7 @@ N_CHANNELS = 5  # the MAST's hot-wire channels
 SAMPLE_RATE_HZ = 1000.0  # the DAQ's rate per channel
 
 
+@slot_init  # built every tick: the cheaper __init__ (core.slot_init)
 @dataclass(frozen=True, slots=True)
 class DaqBlock:
     """MAST samples acquired since the previous block. ``volts`` is (n, 5); ``t_s`` (n,) mission time."""
