@@ -101,8 +101,10 @@ def test_recording_assembles_many_blocks_at_the_flush_as_it_received_them(tmp_pa
     for b in blocks:
         rec.append(b)
     bad = DaqBlock(seq=99, t_s=np.arange(3) / 1000.0, volts=np.zeros((3, 4)))
-    with pytest.raises(ValueError, match="DAQ block 99: volts \\(3, 4\\), expected \\(3, 5\\)"):
+    with pytest.raises(ValueError, match="DAQ block 99: t_s \\(3,\\), volts \\(3, 4\\), expected"):
         rec.append(bad)
+    with pytest.raises(ValueError, match="DAQ block 98: t_s \\(3, 1\\)"):
+        rec.append(DaqBlock(seq=98, t_s=np.zeros((3, 1)), volts=np.zeros((3, 5))))
     rec.close()
     rows = np.load(tmp_path / "r.daq.npy")
     columns = [[b.t_s, np.full(b.n, b.seq), b.volts, np.full(b.n, float(b.overrun))] for b in blocks]

@@ -131,9 +131,9 @@ class DaqRecorder:
         if self._disk.stopped:
             self._lost_in_append += n
             return
-        if block.volts.shape != (n, N_CHANNELS):  # refused here, not at the flush with the others
-            shape = block.volts.shape
-            raise ValueError(f"DAQ block {block.seq}: volts {shape}, expected ({n}, {N_CHANNELS})")
+        if block.volts.shape != (n, N_CHANNELS) or block.t_s.ndim != 1:  # here, not at the flush
+            shapes = f"t_s {block.t_s.shape}, volts {block.volts.shape}"
+            raise ValueError(f"DAQ block {block.seq}: {shapes}, expected ({n},) and ({n}, {N_CHANNELS})")
         with self._lock:
             self._buf.append((block.t_s, block.seq, block.volts, block.overrun))
             self._buf_rows += n
