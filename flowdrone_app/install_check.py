@@ -115,28 +115,37 @@ def _sensor_kernel() -> tuple[str, str]:
     return "ok", f"{kernel} (flowdrone_app/sensing/_mast_net.c)"
 
 
+def _c_extension(import_error: str | None, what: str, without: str, source: str) -> tuple[str, str]:
+    """An optional C extension's row: "ok" naming its source, or a warning that says why it does not
+    load (``import_error``) and what runs instead (``without``)."""
+    if import_error is not None:
+        return "warn", (
+            f"{what} does not load ({import_error}; no C compiler at install time?): {without}; install "
+            "gcc and reinstall (pip install -e .)"
+        )
+    return "ok", f"c ({source})"
+
+
 def _sim_kernel() -> tuple[str, str]:
     from sim import sim_kernel
 
-    if not sim_kernel.available():
-        return "warn", (
-            f"the simulator's C kernel does not load ({sim_kernel.import_error}; no C compiler at install "
-            "time?): simulated flights run its Python/numpy paths, ~1.7x slower; install gcc and "
-            "reinstall (pip install -e .)"
-        )
-    return "ok", "c (sim/_sim_kernel.c: the physics step and the synthetic MAST)"
+    return _c_extension(
+        None if sim_kernel.available() else sim_kernel.import_error,
+        "the simulator's C kernel",
+        "simulated flights run its Python/numpy paths, ~1.8x slower",
+        "sim/_sim_kernel.c: the physics step and the synthetic MAST",
+    )
 
 
 def _log_formatter() -> tuple[str, str]:
     from flowdrone_app.runtime import log_format
 
-    if not log_format.available():
-        return "warn", (
-            f"the flight log's C formatter does not load ({log_format.import_error}; no C compiler at "
-            "install time?): logs are formatted in Python, the same bytes, ~4x the cost; install gcc and "
-            "reinstall (pip install -e .)"
-        )
-    return "ok", "c (flowdrone_app/runtime/_log_format.c)"
+    return _c_extension(
+        None if log_format.available() else log_format.import_error,
+        "the flight log's C formatter",
+        "logs are formatted in Python, the same bytes at ~4x the cost",
+        "flowdrone_app/runtime/_log_format.c",
+    )
 
 
 def _controllers() -> tuple[str, str]:

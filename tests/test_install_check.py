@@ -71,3 +71,23 @@ def test_a_failure_counts_only_for_the_jobs_that_need_it():
     assert failures(checks, "sim") == []
     assert [c.name for c in failures(checks, "vehicle")] == ["mavsdk"]
     assert [c.name for c in failures(checks, "all")] == ["torch", "mavsdk"]
+
+
+def test_a_c_extension_that_does_not_load_is_a_warning_that_says_why(monkeypatch):
+    """A broken or missing build: the Python paths run, and the check names the import error."""
+    from flowdrone_app.runtime import log_format
+    from sim import sim_kernel
+
+    monkeypatch.setattr(sim_kernel, "_kernel", None)
+    monkeypatch.setattr(sim_kernel, "import_error", "invalid ELF header")
+    monkeypatch.setattr(log_format, "_c", None)
+    monkeypatch.setattr(log_format, "import_error", "No module named '_log_format'")
+    rows = {c.name: c for c in run_checks(with_torch=False)}
+    sim_row, log_row = rows["simulator kernel"], rows["log formatter"]
+    assert (
+        sim_row.status == "warn"
+        and "invalid ELF header" in sim_row.detail
+        and "Python/numpy" in sim_row.detail
+    )
+    assert log_row.status == "warn" and "No module named" in log_row.detail and "same bytes" in log_row.detail
+    assert failures(list(rows.values()), "sim") == []  # slower, not unfit to fly
