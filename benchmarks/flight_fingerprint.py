@@ -5,9 +5,11 @@
 Flies each controller on three seeds (gusts from 0, 90 and 225 deg, the default MAST pipeline and
 sensor-estimated wind, and one flight with the simulator's true wind) and prints, per flight, the
 SHA-256 of its flight log's values (every column but ``loop_compute_us``, the wall-clock cost of the
-tick) and of its DAQ recording's samples. ``--compare`` exits 1 naming every flight whose fingerprint
-differs from a file an earlier run wrote with ``--out``. ``--no-sim-kernel`` flies the simulator's
-Python / numpy paths instead of its C kernel (``sim.sim_kernel``), to compare the two.
+tick), of the log's CSV text without that column (its formatting), and of its DAQ recording's samples.
+``--compare`` exits 1 naming every flight whose fingerprint differs from a file an earlier run wrote
+with ``--out`` (on the digests both have: a file from before the CSV digest compares the rest).
+``--no-sim-kernel`` flies the simulator's Python / numpy paths instead of its C kernel
+(``sim.sim_kernel``), to compare the two.
 """
 
 from __future__ import annotations
@@ -50,6 +52,11 @@ def fingerprint(controller: str, seed: int, direction_deg: float, wind_source: s
     log = read_log(Path(res.log_path))
     cols = [np.asarray(v) for k, v in log.items() if k != "loop_compute_us"]
     out = {"log": _digest(cols), "max_err_m": round(float(res.metrics.max_error_m), 6)}
+    # the CSV text itself, the wall-clock column cut off: the log's formatting must not change either
+    lines = Path(res.log_path).read_text(encoding="utf-8").splitlines()
+    cut = lines[0].split(",").index("loop_compute_us")
+    text = "\n".join(",".join(v for j, v in enumerate(line.split(",")) if j != cut) for line in lines)
+    out["csv"] = hashlib.sha256(text.encode()).hexdigest()[:16]
     daq = Path(res.log_path).with_suffix(".daq.npy")
     if daq.is_file():
         out["daq"] = _digest([np.load(daq)])
@@ -76,7 +83,14 @@ def main() -> int:
         args.out.write_text(json.dumps(prints, indent=1) + "\n")
     if args.compare:
         ref = json.loads(args.compare.read_text())
-        differ = sorted(k for k in ref.keys() | prints.keys() if ref.get(k) != prints.get(k))
+
+        def same(k: str) -> bool:  # on what both runs recorded (an older file may lack "csv")
+            a, b = ref.get(k), prints.get(k)
+            return a is not None and b is not None and all(a[f] == b[f] for f in a.keys() & b.keys())
+
+        if any("csv" not in v for v in ref.values()):
+            print(f"{args.compare} has no CSV text digests: the values and DAQ samples are compared")
+        differ = sorted(k for k in ref.keys() | prints.keys() if not same(k))
         for k in differ:
             print(f"DIFFERS {k}: before {ref.get(k)} after {prints.get(k)}")
         print(f"{len(prints) - len(differ)} of {len(prints)} flights bit-identical to {args.compare}")
