@@ -2,12 +2,12 @@
  *
  * format_rows(rows, n_columns) -> bytes gives exactly "".join(",".join(["%.7g"] * n) % tuple(r) + "\n"
  * for r in rows).encode(): the same characters, never a different digit (tests/test_log_format.py holds
- * it to Python's formatting over millions of values, ties and boundaries included).
+ * it to Python's formatting over ~600 000 values, ties and boundaries included).
  *
  * Two ways to the digits of one value:
  * - Python's own (PyOS_double_to_string(x, 'g', 7, 0), what "%.7g" calls: correctly rounded, half to
- *   even), used for zero, NaN, infinities, magnitudes outside 1e-20 .. 1e20, and every value the fast
- *   way cannot decide;
+ *   even), used for zero, NaN, infinities, magnitudes below ~1e-15 or above 1e20 (where the power of
+ *   ten needed is no longer exact), and every value the fast way cannot decide;
  * - the fast way: |x| scaled by an exact power of ten into [1e6, 1e7) with one rounding (at most half a
  *   unit in the last place, 2^-30 there), then rounded to an integer. Where the scaled value lies within
  *   2^-20 of a half (a possible tie, or too close to call) the fast way gives up and Python's decides,
