@@ -27,6 +27,8 @@ T = TypeVar("T")
 
 
 def slot_init(cls: type[T]) -> type[T]:
+    """``cls`` (a frozen dataclass with slots) with the cheaper ``__init__``; TypeError, naming the class
+    and the field, for one it cannot serve."""
     frozen = getattr(getattr(cls, "__dataclass_params__", None), "frozen", False)
     if not dataclasses.is_dataclass(cls) or not frozen or "__slots__" not in vars(cls):
         raise TypeError(f"slot_init: {cls.__name__} is not a frozen dataclass with slots")
@@ -57,7 +59,7 @@ def slot_init(cls: type[T]) -> type[T]:
             params.append(name)
         body.append(f"_set_{name}(self, {name})")
     source = f"def __init__(self, {', '.join(params)}):\n    " + "\n    ".join(body or ["pass"]) + "\n"
-    exec(source, namespace)
+    exec(source, namespace)  # the source is built above from the class's own field names only
     init = namespace["__init__"]
     init.__qualname__ = f"{cls.__qualname__}.__init__"
     init.__module__ = cls.__module__
