@@ -90,7 +90,7 @@ def release_quadrotor(sim: QuadrotorSim) -> None:
     """A leased vehicle's flight is over: keep it for the next (or close it, when enough are idle: at
     most ``_IDLE_MAX`` of one airframe and ``_IDLE_TOTAL`` in all, the longest idle closed first, so that
     a campaign sweeping many airframes does not pile up worlds)."""
-    key = getattr(sim, "pool_key", None)
+    key = sim.pool_key
     if key is None or sim.closed or not sim.collisions:
         sim.close()
         return

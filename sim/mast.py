@@ -154,14 +154,11 @@ class SyntheticMast:
         n = len(air)
         if n == 0:  # nothing sampled: the filter's history waits for the first real sample
             return np.zeros((0, N_ELEMENTS))
-        nz = self.noise
-        an, drift_scale = 1.0, None
-        if nz.drift_v > 0:  # as _advance_drift
-            an = self._drift_a**n
-            drift_scale = nz.drift_v * math.sqrt(1 - an * an)
-        z = self._rng.standard_normal(N_ELEMENTS * (n + 1) if drift_scale is not None else N_ELEMENTS * n)
+        step = self._drift_step(n)
+        an, drift_scale = (1.0, None) if step is None else step
+        z = self._rng.standard_normal(N_ELEMENTS * (n + 1) if step is not None else N_ELEMENTS * n)
         out = np.empty((n, N_ELEMENTS))
-        self._drift = self._kernel.volts(out, air, self._drift, an, drift_scale, nz.noise_v, z)  # type: ignore[union-attr]
+        self._drift = self._kernel.volts(out, air, self._drift, an, drift_scale, self.noise.noise_v, z)  # type: ignore[union-attr]
         return out
 
     @property
@@ -176,13 +173,21 @@ class SyntheticMast:
         """The channels' offsets for a block of ``n`` samples (the Ornstein-Uhlenbeck drift, advanced once
         per block: its time constant, 60 s, is so much longer than a block, 25 ms, that holding it within
         the block changes nothing)."""
-        nz = self.noise
-        if nz.drift_v > 0:
-            an = self._drift_a**n
-            step = self._rng.normal(0.0, nz.drift_v * math.sqrt(1 - an * an), N_ELEMENTS).tolist()
+        step = self._drift_step(n)
+        if step is not None:
+            an, scale = step
+            kick = self._rng.normal(0.0, scale, N_ELEMENTS).tolist()
             # numpy's elementwise operations, one by one: the same bits
-            self._drift = [an * d + s for d, s in zip(self._drift, step, strict=True)]
+            self._drift = [an * d + k for d, k in zip(self._drift, kick, strict=True)]
         return self._drift
+
+    def _drift_step(self, n: int) -> tuple[float, float] | None:
+        """Over a block of ``n`` samples, the drift's decay factor and the scale of its random kick
+        (exact discretization of the Ornstein-Uhlenbeck process); None without drift."""
+        if not self.noise.drift_v > 0:
+            return None
+        an = self._drift_a**n
+        return an, self.noise.drift_v * math.sqrt(1 - an * an)
 
     def _measure(self, static: np.ndarray) -> np.ndarray:
         if len(static) == 0:  # nothing sampled: the filter's history waits for the first real sample

@@ -67,9 +67,8 @@ class ConstantWind:
 class Turbulence:
     """Ornstein-Uhlenbeck speed fluctuation, sampled on a fixed grid and linearly interpolated."""
 
-    samples_m_s: np.ndarray
+    samples_m_s: np.ndarray  # float64, contiguous (made so here): what numpy.interp and the C kernel read
     dt_s: float
-    samples: np.ndarray = field(init=False, repr=False, compare=False)  # float64, contiguous
 
     @classmethod
     def sample(
@@ -93,9 +92,8 @@ class Turbulence:
         return cls(np.array(out), dt_s)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_list", [float(v) for v in self.samples_m_s])
-        # what numpy.interp (and the C kernel's copy of it) read
-        object.__setattr__(self, "samples", np.ascontiguousarray(self.samples_m_s, dtype=float))
+        object.__setattr__(self, "samples_m_s", np.ascontiguousarray(self.samples_m_s, dtype=float))
+        object.__setattr__(self, "_list", self.samples_m_s.tolist())
 
     def at(self, t_s: float) -> float:
         s: list[float] = self._list  # type: ignore[attr-defined]
@@ -189,7 +187,7 @@ class StepGust:
             self.end_s,
             self._unit[0],
             self._unit[1],
-            None if turb is None else turb.samples,
+            None if turb is None else turb.samples_m_s,
             1.0 if turb is None else turb.dt_s,
         )
 
@@ -236,7 +234,7 @@ class StepGust:
         kernel = sim_kernel.module()
         if steady is not None and kernel is not None:  # the same arithmetic in C, bit for bit
             out = np.empty((len(t), 3))
-            turbulent = self.turbulence is not None and self.top_m_s > 0.0
+            turb = self.turbulence if self.top_m_s > 0.0 else None  # still air stays still
             kernel.steady_wind(
                 out,
                 np.ascontiguousarray(t),
@@ -244,8 +242,8 @@ class StepGust:
                 self.top_m_s,
                 self._unit[0],
                 self._unit[1],
-                self.turbulence.samples if self.turbulence is not None and turbulent else None,
-                self.turbulence.dt_s if self.turbulence is not None and turbulent else 1.0,
+                None if turb is None else turb.samples_m_s,
+                1.0 if turb is None else turb.dt_s,
             )
             return out
         # a steady mean speed stays a number: numpy broadcasts it, value for value as the full array
