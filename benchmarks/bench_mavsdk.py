@@ -49,7 +49,11 @@ def _vehicle(conn, overrides: list[str], port: int, mast_port: int) -> None:  # 
 
     async def run() -> None:
         options = SimVehicleOptions(
-            urls=(f"udpout://127.0.0.1:{port}",), mast_url=f"udp://127.0.0.1:{mast_port}", seed=0
+            urls=(f"udpout://127.0.0.1:{port}",),
+            mast_url=f"udp://127.0.0.1:{mast_port}",
+            seed=0,
+            ready_after_s=1.0,
+            estimator="ideal",
         )
         async with MavlinkSimVehicle(load_config([], overrides), options) as v:
             conn.send("ready")
@@ -113,6 +117,7 @@ def bench(rate_hz: float, duration_s: float) -> dict:
         f"sim.physics_rate_hz={1200 if 1200 % rate_hz == 0 else 240}",
         f"mission.calm_time_s={duration_s * 0.4}",
         f"mission.gust_time_s={duration_s * 0.6}",
+        "link.ready_hold_s=0",  # the sim vehicle's estimator has converged when it reports healthy
     ]
     port, mast_port = _free_port(), _free_port()
     ctx = mp.get_context("spawn")

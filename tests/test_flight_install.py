@@ -39,7 +39,7 @@ from flowdrone_app.cli import build_parser
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("torch", "pybullet", "gymnasium", "pymavlink", "matplotlib")  # none of it in the flight install
 SOURCES = ("pyproject.toml", "setup.py", "README.md", "flowdrone_app", "sim", "missions", "policies")
-SHORT = ["mission.calm_time_s=1.5", "mission.gust_time_s=3.5"]  # 200 ticks at 40 Hz
+SHORT = ["mission.calm_time_s=1.5", "mission.gust_time_s=3.5", "link.ready_hold_s=0"]  # 200 ticks at 40 Hz
 CACHE = Path(tempfile.gettempdir()) / "flowdrone-flight-install"
 
 
@@ -201,6 +201,10 @@ def _sim_vehicle(cwd: Path, port: int, mast_port: int, seed: int) -> Iterator[li
         f"udp://127.0.0.1:{mast_port}",
         "--seed",
         str(seed),
+        "--ready-after-s",
+        "1",
+        "--estimator",
+        "ideal",
         *[a for o in SHORT for a in ("--set", o)],
     ]
     proc = subprocess.Popen(

@@ -26,8 +26,10 @@ from flowdrone_app.config import load_config
 from flowdrone_app.runtime.flight import LoopFault
 
 ROOT = Path(__file__).resolve().parents[1]
-SHORT = ["mission.calm_time_s=1.5", "mission.gust_time_s=3.5"]
-LONG = ["mission.calm_time_s=20", "mission.gust_time_s=0"]  # long enough to be interrupted
+# the sim vehicle's estimator has converged when it first reports healthy: no wait before arming
+FAST_ARM = "link.ready_hold_s=0"
+SHORT = ["mission.calm_time_s=1.5", "mission.gust_time_s=3.5", FAST_ARM]
+LONG = ["mission.calm_time_s=20", "mission.gust_time_s=0", FAST_ARM]  # long enough to be interrupted
 
 
 def _free_udp_port() -> int:
@@ -39,7 +41,9 @@ def _free_udp_port() -> int:
 class VehicleProcess:
     """``python -m sim.mavlink_vehicle`` in a subprocess; its output lines are collected."""
 
-    def __init__(self, seed: int, overrides: list[str], extra: list[str] | None = None) -> None:
+    def __init__(
+        self, seed: int, overrides: list[str], extra: list[str] | None = None, fast: bool = True
+    ) -> None:
         self.port, self.mast_port = _free_udp_port(), _free_udp_port()
         cmd = [
             sys.executable,
@@ -51,6 +55,9 @@ class VehicleProcess:
             f"udp://127.0.0.1:{self.mast_port}",
             "--seed",
             str(seed),
+            # fast: booted and converged at once, the truth in telemetry (the PX4-like defaults have their
+            # own test, test_sim_vehicle_px4_like.py)
+            *(["--ready-after-s", "1", "--estimator", "ideal"] if fast else []),
             *[a for o in overrides for a in ("--set", o)],
             *(extra or []),
         ]
@@ -106,8 +113,10 @@ class VehicleProcess:
 
 
 @contextlib.contextmanager
-def vehicle_process(seed: int = 0, overrides: list[str] | None = None, extra: list[str] | None = None):
-    v = VehicleProcess(seed, overrides if overrides is not None else SHORT, extra)
+def vehicle_process(
+    seed: int = 0, overrides: list[str] | None = None, extra: list[str] | None = None, fast: bool = True
+):
+    v = VehicleProcess(seed, overrides if overrides is not None else SHORT, extra, fast)
     try:
         yield v
     finally:
@@ -367,7 +376,7 @@ def test_a_flight_the_envelope_ends_is_held_then_landed(tmp_path):
     from conftest import write_hostile_policy
 
     hostile = write_hostile_policy(tmp_path / "hostile", "wind-unaware")
-    mission = ["mission.calm_time_s=12", "mission.gust_time_s=0"]
+    mission = ["mission.calm_time_s=12", "mission.gust_time_s=0", FAST_ARM]
     app_cfg = load_config([], [*mission, "envelope.FDE_RECOVER_T=0.5"])
     with vehicle_process(overrides=mission) as v:
         req = _request(v, tmp_path, daq="none", controller="wind-unaware", policy=hostile)

@@ -5,9 +5,16 @@ arm, take off to the mission's hover point, start offboard, stream ``set_attitud
 deg/s, thrust 0..1) at the control rate, then stop offboard (Hold), land and disarm.
 
 Frames are converted here, once: telemetry (NED position and velocity, NED/FRD attitude, FRD body
-rates) becomes the app's ENU/FLU :class:`VehicleState`; commands (FLU rad/s, thrust in N) become
+rates) becomes the app's ENU/FLU :class:`VehicleState`, in the mission's frame: anchored where the
+vehicle armed, directly below the mission's hover point, never at the estimator's origin (PX4's local
+origin is where EKF2 started, and at rest on the ground PX4 SITL reports -0.25 .. +1.7 m of height and
+0.1 .. 0.9 m of x/y, different at every boot); commands (FLU rad/s, thrust in N) become
 FRD deg/s and PX4's normalized thrust through the hover-thrust calibration
 (``vehicle.hover_thrust_norm``, ``VehicleConfig.thrust_n_to_norm``).
+
+Time: the mission's waits (health, settle, landing) and the control loop run on the flight's clock,
+which against PX4 SITL at a speed factor is the autopilot's own (``autopilot_time``: PX4's
+timestamps), so a timeout of N s is N s of PX4's time whatever the speed.
 
 Telemetry arrives on MAVSDK's own thread: its callbacks only store the newest sample with its
 arrival time (one attribute assignment each), so reading the state never waits and the age of the
@@ -49,6 +56,7 @@ from flowdrone_app.backends.vehicle import VehicleError
 from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
 from flowdrone_app.core.frames import quat_ned_frd_to_enu_flu
 from flowdrone_app.core.px4_units import px4_rate_thrust
+from flowdrone_app.core.settle import SettleTest
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 from flowdrone_app.core.clock import Clock
 
@@ -57,7 +65,7 @@ log = logging.getLogger(__name__)
 # PX4 modes flown by a pilot on the RC (leaving offboard for one is a takeover; the events say "pilot")
 PILOT_MODES = frozenset({"MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED", "RATTITUDE"})
 OFFBOARD_PRESTREAM_S = 0.5  # hover setpoints streamed before offboard is asked for
-HOVER_SETTLE_S = 1.0  # at the hover point and still for this long before offboard starts
+READY_PROGRESS_S = 5.0  # while waiting for the autopilot's health, say what is missing this often
 URL_SCHEMES = ("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")
 
 
@@ -116,6 +124,8 @@ class MavsdkVehicle:
         # every setpoint handed to MAVSDK: (time.monotonic(), normalized thrust), for the latency bench
         self.sent: list[tuple[float, float]] = []
         self._last_mode: str | None = None
+        # the mission frame's origin in the autopilot's local frame (ENU): set at arming
+        self._anchor_enu_m = np.zeros(3)
 
     # --- connection -----------------------------------------------------------------------------
     async def __aenter__(self) -> Self:
@@ -237,9 +247,22 @@ class MavsdkVehicle:
         self.events.append({"t_s": round(t, 3), "kind": kind, "text": text})
         log.info("%s: %s", kind, text)
 
+    def note(self, kind: str, text: str) -> None:
+        """An event for the flight log from whoever runs this vehicle (e.g. the PX4 SITL it flies)."""
+        self._event(kind, text)
+
     def _value(self, name: str) -> Any:
         s = self._latest.get(name)
         return None if s is None else s.value
+
+    def autopilot_time(self) -> tuple[float, float] | None:
+        """The autopilot's newest time stamp (s since its boot, from the attitude telemetry) and when it
+        arrived (``time.monotonic()``): what an :class:`~flowdrone_app.runtime.clock.AutopilotClock`
+        follows when PX4 SITL runs faster than real time. None before the first."""
+        sample = self._latest.get("attitude_quaternion")
+        if sample is None or not sample.value.timestamp_us:
+            return None
+        return sample.value.timestamp_us * 1e-6, sample.t_mono
 
     def link_age_s(self) -> float:
         """Age of the state telemetry (s; inf before any): the state is as old as the oldest of its
@@ -261,7 +284,7 @@ class MavsdkVehicle:
         quat = quat_ned_frd_to_enu_flu(np.array([q.w, q.x, q.y, q.z]))
         return VehicleState(
             t_s=self.clock.now() - self._t0_s,
-            pos_enu_m=np.array([p.east_m, p.north_m, -p.down_m]),
+            pos_enu_m=np.array([p.east_m, p.north_m, -p.down_m]) - self._anchor_enu_m,
             vel_enu_m_s=np.array([v.east_m_s, v.north_m_s, -v.down_m_s]),
             quat_enu_flu=quat,
             rate_flu_rad_s=np.array([w.roll_rad_s, -w.pitch_rad_s, -w.yaw_rad_s]),
@@ -292,12 +315,26 @@ class MavsdkVehicle:
 
     # --- the mission ----------------------------------------------------------------------------
     async def _until(
-        self, what: str, ok: Callable[[], bool], timeout_s: float, why: Callable[[], str]
+        self,
+        what: str,
+        ok: Callable[[], bool],
+        timeout_s: float,
+        why: Callable[[], str],
+        progress_s: float | None = None,
     ) -> None:
-        deadline = time.monotonic() + timeout_s
+        """Until ``ok()``; past ``timeout_s`` a :class:`VehicleError` says what was still missing
+        (``why()``), and every ``progress_s`` a progress event says it on the way."""
+        start = self.clock.now()
+        deadline = start + timeout_s
+        next_note = start + (progress_s if progress_s is not None else math.inf)
         while not ok():
-            if time.monotonic() > deadline:
+            now = self.clock.now()
+            if now > deadline:
                 raise VehicleError(f"{what}: not reached within {timeout_s:.0f} s ({why()})")
+            if now >= next_note:
+                assert progress_s is not None
+                next_note += progress_s
+                self._event("waiting", f"{what}: {now - start:.0f} of {timeout_s:.0f} s ({why()})")
             await asyncio.sleep(0.02)
 
     async def _action(self, what: str, name: str, *args: Any) -> None:
@@ -330,11 +367,32 @@ class MavsdkVehicle:
         from mavsdk.plugins.telemetry import LandedState
 
         link = self.link
+        healthy_since: list[float] = []
+
+        def ready() -> bool:  # healthy, unbroken, for ready_hold_s
+            if self._health_problems():
+                healthy_since.clear()
+                return False
+            if not healthy_since:
+                healthy_since.append(self.clock.now())
+                if link.ready_hold_s > 0:
+                    self._event(
+                        "healthy", f"autopilot healthy: arming after {link.ready_hold_s:g} s more of it"
+                    )
+            return self.clock.now() - healthy_since[0] >= link.ready_hold_s
+
+        def not_ready() -> str:
+            problems = self._health_problems()
+            if problems or not healthy_since:
+                return problems or "no health telemetry"
+            return f"healthy for {self.clock.now() - healthy_since[0]:.0f} of {link.ready_hold_s:g} s"
+
         await self._until(
             "autopilot ready",
-            lambda: not self._health_problems(),
+            ready,
             link.ready_timeout_s,
-            self._health_problems,
+            not_ready,
+            progress_s=READY_PROGRESS_S,
         )
         for setter in ("set_rate_position_velocity_ned", "set_rate_attitude_quaternion"):
             try:  # a faster stream is asked for, not required: the default rate still flies
@@ -345,29 +403,28 @@ class MavsdkVehicle:
         await self._action(f"set takeoff altitude {altitude_m:.2f} m", "set_takeoff_altitude", altitude_m)
         await self._action("arm", "arm")
         self._in_air = True  # from here on, leaving means landing
+        self._anchor_at_arming()
         await self._action("takeoff", "takeoff")
 
-        settled_since: list[float] = []
+        settle = SettleTest(
+            link.hover_tolerance_m, link.settle_speed_m_s, link.settle_time_s, link.settle_filter_s
+        )
 
-        def at_hover() -> bool:  # near the hover point and still, for HOVER_SETTLE_S
+        def at_hover() -> bool:  # near the hover point and still (low-passed), for settle_time_s
             st = self._state_now()
-            here = (
-                self._value("landed_state") == LandedState.IN_AIR
-                and float(np.linalg.norm(st.pos_enu_m - self.hover_point_enu_m)) < link.hover_tolerance_m
-                and float(np.linalg.norm(st.vel_enu_m_s)) < 0.1
+            in_air = self._value("landed_state") == LandedState.IN_AIR
+            return settle.update(
+                self.clock.now(), st.pos_enu_m - self.hover_point_enu_m, st.vel_enu_m_s, in_air
             )
-            if not here:
-                settled_since.clear()
-                return False
-            if not settled_since:
-                settled_since.append(time.monotonic())
-            return time.monotonic() - settled_since[0] >= HOVER_SETTLE_S
 
         def where() -> str:
             st = self._state_now()
-            return f"at {np.round(st.pos_enu_m, 2).tolist()} m ENU, {self.flight_mode()}"
+            return (
+                f"at {np.round(st.pos_enu_m, 2).tolist()} m ENU from where it armed, {settle.describe()}, "
+                f"{self.flight_mode()}"
+            )
 
-        await self._until("hover point", at_hover, link.takeoff_timeout_s, where)
+        await self._until("hover point", at_hover, link.takeoff_timeout_s, where, progress_s=READY_PROGRESS_S)
         hover = AttitudeRate(0.0, 0.0, 0.0, self.cfg.vehicle.hover_thrust)
         try:
             # a setpoint first (else NO_SETPOINT_SET), and a stream of it (MAVSDK repeats it at 20 Hz)
@@ -384,6 +441,22 @@ class MavsdkVehicle:
         self._offboard_active = True
         self._t0_s = self.clock.now()
         self._event("offboard", "offboard started: the controller under test is in charge")
+
+    def _anchor_at_arming(self) -> None:
+        """The mission frame from here on: its origin where the vehicle armed, shifted so that the
+        vehicle stands directly below the mission's hover point (PX4 sets home at arming too)."""
+        pv = self._value("position_velocity_ned")
+        if pv is None:
+            raise VehicleError("no position telemetry at arming: the mission cannot be anchored")
+        p = pv.position
+        here = np.array([p.east_m, p.north_m, -p.down_m])
+        hover = self.hover_point_enu_m
+        self._anchor_enu_m = here - np.array([hover[0], hover[1], 0.0])
+        self._event(
+            "anchor",
+            f"mission frame anchored where the vehicle armed: local ENU {np.round(here, 2).tolist()} m "
+            "(the estimator's origin is not used)",
+        )
 
     async def send(self, command: RateThrustCommand) -> None:
         from mavsdk.plugins.offboard import AttitudeRate, OffboardError

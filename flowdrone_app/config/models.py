@@ -344,16 +344,38 @@ class LinkConfig(_Strict):
         10.0, description="wait this long for an autopilot's heartbeat"
     )
     ready_timeout_s: Annotated[float, In(0.5, 600.0)] = Field(
-        15.0, description="wait this long for health (position, home, armable)"
+        90.0,
+        description="wait this long for health (local position, home, armable): PX4 v1.15 SITL needs "
+        "37-38 s from boot (EKF2 waiting for GPS quality), a real vehicle with a GPS cold start longer",
+    )
+    ready_hold_s: Annotated[float, In(0.0, 120.0)] = Field(
+        15.0,
+        description="the health must hold this long, unbroken, before arming: EKF2 first reports healthy "
+        "while still converging (in PX4 SITL its height drifts ~1 m in the 10 s after; armed then, PX4's "
+        "takeoff can climb in the estimate only)",
     )
     takeoff_timeout_s: Annotated[float, In(1.0, 300.0)] = Field(
-        20.0, description="reach the hover point within this"
+        60.0, description="reach the hover point and settle there within this, from the takeoff command"
     )
     land_timeout_s: Annotated[float, In(1.0, 600.0)] = Field(
         30.0, description="be on the ground and disarmed within this"
     )
     hover_tolerance_m: Annotated[float, In(0.01, 1.0)] = Field(
-        0.10, description="how close to the hover point offboard may start"
+        0.5,
+        description="how close to the hover point (from where the vehicle armed, not the estimator's "
+        "origin) offboard may start",
+    )
+    settle_speed_m_s: Annotated[float, In(0.02, 0.5)] = Field(
+        0.4,
+        description="still enough to start offboard: the low-passed velocity's magnitude below this "
+        "(in a PX4 SITL Hold EKF2's velocity has |v| p50 0.38 m/s raw, 0.28 m/s low-passed at 2 s, p90 "
+        "0.37 m/s; the vehicle itself wanders 0.2 m/s: SIH's IMU noise)",
+    )
+    settle_time_s: Annotated[float, In(0.2, 10.0)] = Field(
+        1.0, description="at the hover point and still for this long before offboard starts"
+    )
+    settle_filter_s: Annotated[float, In(0.05, 5.0)] = Field(
+        2.0, description="time constant of the low-pass on position and velocity for the settle test"
     )
     stall_margin_s: Annotated[float, In(0.005, 1.0)] = Field(
         0.1,
@@ -362,6 +384,12 @@ class LinkConfig(_Strict):
     )
     link_lost_s: Annotated[float, In(0.05, 5.0)] = Field(
         0.5, description="telemetry older than this: the link is lost"
+    )
+    follow_autopilot_time: bool = Field(
+        False,
+        description="run the control loop and the mission's waits on the autopilot's clock (its telemetry "
+        "time stamps) instead of the wall: for a PX4 SITL started with PX4_SIM_SPEED_FACTOR > 1 "
+        "(--backend px4-sitl always does)",
     )
     telemetry_rate_hz: Annotated[float, In(5.0, 500.0)] = Field(
         50.0, description="rate asked of the autopilot for state telemetry"
