@@ -94,6 +94,9 @@ class ProtocolHost(Protocol):
     @property
     def state(self) -> VehicleState: ...
 
+    @property
+    def estimated_state(self) -> VehicleState: ...
+
     def now_s(self) -> float: ...
 
     def snapshot(self) -> Snapshot: ...
@@ -388,7 +391,7 @@ class Px4Protocol:
         force = math.isfinite(p[1]) and round(p[1]) == FORCE_MAGIC
         v = self.vehicle
         if p[0] == 1.0:
-            return v.commander.arm(v.now_s(), v.state, force=force), None
+            return v.commander.arm(v.now_s(), v.estimated_state, force=force), None
         if p[0] == 0.0:
             return v.commander.disarm(v.now_s(), force=force), None
         return self._refuse(MAV_RESULT_DENIED, f"ARM_DISARM param1 {p[0]}: expected 0 or 1"), None
@@ -415,7 +418,7 @@ class Px4Protocol:
             return CommandResult(MAV_RESULT_ACCEPTED)  # PX4: no mode asked for, nothing changes
         v = self.vehicle
         now = v.now_s()
-        result = v.commander.set_mode(now, v.state, req.mode)
+        result = v.commander.set_mode(now, v.estimated_state, req.mode)
         if result.accepted and req.mode is FlightMode.OFFBOARD and v.wind.key(now):
             self._event(SEVERITY_INFO, f"Wind time 0: offboard start, {now:.3f} s after boot")
             if self.link_faults is not None:
@@ -429,15 +432,15 @@ class Px4Protocol:
     def _cmd_takeoff(self, p: tuple[float, ...]) -> CommandReply:
         v = self.vehicle
         alt = p[6] - self._home_amsl_m() if math.isfinite(p[6]) else None
-        return v.commander.takeoff(v.now_s(), v.state, alt), None
+        return v.commander.takeoff(v.now_s(), v.estimated_state, alt), None
 
     def _cmd_land(self, p: tuple[float, ...]) -> CommandReply:
         v = self.vehicle
-        return v.commander.land(v.now_s(), v.state), None
+        return v.commander.land(v.now_s(), v.estimated_state), None
 
     def _cmd_return(self, p: tuple[float, ...]) -> CommandReply:
         v = self.vehicle
-        return v.commander.return_home(v.now_s(), v.state), None
+        return v.commander.return_home(v.now_s(), v.estimated_state), None
 
     def _cmd_reposition(self, p: tuple[float, ...]) -> CommandReply:
         """MAV_CMD_DO_REPOSITION as PX4 v1.15: Commander switches to Hold when param2 has the change-mode
@@ -458,7 +461,7 @@ class Px4Protocol:
         z = alt - v.options.origin[2] if math.isfinite(alt) else None
         yaw = math.pi / 2 - p[3] if math.isfinite(p[3]) else None
         speed = p[0] if math.isfinite(p[0]) and p[0] > 0.0 else None
-        return v.commander.reposition(v.now_s(), v.state, xy, z, yaw, speed, invalid), None
+        return v.commander.reposition(v.now_s(), v.estimated_state, xy, z, yaw, speed, invalid), None
 
     def _cmd_request_message(self, p: tuple[float, ...]) -> CommandReply:
         if not math.isfinite(p[0]):

@@ -84,6 +84,7 @@ from sim.mavlink_link import (
 from sim.mavlink_params import OBL_ACT_HOLD, OBL_ACT_LAND, OBL_ACT_RETURN, ParamError, ParamTable
 from sim.mavlink_protocol import AUTOPILOT_COMPONENT, LinkFaultRecord, Px4Protocol
 from sim.mavlink_px4 import FlightMode
+from sim.mavlink_estimate import ESTIMATORS, EstimateModel, check_origin_offset
 from sim.mavlink_telemetry import PX4_SITL_ORIGIN, Snapshot, Telemetry
 from sim.mavlink_wind import KeyedWind
 from sim.vehicle_cli import DEFAULT_BIND, DEFAULT_URL, OF_LOSS_ACTION_NAMES, add_sim_vehicle_parser
@@ -115,6 +116,11 @@ _OPTION_OF_PARAM = {
 OF_LOSS_ACTIONS = dict(zip(OF_LOSS_ACTION_NAMES, (OBL_ACT_HOLD, OBL_ACT_LAND, OBL_ACT_RETURN), strict=True))
 
 
+PX4_SITL_READY_S = 36.0  # PX4 v1.15.2 SITL (SIH): "Ready for takeoff!" 35.1-36.5 s after boot
+MAX_READY_AFTER_S = 600.0
+ESTIMATE_STREAM = 7  # the seed's spawn key for the estimate's errors
+
+
 @dataclass(frozen=True)
 class SimVehicleOptions:
     """How the vehicle runs; PX4 parameter names where PX4 has one (defaults are PX4's)."""
@@ -129,7 +135,11 @@ class SimVehicleOptions:
     takeoff_alt_m: float | None = None  # MIS_TAKEOFF_ALT; None: the mission's hover height (1 m)
     disarm_land_s: float = 2.0  # COM_DISARM_LAND
     disarm_preflight_s: float = 10.0  # COM_DISARM_PRFLT
-    ready_after_s: float = 1.0  # preflight checks pass this long after boot (the estimator converging)
+    ready_after_s: float = PX4_SITL_READY_S  # preflight checks pass this long after boot (EKF2 converging)
+    estimator: str = (
+        "px4-sitl"  # what the telemetry reports: EKF2-like errors (sim.mavlink_estimate), or "ideal"
+    )
+    origin_offset_enu_m: tuple[float, float, float] | None = None  # estimate - truth at boot; None: drawn
     ignore_setpoints: bool = False  # fault injection: drop every incoming setpoint, as a broken link would
     faults: tuple[Fault, ...] = ()  # --inject-fault: link faults only (link:off / delayed / intermittent)
     sysid: int = 1
@@ -154,8 +164,11 @@ class SimVehicleOptions:
             raise ConfigError(f"--seed {self.seed}: must be >= 0")
         if not 1 <= self.sysid <= 254:
             raise ConfigError(f"--sysid {self.sysid}: must be 1..254")
-        if not (math.isfinite(self.ready_after_s) and self.ready_after_s >= 0):
-            raise ConfigError(f"--ready-after-s {self.ready_after_s}: must be >= 0")
+        if not (math.isfinite(self.ready_after_s) and 0 <= self.ready_after_s <= MAX_READY_AFTER_S):
+            raise ConfigError(
+                f"--ready-after-s {self.ready_after_s}: must be within 0 .. {MAX_READY_AFTER_S:g} s"
+            )
+        self._check_estimator()
         for fault in self.faults:
             if fault.target != "link":
                 raise ConfigError(
@@ -167,6 +180,15 @@ class SimVehicleOptions:
         except ParamError as exc:
             raise ConfigError(f"{_OPTION_OF_PARAM.get(exc.name, 'vehicle parameter')}: {exc}") from None
         return self
+
+    def _check_estimator(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(f"--estimator {self.estimator!r}: expected one of {', '.join(ESTIMATORS)}")
+        if self.origin_offset_enu_m is not None:
+            try:
+                check_origin_offset(self.origin_offset_enu_m)
+            except ValueError as exc:
+                raise ConfigError(f"--origin-offset-m: {exc}") from None
 
     def param_table(self, mission_hover_alt_m: float = 1.0) -> ParamTable:
         return ParamTable(
@@ -241,11 +263,15 @@ class MavlinkSimVehicle:
         o = self.options
         self._sim = sim = build_quadrotor(self.cfg, self.wind)
         sim.disable_collisions()  # its ground plane would kick a vehicle resting at z = 0 upward
+        # what EKF2 would report (its own random stream: the gust, start and MAST draws stay the seed's);
+        # the flight modes fly it, as PX4's do, and the telemetry reports it
+        est_rng = np.random.default_rng(np.random.SeedSequence(o.seed, spawn_key=(ESTIMATE_STREAM,)))
+        self.estimate = EstimateModel(o.estimator, est_rng, o.origin_offset_enu_m)
         self._commander = Commander(
             self.params,
             build_px4(self.cfg),
             thrust_norm_per_n=self.cfg.vehicle.thrust_n_to_norm(1.0),
-            home_enu_m=self.start_enu_m,
+            home_enu_m=self.start_enu_m + self.estimate.origin_offset_enu_m,  # in the estimate's frame
             ready_after_s=o.ready_after_s,
             nav_rate_hz=self.cfg.sim.control_rate_hz,
         )
@@ -305,6 +331,12 @@ class MavlinkSimVehicle:
     def state(self) -> VehicleState:
         """The true state now (ENU/FLU; ``t_s`` is seconds since boot)."""
         return self._current_state()
+
+    @property
+    def estimated_state(self) -> VehicleState:
+        """What EKF2 would report now (the truth with ``options.estimator``'s errors): what the flight
+        modes fly and the telemetry reports, as on PX4."""
+        return self.estimate.estimate(self._current_state())
 
     @property
     def mode(self) -> FlightMode:
@@ -424,7 +456,7 @@ class MavlinkSimVehicle:
         assert sim is not None and commander is not None and self._state is not None
         if self._protocol is not None and self._protocol.link_faults is not None:
             self._protocol.release_setpoints(t_s)  # a delayed setpoint reaches the rate loop now
-        cmd = commander.update(t_s, self._state, self._on_ground)
+        cmd = commander.update(t_s, self.estimate.estimate(self._state), self._on_ground)
         self._command_thrust = cmd.thrust_norm
         if self._on_ground:
             if not (commander.armed and cmd.thrust_norm > sim.hover_thrust_norm):
@@ -464,12 +496,12 @@ class MavlinkSimVehicle:
         c = self.commander
         return Snapshot(
             t_s=self._current_state().t_s,
-            state=self._current_state(),
+            state=self.estimated_state,  # what EKF2 would say, not the truth
             armed=c.armed,
             mode=c.mode,
             landed_state=c.landed_state(),
             ready=c.ready(self.now_s()),
-            home_enu_m=c.home_enu_m,
+            home_enu_m=c.home_enu_m,  # set from the estimate at arming, as PX4 sets it
             thrust_norm=self._command_thrust,
         )
 
@@ -525,10 +557,26 @@ def options_from_args(args: argparse.Namespace, cfg: FlowdroneConfig) -> SimVehi
         takeoff_alt_m=args.takeoff_alt_m,
         disarm_land_s=args.disarm_land_s,
         ready_after_s=args.ready_after_s,
+        estimator=args.estimator,
+        origin_offset_enu_m=_origin_offset(args.origin_offset_m),
         ignore_setpoints=args.ignore_setpoints,
         faults=faults,
         sysid=args.sysid,
     ).validated()
+
+
+def _origin_offset(text: str | None) -> tuple[float, float, float] | None:
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(
+            f"--origin-offset-m {text!r}: expected E,N,U in metres, e.g. 0.4,0.5,-1.6"
+        ) from None
+    if len(values) != 3:
+        raise ConfigError(f"--origin-offset-m {text!r}: expected three numbers E,N,U")
+    return (values[0], values[1], values[2])
 
 
 def _say(line: str) -> None:

@@ -78,7 +78,28 @@ def add_sim_vehicle_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--disarm-land-s", type=float, default=2.0, help="auto-disarm after landing, s (COM_DISARM_LAND)"
     )
-    p.add_argument("--ready-after-s", type=float, default=1.0, help="arming allowed this long after boot, s")
+    p.add_argument(
+        "--ready-after-s",
+        type=float,
+        default=36.0,
+        help="healthy and armable this long after boot, s (default 36: PX4 v1.15 SITL's EKF2 waiting for GPS "
+        "quality; 0..600)",
+    )
+    p.add_argument(
+        "--estimator",
+        choices=("px4-sitl", "ideal"),
+        default="px4-sitl",
+        help="what the telemetry reports: px4-sitl (default) the truth with EKF2's errors as measured in "
+        "PX4 SITL (an origin offset per boot, wandering position and velocity: docs/PX4_SITL.md); ideal: "
+        "the truth",
+    )
+    p.add_argument(
+        "--origin-offset-m",
+        default=None,
+        metavar="E,N,U",
+        help="with --estimator px4-sitl: the estimator's origin offset (estimate - truth, ENU m; default: "
+        "drawn per seed within PX4 SITL's measured ranges)",
+    )
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     p.add_argument("--duration-s", type=float, default=None, help="exit after this long (tests)")
     p.add_argument(

@@ -33,7 +33,11 @@ from sim.mavlink_px4 import FlightMode
 from sim.mavlink_vehicle import MavlinkSimVehicle, SimVehicleOptions, main
 
 ROOT = Path(__file__).resolve().parents[1]
-MISSION = ["mission.calm_time_s=3", "mission.gust_time_s=0"]  # 3 s of hover in calm air: 120 ticks
+MISSION = [
+    "mission.calm_time_s=3",
+    "mission.gust_time_s=0",
+    "link.ready_hold_s=0",
+]  # 3 s of hover in calm air: 120 ticks
 SP = RateSetpoint((0.0, 0.0, 0.0), 0.5)
 
 
@@ -153,7 +157,7 @@ async def _stream_into_offboard(cfg, fault: str, seconds: float, **kw):
     sock.setblocking(False)
     opts = SimVehicleOptions(
         urls=(f"udpout://127.0.0.1:{sock.getsockname()[1]}",), mast_url=None, ready_after_s=0.0,
-        faults=(Fault.parse(fault),), **kw,
+        estimator="ideal", faults=(Fault.parse(fault),), **kw,
     )  # fmt: skip
     sent: list[tuple[int, float]] = []
     modes: list[tuple[float, FlightMode]] = []
@@ -225,7 +229,7 @@ class Vehicle:
         self.port = _free_udp_port()
         cmd = [
             sys.executable, "-m", "sim.mavlink_vehicle", "--url", f"udpout://127.0.0.1:{self.port}",
-            "--mast-url", "none", "--ready-after-s", "0.5", "--disarm-land-s", "0.3",
+            "--mast-url", "none", "--ready-after-s", "0.5", "--estimator", "ideal", "--disarm-land-s", "0.3",
             *[a for o in MISSION for a in ("--set", o)],
             *[a for f in faults for a in ("--inject-fault", f)],
         ]  # fmt: skip
@@ -323,7 +327,10 @@ def test_a_link_off_longer_than_the_loss_timeout_triggers_px4s_failsafe_and_the_
     mode it did not ask for, ends the flight as handed over and sends no Land; the vehicle holds."""
     with vehicle("link:off@1:3") as v:
         with pytest.raises(FlightError, match="left offboard \\(now HOLD\\)") as err:
-            fly_sync(v.request(tmp_path), load_config([], ["mission.calm_time_s=5", "mission.gust_time_s=0"]))
+            fly_sync(
+                v.request(tmp_path),
+                load_config([], ["mission.calm_time_s=5", "mission.gust_time_s=0", "link.ready_hold_s=0"]),
+            )
         fs = v.wait_for("OFFBOARD -> AUTO_LOITER", 2.0)
         assert "offboard loss failsafe" in fs
         assert v.at_s("Failsafe: offboard lost for 1 s, holding") - v.at_s("link:off@1:3 started") == (

@@ -76,6 +76,7 @@ def options(port: int, **kw: object) -> SimVehicleOptions:
         "urls": (f"udpout://127.0.0.1:{port}",),
         "mast_url": None,
         "ready_after_s": 0.5,
+        "estimator": "ideal",  # the truth in telemetry: the PX4-like errors are tested on their own
         "of_loss_timeout_s": 0.3,
         "disarm_land_s": 0.3,
     }
@@ -232,7 +233,7 @@ def test_seeded_rngs_match_the_lockstep_app(cfg):
     vehicle_rng, daq_rng = rng.spawn(2)
     lockstep = make_vehicle("sim", cfg, build_mission("hover-gust", cfg), VirtualClock(), vehicle_rng)
     _gust, _start, our_daq_rng = seeded_rngs(seed)
-    ours = MavlinkSimVehicle(cfg, SimVehicleOptions(seed=seed, mast_url=None))
+    ours = MavlinkSimVehicle(cfg, SimVehicleOptions(seed=seed, mast_url=None, estimator="ideal"))
     t = np.linspace(0.0, 30.0, 301)
     np.testing.assert_array_equal(
         ours.wind.profile.velocities_enu_m_s(t), lockstep.wind.velocities_enu_m_s(t)
@@ -566,7 +567,7 @@ def test_cli_runs_until_sigterm_and_ignore_setpoints_refuses_offboard():
     gcs = Gcs()
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim.mavlink_vehicle", "--url", f"udpout://127.0.0.1:{gcs.port}",
-         "--mast-url", "none", "--ignore-setpoints", "--ready-after-s", "0"],
+         "--mast-url", "none", "--ignore-setpoints", "--ready-after-s", "0", "--estimator", "ideal"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
