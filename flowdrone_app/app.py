@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from flowdrone_app.backends.factory import make_vehicle
+from flowdrone_app.backends.factory import Px4SitlChoice, make_vehicle
 from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.config.builders import build_envelope, command_limits
 from flowdrone_app.config.loader import ConfigError
@@ -35,7 +36,7 @@ from flowdrone_app.flight_setup import (
     load_sensor_models,
     telemetry_hook,
 )
-from flowdrone_app.runtime.clock import Clock, VirtualClock, WallClock
+from flowdrone_app.runtime.clock import AutopilotClock, Clock, VirtualClock, WallClock
 from flowdrone_app.runtime.fault_injection import FaultInjector
 from flowdrone_app.runtime.flight import FlightResult, LoopFault, run_flight
 from flowdrone_app.runtime.flight_log import FlightLog
@@ -92,13 +93,15 @@ class FlightRequest:
     url: str | None = None  # --backend mavsdk: the autopilot's MAVSDK URL (None: link.url)
     fault: LoopFault | None = None  # the control loop's stall drill (also loop:slow in ``faults``)
     faults: tuple[Fault, ...] = ()  # faults injected on purpose (drills): --inject-fault TARGET:TYPE@T:S
+    px4: Px4SitlChoice | None = None  # --backend px4-sitl: the build, speed factor and instance
 
     @property
     def daq_spec(self) -> str:
         """The DAQ flown: ``daq``, or by default the synthetic MAST in the simulator; over MAVSDK, the MAST
         side channel of ``flowdrone sim-vehicle`` (``udp``: nothing arriving there makes the wind invalid,
-        visibly, and the wind-aware controller fall back). On the Pi with the real MAST: ``--daq mcc118``."""
-        return self.daq or ("sim" if self.backend == "sim" else "udp")
+        visibly, and the wind-aware controller fall back); PX4 SITL's SIH has no wind and no MAST: none.
+        On the Pi with the real MAST: ``--daq mcc118``."""
+        return self.daq or {"sim": "sim", "px4-sitl": "none"}.get(self.backend, "udp")
 
 
 @dataclass
@@ -122,10 +125,20 @@ def _prepare(req: FlightRequest, cfg: FlowdroneConfig) -> _Prepared:
     needs_model = req.wind_source == "sensor" and req.daq_spec != "none"
     models = load_sensor_models(req.sensor_model, req.sensor_kernel) if needs_model else None
     check_daq(req.daq_spec, req.backend, cfg)
-    clock: Clock = WallClock() if (req.realtime or req.backend != "sim") else VirtualClock()
+    clock = _clock(req, cfg)
     injector = fault_injector(req.faults, req.seed, mission)
     fit_controller(controller, clock, injector)
     return _Prepared(mission, controller, models, clock, loop_fault, injector)
+
+
+def _clock(req: FlightRequest, cfg: FlowdroneConfig) -> Clock:
+    """Virtual time for the lockstep simulator; the autopilot's time for PX4 SITL (which may run faster
+    than real time) and where ``link.follow_autopilot_time`` asks; the wall's otherwise."""
+    if req.backend == "sim":
+        return WallClock() if req.realtime else VirtualClock()
+    if req.backend == "px4-sitl":
+        return AutopilotClock(rate_hint=(req.px4 or Px4SitlChoice()).speed_factor)
+    return AutopilotClock() if cfg.link.follow_autopilot_time else WallClock()
 
 
 def _open_log(req: FlightRequest, cfg: FlowdroneConfig) -> FlightLog:
@@ -141,11 +154,21 @@ def _open_log(req: FlightRequest, cfg: FlowdroneConfig) -> FlightLog:
             "wind_source": req.wind_source,
             "daq": req.daq_spec,
             "url": (req.url or cfg.link.url) if req.backend == "mavsdk" else None,
+            "px4_sitl": _px4_info(req) if req.backend == "px4-sitl" else None,
             "faults": [f.text for f in req.faults],
             "started_utc": stamp,
             "config": cfg.model_dump(mode="json"),
         },
     )
+
+
+def _px4_info(req: FlightRequest) -> dict[str, object]:
+    choice = req.px4 or Px4SitlChoice()
+    return {
+        "build_dir": None if choice.build_dir is None else str(choice.build_dir),
+        "speed_factor": choice.speed_factor,
+        "instance": choice.instance,
+    }
 
 
 def _storage(flight_log: FlightLog, sensing: SensingPipeline | None) -> dict[str, object]:
@@ -196,8 +219,14 @@ async def fly(
                     vehicle_rng,
                     url=req.url,
                     faults=faults_for(req.faults, "link"),
+                    px4=dataclasses.replace(
+                        req.px4 or Px4SitlChoice(), keep_dir=flight_log.csv_path.with_suffix(".px4")
+                    ),
                 )
             )
+            autopilot_time = getattr(vehicle, "autopilot_time", None)
+            if isinstance(clock, AutopilotClock) and autopilot_time is not None:
+                clock.follow(autopilot_time)
             built = build_sensing(
                 req.daq_spec, cfg, prep.models, vehicle, clock, daq_rng, flight_log, prep.injector
             )

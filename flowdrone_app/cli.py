@@ -7,6 +7,7 @@ Exit status: 0 success; 2 bad usage or configuration (the message names the fiel
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -19,7 +20,7 @@ from rich.table import Table
 from flowdrone_app import __version__
 from flowdrone_app.app import FlightError, FlightRequest, TelemetryOptions, fly_sync
 from flowdrone_app.flight_setup import CONTROLLERS, MISSIONS, SENSOR_KERNELS
-from flowdrone_app.backends.factory import BACKENDS
+from flowdrone_app.backends.factory import BACKENDS, Px4SitlChoice
 from flowdrone_app.backends.daq import DaqError
 from flowdrone_app.config.loader import ConfigError, add_config_arguments, load_config
 from flowdrone_app.models.policy import PolicyError
@@ -54,7 +55,30 @@ def build_parser() -> argparse.ArgumentParser:
         "--backend",
         choices=BACKENDS,
         default="sim",
-        help="sim: the bundled simulator (lockstep); mavsdk: a PX4 autopilot through MAVSDK (real time)",
+        help="sim: the bundled simulator (lockstep); mavsdk: a PX4 autopilot through MAVSDK (real time); "
+        "px4-sitl: start a PX4 SITL build (SIH quad-X, still air) for the flight and fly it through MAVSDK",
+    )
+    fly.add_argument(
+        "--px4-build",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="--backend px4-sitl: the PX4 SITL build folder (bin/px4 + etc/; default $FLOWDRONE_PX4_BUILD, "
+        "else ~/PX4-Autopilot/build/px4_sitl_default). docs/PX4_SITL.md",
+    )
+    fly.add_argument(
+        "--px4-speed-factor",
+        type=float,
+        default=1.0,
+        metavar="K",
+        help="--backend px4-sitl: PX4_SIM_SPEED_FACTOR (default 1: real time)",
+    )
+    fly.add_argument(
+        "--px4-instance",
+        type=int,
+        default=None,
+        metavar="N",
+        help="--backend px4-sitl: PX4's instance, 0..9 (its ports: 14540+N, 18570+N; default: a free one)",
     )
     fly.add_argument(
         "--url",
@@ -178,15 +202,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_sim_vehicle_parser(sub)
 
+    from sim.px4_sitl.cli import add_px4_sitl_parser
+
+    add_px4_sitl_parser(sub)
+
     check = sub.add_parser(
         "check", help="check this installation for a job: simulator, vehicle (MAVSDK, MCC118) or training"
     )
     check.add_argument(
         "--for",
         dest="role",
-        choices=("sim", "vehicle", "training", "all"),
+        choices=("sim", "vehicle", "training", "px4-sitl", "all"),
         default="sim",
-        help="the job whose needs decide the exit status (default: sim, the README's main job)",
+        help="the job whose needs decide the exit status (default: sim, the README's main job; px4-sitl: "
+        "flying a PX4 SITL build, --backend px4-sitl)",
+    )
+    check.add_argument(
+        "--px4-build",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="with --for px4-sitl: the PX4 SITL build to check (default $FLOWDRONE_PX4_BUILD, else "
+        "~/PX4-Autopilot/build/px4_sitl_default)",
     )
     check.add_argument("--sensor-model", type=Path, default=None, metavar="DIR", help="the model to check")
     check.add_argument("--json", action="store_true", help="print the checks as JSON")
@@ -197,7 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_check(args: argparse.Namespace) -> int:
     from flowdrone_app.install_check import failures, run_checks
 
-    checks = run_checks(args.sensor_model, with_torch=args.role in ("training", "all"))
+    checks = run_checks(
+        args.sensor_model,
+        with_torch=args.role in ("training", "all"),
+        px4_build=args.px4_build,
+        with_px4=args.role in ("px4-sitl", "all") or args.px4_build is not None,
+    )
     failed = failures(checks, args.role)
     if args.json:
         doc = {"role": args.role, "ok": not failed, "checks": [c.as_dict() for c in checks]}
@@ -312,6 +354,83 @@ def _parse_faults(texts: list[str]) -> tuple[Fault, ...]:
         raise ConfigError(str(exc)) from None
 
 
+def _px4_choice(args: argparse.Namespace) -> Px4SitlChoice | None:
+    """The ``--px4-*`` options, checked; only ``--backend px4-sitl`` takes them."""
+    given = [
+        name
+        for name, value, default in (
+            ("--px4-build", args.px4_build, None),
+            ("--px4-speed-factor", args.px4_speed_factor, 1.0),
+            ("--px4-instance", args.px4_instance, None),
+        )
+        if value != default
+    ]
+    if args.backend != "px4-sitl":
+        if given:
+            raise ConfigError(f"{', '.join(given)}: only --backend px4-sitl starts a PX4 SITL")
+        return None
+    from sim.px4_sitl.process import MAX_INSTANCES, check_speed_factor
+
+    try:
+        speed = check_speed_factor(args.px4_speed_factor)
+    except ValueError as exc:
+        raise ConfigError(f"--px4-speed-factor: {exc}") from None
+    if args.px4_instance is not None and not 0 <= args.px4_instance < MAX_INSTANCES:
+        raise ConfigError(f"--px4-instance {args.px4_instance}: must be 0..{MAX_INSTANCES - 1}")
+    from sim.px4_sitl.build import Px4BuildError, find_build
+
+    try:
+        find_build(args.px4_build)  # before anything is written: say now that there is no build
+    except Px4BuildError as exc:
+        raise ConfigError(str(exc)) from None
+    return Px4SitlChoice(build_dir=args.px4_build, speed_factor=speed, instance=args.px4_instance)
+
+
+def _check_link_options(args: argparse.Namespace) -> None:
+    if args.wind_source == "truth" and args.backend != "sim" and not (args.daq or "udp").startswith("udp"):
+        raise ConfigError(
+            "--wind-source truth needs a simulator: --backend sim, or --backend mavsdk with the MAST side "
+            "channel of flowdrone sim-vehicle (--daq udp)"
+        )
+    if args.url is not None:
+        if args.backend != "mavsdk":
+            raise ConfigError(f"--url {args.url!r}: only --backend mavsdk connects to a URL")
+        from flowdrone_app.backends.mavsdk_vehicle import check_url
+
+        try:
+            check_url(args.url)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+
+
+def _show_progress() -> None:
+    """The real-time backends' progress (PX4 starting, waiting for health, arming, takeoff, offboard) on
+    stderr as it happens, one plain line each (a pipe or a CI log reads it as well as a terminal): a
+    flight through an autopilot takes a minute before its mission starts."""
+    import logging
+
+    class _Stderr(logging.StreamHandler):  # type: ignore[type-arg]
+        """sys.stderr as it is at each line: the dashboard's live display redirects it while it runs, and
+        a line then prints above the display instead of through it."""
+
+        @property  # type: ignore[override]
+        def stream(self):
+            return sys.stderr
+
+        @stream.setter
+        def stream(self, _value) -> None:
+            pass
+
+    handler = _Stderr()
+    handler.setFormatter(logging.Formatter("flowdrone: %(message)s"))
+    handler.set_name("flowdrone-progress")
+    for name in ("flowdrone_app.backends.mavsdk_vehicle", "sim.px4_sitl"):
+        logger = logging.getLogger(name)
+        logger.setLevel(logging.INFO)
+        if not any(h.get_name() == "flowdrone-progress" for h in logger.handlers):
+            logger.addHandler(handler)
+
+
 def _cmd_fly(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.gust_direction_deg is not None:
@@ -335,21 +454,11 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         url=args.url,
         faults=_parse_faults(args.inject_fault),
     )
-    if args.wind_source == "truth" and args.backend != "sim" and not (args.daq or "udp").startswith("udp"):
-        raise ConfigError(
-            "--wind-source truth needs a simulator: --backend sim, or --backend mavsdk with the MAST side "
-            "channel of flowdrone sim-vehicle (--daq udp)"
-        )
-    if args.url is not None:
-        if args.backend != "mavsdk":
-            raise ConfigError(f"--url {args.url!r}: only --backend mavsdk connects to a URL")
-        from flowdrone_app.backends.mavsdk_vehicle import check_url
-
-        try:
-            check_url(args.url)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+    _check_link_options(args)
+    req = dataclasses.replace(req, px4=_px4_choice(args))
     console = Console(stderr=args.json)
+    if args.backend != "sim":
+        _show_progress()
     telemetry = TelemetryOptions(
         dashboard=console if should_show(console, args.no_dashboard) else None,
         serve=_serve_address(args.serve),

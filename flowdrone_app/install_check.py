@@ -29,7 +29,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-ROLES = ("sim", "vehicle", "training")
+ROLES = ("sim", "vehicle", "training", "px4-sitl")
 ALL = frozenset(ROLES)
 
 # pyproject.toml's extras: the modules (import names) each brings that the flight install lacks
@@ -204,22 +204,61 @@ def _torch() -> tuple[str, str]:
     )
 
 
-def run_checks(sensor_model: Path | None = None, with_torch: bool = True) -> list[Check]:
-    """Every check, in order; a check that raises fails with the exception's message."""
+def _px4_build(build_dir: Path | None) -> Callable[[], tuple[str, str]]:
+    def check() -> tuple[str, str]:
+        from sim.px4_sitl.build import Px4BuildError, find_build
+
+        try:
+            build = find_build(build_dir)
+        except Px4BuildError as exc:
+            return "fail", str(exc)
+        detail = f"{build.root} ({build.source}), PX4 {build.version}: bin/px4, etc/, the SIH quad-X airframe"
+        if not build.is_v1_15:
+            return "warn", f"{detail}; FlowDrone is checked against PX4 v1.15 (this build: {build.version})"
+        return "ok", detail
+
+    return check
+
+
+def _px4_tools() -> tuple[str, str]:
+    import os
+    import shutil
+
+    missing = []
+    if shutil.which("bc") is None:  # PX4's rcS scales its failsafe timeouts with bc at a speed factor
+        missing.append("bc (PX4's startup script computes its timeouts with it: apt-get install bc)")
+    if os.geteuid() == 0 and shutil.which("setpriv") is None:
+        missing.append("setpriv (util-linux): as root, PX4's threads would run at real-time priority")
+    if missing:
+        return "warn", "; ".join(missing)
+    return "ok", "bc" + (", setpriv (PX4 runs without real-time priority)" if os.geteuid() == 0 else "")
+
+
+def run_checks(
+    sensor_model: Path | None = None,
+    with_torch: bool = True,
+    px4_build: Path | None = None,
+    with_px4: bool = False,
+) -> list[Check]:
+    """Every check, in order; a check that raises fails with the exception's message. ``with_px4``: also
+    the PX4 SITL build (``px4_build``, else ``FLOWDRONE_PX4_BUILD`` or PX4's default folder)."""
     plan: list[tuple[str, Callable[[], tuple[str, str]], frozenset[str]]] = [
         ("python", _python, ALL),
-        ("configuration", _config, frozenset({"sim", "vehicle"})),
+        ("configuration", _config, frozenset({"sim", "vehicle", "px4-sitl"})),
         ("sensor model", _sensor_model(sensor_model), frozenset({"sim", "vehicle"})),
         ("sensor kernel", _sensor_kernel, frozenset({"sim", "vehicle"})),
         ("log formatter", _log_formatter, frozenset({"sim", "vehicle"})),
-        ("controllers", _controllers, frozenset({"sim", "vehicle"})),
+        ("controllers", _controllers, frozenset({"sim", "vehicle", "px4-sitl"})),
         ("pybullet", _pybullet, frozenset({"sim", "training"})),
         ("simulator kernel", _sim_kernel, frozenset({"sim"})),
-        ("mavsdk", _mavsdk, frozenset({"vehicle"})),
+        ("mavsdk", _mavsdk, frozenset({"vehicle", "px4-sitl"})),
         ("daqhats", _daqhats, frozenset({"vehicle"})),
     ]
     if with_torch:
         plan.append(("torch", _torch, frozenset({"training"})))
+    if with_px4:
+        plan.append(("px4 sitl build", _px4_build(px4_build), frozenset({"px4-sitl"})))
+        plan.append(("px4 sitl tools", _px4_tools, frozenset({"px4-sitl"})))
     checks = []
     for name, fn, roles in plan:
         try:

@@ -12,7 +12,8 @@ from flowdrone_app.core.types import RateThrustCommand
 from flowdrone_app.runtime.clock import VirtualClock
 
 
-@pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "mavsdk"])  # mavsdk: test_mavsdk_vehicle.py
+# mavsdk: test_mavsdk_vehicle.py (the sim vehicle) and test_px4_sitl.py; px4-sitl: test_px4_sitl.py
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b not in ("mavsdk", "px4-sitl")])
 def test_backend_contract(cfg, backend):
     async def scenario():
         clock = VirtualClock()

@@ -3,6 +3,8 @@ computer needs no pybullet."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -16,7 +18,19 @@ if TYPE_CHECKING:
     from flowdrone_app.backends.vehicle import VehicleBackend
     from missions.hover_gust import HoverGustMission
 
-BACKENDS = ("sim", "mavsdk")
+
+@dataclass(frozen=True)
+class Px4SitlChoice:
+    """``--backend px4-sitl``: the build (None: ``FLOWDRONE_PX4_BUILD`` or PX4's default folder), its speed
+    factor (``PX4_SIM_SPEED_FACTOR``), the instance (None: a free one) and where PX4's logs are kept."""
+
+    build_dir: Path | None = None
+    speed_factor: float = 1.0
+    instance: int | None = None
+    keep_dir: Path | None = None
+
+
+BACKENDS = ("sim", "mavsdk", "px4-sitl")
 DAQS = ("sim", "udp[:HOST:PORT]", "mcc118[:ADDRESS]", "replay:FILE", "none")
 
 
@@ -28,10 +42,26 @@ def make_vehicle(
     rng: np.random.Generator,
     url: str | None = None,
     faults: tuple[Fault, ...] = (),
+    px4: Px4SitlChoice | None = None,
 ) -> VehicleBackend:
     """``sim``: the pybullet quadrotor in lockstep with ``clock``; ``mavsdk``: a PX4 autopilot at ``url``
-    (default ``link.url``), real, SITL or ``flowdrone sim-vehicle``. ``faults``: ``link:*`` faults the
-    simulated vehicle injects on the setpoints it receives (``sim`` only)."""
+    (default ``link.url``), real, SITL or ``flowdrone sim-vehicle``; ``px4-sitl``: a PX4 SITL build
+    started for this flight (``px4``: which build, how fast, where its logs go) and flown through MAVSDK.
+    ``faults``: ``link:*`` faults the simulated vehicle injects on the setpoints it receives (``sim``
+    only)."""
+    if backend == "px4-sitl":
+        from sim.px4_sitl.vehicle import Px4SitlVehicle
+
+        choice = px4 or Px4SitlChoice()
+        return Px4SitlVehicle(
+            cfg,
+            clock,
+            mission.setpoint_enu_m,
+            build_dir=choice.build_dir,
+            speed_factor=choice.speed_factor,
+            instance=choice.instance,
+            keep_dir=choice.keep_dir,
+        )
     if backend == "mavsdk":
         from flowdrone_app.backends.mavsdk_vehicle import MavsdkVehicle
 

@@ -382,7 +382,8 @@ async def run_flight(
     wall0 = time.perf_counter()
     watchdog = None
     if stall_margin_s is not None and not clock.virtual:
-        watchdog = LoopWatchdog(1.0 / rate_hz, stall_margin_s, vehicle.emergency_stop)
+        # on the flight's clock: the autopilot's where the loop follows it (PX4 SITL faster than real time)
+        watchdog = LoopWatchdog(1.0 / rate_hz, stall_margin_s, vehicle.emergency_stop, monotonic=clock.now)
     if not clock.virtual:
         # Everything alive now (libraries, models, the vehicle link) goes to the collector's permanent
         # generation: a full collection in flight then walks only what the flight itself allocates,
