@@ -154,8 +154,10 @@ def test_the_command_line_imports_no_simulator():
         "from flowdrone_app.cli import build_parser\n"
         "build_parser()\n"
         "heavy = ('pybullet', 'pymavlink', 'torch', 'gymnasium', 'mavsdk', 'ray')\n"
+        # the parsers of sim-vehicle and px4-sitl, the standard library and the config loader only
+        "PARSERS = ('sim.vehicle_cli', 'sim.px4_sitl', 'sim.px4_sitl.cli')\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy or "
-        "(m.startswith('sim.') and m != 'sim.vehicle_cli')))\n"
+        "(m.startswith('sim.') and m not in PARSERS)))\n"
     )
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
