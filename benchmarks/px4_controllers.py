@@ -65,7 +65,8 @@ def truth_metrics(
 
 def fly(controller: str, seed: int, speed: float, out: Path) -> dict[str, Any]:
     cmd = [
-        sys.executable, "-m", "flowdrone_app.cli", "fly", "--backend", "px4-sitl", "--px4-speed-factor",
+        sys.executable, "-m", "flowdrone_app.cli", "fly", "--backend", "px4-sitl", "--px4-physics", "sih",
+        "--px4-speed-factor",
         f"{speed:g}", "--controller", controller, "--seed", str(seed), "--json", "--no-dashboard",
         "--log-dir", str(out),
     ]  # fmt: skip

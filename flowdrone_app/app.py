@@ -23,8 +23,9 @@ from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.config.builders import build_envelope, command_limits
 from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.config.models import FlowdroneConfig
-from flowdrone_app.core.controllers import FlightController
+from flowdrone_app.core.controllers import AUTOPILOT_HOLD, FlightController
 from flowdrone_app.core.faults import Fault, faults_for
+from flowdrone_app.core.metrics import truth_comparison
 from flowdrone_app.flight_setup import (
     build_controller,
     build_mission,
@@ -99,9 +100,14 @@ class FlightRequest:
     def daq_spec(self) -> str:
         """The DAQ flown: ``daq``, or by default the synthetic MAST in the simulator; over MAVSDK, the MAST
         side channel of ``flowdrone sim-vehicle`` (``udp``: nothing arriving there makes the wind invalid,
-        visibly, and the wind-aware controller fall back); PX4 SITL's SIH has no wind and no MAST: none.
+        visibly, and the wind-aware controller fall back), and of PX4 SITL's simulator bridge; PX4's SIH
+        has no wind and no MAST: none.
         On the Pi with the real MAST: ``--daq mcc118``."""
-        return self.daq or {"sim": "sim", "px4-sitl": "none"}.get(self.backend, "udp")
+        if self.daq is not None:
+            return self.daq
+        if self.backend == "px4-sitl" and (self.px4 or Px4SitlChoice()).physics == "sih":
+            return "none"
+        return "sim" if self.backend == "sim" else "udp"
 
 
 @dataclass
@@ -168,7 +174,31 @@ def _px4_info(req: FlightRequest) -> dict[str, object]:
         "build_dir": None if choice.build_dir is None else str(choice.build_dir),
         "speed_factor": choice.speed_factor,
         "instance": choice.instance,
+        "physics": choice.physics,
+        "sensor_noise": choice.sensor_noise if choice.physics == "flowdrone" else None,
+        "gps_wander_m": choice.gps_wander_m if choice.physics == "flowdrone" else None,
     }
+
+
+def _judge_on_truth(
+    vehicle: VehicleBackend | None, result: FlightResult, mission: HoverGustMission
+) -> dict[str, object] | None:
+    """Where the vehicle reports its true state after the flight (PX4 SITL on FlowDrone's simulator):
+    the metrics from the truth, and the estimate's error against it."""
+    truth_record = getattr(vehicle, "truth_record", None)
+    record = truth_record() if truth_record is not None else None
+    if record is None or result.trajectory is None:
+        return None
+    t_s, pos, mission_t0_s = record
+    tick_t, tick_pos = result.trajectory
+    try:
+        judged = truth_comparison(
+            t_s, pos, mission_t0_s, tick_t, tick_pos, mission.setpoint_enu_m, mission.gust_axis_enu
+        )
+    except ValueError as exc:
+        log.warning("the flight could not be judged on the truth: %s", exc)
+        return None
+    return {"source": getattr(vehicle, "truth_source", "simulator"), **judged.as_dict()}
 
 
 def _storage(flight_log: FlightLog, sensing: SensingPipeline | None) -> dict[str, object]:
@@ -220,8 +250,11 @@ async def fly(
                     url=req.url,
                     faults=faults_for(req.faults, "link"),
                     px4=dataclasses.replace(
-                        req.px4 or Px4SitlChoice(), keep_dir=flight_log.csv_path.with_suffix(".px4")
+                        req.px4 or Px4SitlChoice(),
+                        keep_dir=flight_log.csv_path.with_suffix(".px4"),
+                        seed=req.seed,
                     ),
+                    autopilot_holds=req.controller == AUTOPILOT_HOLD,
                 )
             )
             autopilot_time = getattr(vehicle, "autopilot_time", None)
@@ -255,6 +288,7 @@ async def fly(
             )
         result.wall_time_s = time.perf_counter() - t0
         result.vehicle_events = list(getattr(vehicle, "events", []))  # with what leaving the vehicle did
+        result.truth = _judge_on_truth(vehicle, result, mission)
         _count_link_effects(result, vehicle)
         return result
     except (KeyboardInterrupt, asyncio.CancelledError):

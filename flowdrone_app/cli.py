@@ -19,6 +19,7 @@ from rich.table import Table
 
 from flowdrone_app import __version__
 from flowdrone_app.app import FlightError, FlightRequest, TelemetryOptions, fly_sync
+from flowdrone_app.core.controllers import AUTOPILOT_HOLD
 from flowdrone_app.flight_setup import CONTROLLERS, MISSIONS, SENSOR_KERNELS
 from flowdrone_app.backends.factory import BACKENDS, Px4SitlChoice
 from flowdrone_app.backends.daq import DaqError
@@ -56,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=BACKENDS,
         default="sim",
         help="sim: the bundled simulator (lockstep); mavsdk: a PX4 autopilot through MAVSDK (real time); "
-        "px4-sitl: start a PX4 SITL build (SIH quad-X, still air) for the flight and fly it through MAVSDK",
+        "px4-sitl: start a PX4 SITL build for the flight (FlowDrone's vehicle, gust and MAST as its "
+        "simulator, or --px4-physics sih) and fly it through MAVSDK",
     )
     fly.add_argument(
         "--px4-build",
@@ -74,6 +76,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="--backend px4-sitl: PX4_SIM_SPEED_FACTOR (default 1: real time)",
     )
     fly.add_argument(
+        "--px4-physics",
+        choices=("flowdrone", "sih"),
+        default="flowdrone",
+        help="--backend px4-sitl: flowdrone (default): FlowDrone's vehicle, drag, gust and MAST as PX4's "
+        "simulator (lockstep, simulator_mavlink); sih: PX4's built-in SIH quad-X (still air, --daq none)",
+    )
+    fly.add_argument(
+        "--px4-sensor-noise",
+        type=float,
+        default=1.0,
+        metavar="K",
+        help="--backend px4-sitl with flowdrone physics: the simulated IMU, magnetometer, barometer and GPS "
+        "errors times K, 0..10 (default 1: Gazebo Classic's sizes; docs/PX4_SITL.md)",
+    )
+    fly.add_argument(
+        "--px4-gps-wander-m",
+        type=float,
+        default=None,
+        metavar="M",
+        help="--backend px4-sitl with flowdrone physics: the simulated GPS position wanders by M metres "
+        "(1 sigma, horizontal; 0..5), as a receiver outdoors does (0.3: a u-blox M8/M9); default: Gazebo "
+        "Classic's millimetres, the position quality of an indoor motion-capture setting",
+    )
+    fly.add_argument(
         "--px4-instance",
         type=int,
         default=None,
@@ -87,7 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="--backend mavsdk: the autopilot (default link.url: udpin://0.0.0.0:14540, PX4 SITL's port; "
         "serial:///dev/ttyAMA0:921600 for a Pixhawk on the Pi's UART)",
     )
-    fly.add_argument("--controller", choices=CONTROLLERS, default="baseline")
+    fly.add_argument(
+        "--controller",
+        choices=(*CONTROLLERS, AUTOPILOT_HOLD),
+        default="baseline",
+        help=f"the controller under test (default baseline: the PX4 port); {AUTOPILOT_HOLD}: no offboard, "
+        "PX4's own position controller holds the hover point (Hold), the reference through a real "
+        "autopilot (--backend px4-sitl or mavsdk)",
+    )
     fly.add_argument("--mission", choices=MISSIONS, default="hover-gust")
     fly.add_argument("--seed", type=int, default=None, help="random seed (default: sim.seed in the config)")
     fly.add_argument(
@@ -262,6 +295,19 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pace(ratio: float) -> str:
+    return f"{ratio:.0f}x" if ratio >= 10 else f"{ratio:.1f}x"
+
+
+def _estimate_line(truth: dict | None, console: Console) -> None:
+    if truth is not None:
+        rms = ", ".join(f"{v:.3f}" for v in truth["estimate_error_rms_enu_m"])
+        console.print(
+            f"[dim]the controller saw the autopilot's estimate; against the simulator's truth it was off by "
+            f"RMS {rms} m (E, N, U), at most {truth['estimate_error_max_m']:.3f} m[/dim]"
+        )
+
+
 def _metrics_table(result: dict, console: Console) -> None:
     m = result["metrics"]
     paper = PAPER_TABLE_I.get(result["controller"])
@@ -269,27 +315,38 @@ def _metrics_table(result: dict, console: Console) -> None:
         title=f"{result['mission']} | {result['controller']} | {result['backend']} | seed {result['seed']}",
         caption=f"metrics on the {result['metrics_axis']} trajectory over {result['sim_time_s']:.1f} s"
         + (
+            "; 'this flight': the autopilot's estimate (what the controller saw), not an external truth"
+            if result.get("metrics_source") == "estimate" and not result.get("truth")
+            else ""
+        )
+        + (
             "; the PX4 port with PX4 v1.15's velocity-loop semantics: the paper's port applied the gains "
             "as newtons (--set controller.profile=paper; docs/CALIBRATION.md)"
             if paper and result.get("controller_profile") == "px4"
             else ""
         ),
     )
+    truth = result.get("truth")
     table.add_column("metric")
-    table.add_column("this flight", justify="right")
+    table.add_column("this flight" if truth is None else "as the controller saw it", justify="right")
+    if truth is not None:
+        table.add_column("true (simulator)", justify="right")
     if paper:
         table.add_column("paper, hardware (mean of 10)", justify="right")
     for key, label in (("max_error_m", "max error (m)"), ("mse_m2", "MSE (m²)"), ("range_m", "range (m)")):
         row = [label, f"{m[key]:.3f}"]
+        if truth is not None:
+            row.append(f"{truth['metrics'][key]:.3f}")
         if paper:
             row.append(f"{paper[key]:.3f}")
         table.add_row(*row)
     console.print(table)
+    _estimate_line(truth, console)
     loop = result["loop"]
     console.print(
         f"[dim]{loop['ticks']} ticks, {result['sim_time_s']:.1f} s flown in "
         f"{result['wall_time_s']:.2f} s wall "
-        f"({result['sim_time_s'] / max(result['wall_time_s'], 1e-9):.0f}x real time); "
+        f"({_pace(result['sim_time_s'] / max(result['wall_time_s'], 1e-9))} real time, set-up included); "
         f"tick compute p99 {loop['compute_us_p99']:.0f} us; overruns {loop['overruns']}[/dim]"
     )
     sensing = result.get("sensing")
@@ -362,6 +419,9 @@ def _px4_choice(args: argparse.Namespace) -> Px4SitlChoice | None:
             ("--px4-build", args.px4_build, None),
             ("--px4-speed-factor", args.px4_speed_factor, 1.0),
             ("--px4-instance", args.px4_instance, None),
+            ("--px4-physics", args.px4_physics, "flowdrone"),
+            ("--px4-sensor-noise", args.px4_sensor_noise, 1.0),
+            ("--px4-gps-wander-m", args.px4_gps_wander_m, None),
         )
         if value != default
     ]
@@ -383,10 +443,38 @@ def _px4_choice(args: argparse.Namespace) -> Px4SitlChoice | None:
         find_build(args.px4_build)  # before anything is written: say now that there is no build
     except Px4BuildError as exc:
         raise ConfigError(str(exc)) from None
-    return Px4SitlChoice(build_dir=args.px4_build, speed_factor=speed, instance=args.px4_instance)
+    from sim.px4_sitl.sensors import SensorErrors
+
+    try:
+        SensorErrors().scaled(args.px4_sensor_noise)
+    except ValueError as exc:
+        raise ConfigError(f"--px4-sensor-noise: {exc}") from None
+    if args.px4_gps_wander_m is not None:
+        try:
+            SensorErrors().with_gps_wander(args.px4_gps_wander_m)
+        except ValueError as exc:
+            raise ConfigError(f"--px4-gps-wander-m: {exc}") from None
+    if args.px4_physics == "sih" and (args.px4_sensor_noise != 1.0 or args.px4_gps_wander_m is not None):
+        raise ConfigError(
+            "--px4-sensor-noise, --px4-gps-wander-m: only --px4-physics flowdrone simulates the sensors "
+            "(SIH has its own)"
+        )
+    return Px4SitlChoice(
+        build_dir=args.px4_build,
+        speed_factor=speed,
+        instance=args.px4_instance,
+        physics=args.px4_physics,
+        sensor_noise=args.px4_sensor_noise,
+        gps_wander_m=args.px4_gps_wander_m,
+    )
 
 
 def _check_link_options(args: argparse.Namespace) -> None:
+    if args.controller == AUTOPILOT_HOLD and args.backend == "sim":
+        raise ConfigError(
+            f"--controller {AUTOPILOT_HOLD}: PX4's own position controller flies only in PX4 (--backend "
+            "px4-sitl, or mavsdk); the lockstep simulator's reference is --controller baseline (its port)"
+        )
     if args.wind_source == "truth" and args.backend != "sim" and not (args.daq or "udp").startswith("udp"):
         raise ConfigError(
             "--wind-source truth needs a simulator: --backend sim, or --backend mavsdk with the MAST side "

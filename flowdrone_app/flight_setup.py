@@ -26,7 +26,9 @@ from flowdrone_app.config.loader import ConfigError
 from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.core.aero import DragModel
 from flowdrone_app.core.controllers import (
+    AUTOPILOT_HOLD,
     CONTROLLERS,
+    AutopilotHoldController,
     BaselineController,
     DisturbanceObserverController,
     FlightController,
@@ -57,6 +59,8 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
 
     if name == "baseline":
         return BaselineController(build_px4(cfg))
+    if name == AUTOPILOT_HOLD:
+        return AutopilotHoldController(build_px4(cfg))
     if name == "wind-feedforward":
         drag = DragModel.from_params(**cfg.vehicle.aero.model_dump())
         return WindFeedforwardController(
@@ -88,7 +92,7 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
                 "wind-unaware", px4, ResidualPolicy.load(unaware_dir, "wind-unaware")
             )
         return ResidualController(name, px4, policy, fallback)
-    raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}")
+    raise ValueError(f"unknown controller {name!r}; known: {', '.join((*CONTROLLERS, AUTOPILOT_HOLD))}")
 
 
 def build_mission(name: str, cfg: FlowdroneConfig) -> HoverGustMission:
@@ -185,7 +189,9 @@ def build_sensing(
     simulator's true wind without them), recording next to ``flight_log``; None without a DAQ."""
     if daq_spec == "none":
         return None
-    daq = make_daq(daq_spec, vehicle, clock, rng, mast_url=cfg.link.mast_url)
+    # a vehicle that runs its own MAST side channel (PX4 SITL's bridge, one port per instance) names it
+    mast_url = getattr(vehicle, "mast_url", None) or cfg.link.mast_url
+    daq = make_daq(daq_spec, vehicle, clock, rng, mast_url=mast_url)
     if injector is not None and faults_for(injector.faults, "mast", "daq"):
         daq = FaultyDaq(daq, injector)
     if models is not None:

@@ -37,6 +37,7 @@ COM_OF_LOSS_T_S = 1.0  # PX4's default offboard-loss timeout
 
 class SimVehicle:
     name = "sim"
+    state_is_truth = True  # read_state gives the simulator's true state: the metrics are the truth's
 
     def __init__(
         self,

@@ -55,6 +55,10 @@ class SimDaq:
         self._prev = None
 
     async def read_new(self) -> DaqBlock:
+        return self.read_new_now()
+
+    def read_new_now(self) -> DaqBlock:
+        """:meth:`read_new` for a synchronous caller (the PX4 simulator bridge's lockstep loop)."""
         now = self.vehicle.sync()
         prev = self._prev if self._prev is not None else now
         t = samples_between(prev.t_s, now.t_s) if self._prev is not None else np.array([now.t_s])

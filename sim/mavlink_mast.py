@@ -45,6 +45,24 @@ class _Sender(asyncio.DatagramProtocol):
         self.streamer._lost = True
 
 
+class _BlockingTransport:
+    """What :class:`MastStreamer` uses of an asyncio datagram transport, over a plain socket."""
+
+    def __init__(self, streamer: MastStreamer, sock: socket.socket) -> None:
+        self.streamer = streamer
+        self.sock = sock
+
+    def sendto(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except OSError:  # nobody listening (ICMP refused), or the buffer full: say so in the next one
+            self.streamer.send_errors += 1
+            self.streamer._lost = True
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 class MastStreamer:
     """Samples the MAST from the physics on each ``send()`` and sends the samples to ``host:port``."""
 
@@ -91,9 +109,28 @@ class MastStreamer:
             self._transport.close()
             self._transport = None
 
+    def open_blocking(self) -> None:
+        """:meth:`open` for a synchronous caller: a plain non-blocking UDP socket."""
+        try:
+            info = socket.getaddrinfo(self.host, self.port, socket.AF_INET, socket.SOCK_DGRAM)
+        except socket.gaierror as exc:
+            raise LinkError(
+                f"--mast-url udp://{self.host}:{self.port}: cannot resolve host: {exc.strerror}"
+            ) from None
+        self._addr = (info[0][4][0], self.port)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((self.bind, 0))
+        sock.setblocking(False)
+        self._transport = _BlockingTransport(self, sock)  # type: ignore[assignment]
+        self.daq.start()
+
     async def send(self) -> int:
         """Sample everything since the last call and send it; the number of samples sent."""
-        block = await self.daq.read_new()
+        return self.send_now()
+
+    def send_now(self) -> int:
+        """:meth:`send` for a synchronous caller (either transport)."""
+        block = self.daq.read_new_now()
         if block.n == 0 or self._transport is None:
             return 0
         key = self.wind.key_s

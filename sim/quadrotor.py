@@ -101,6 +101,9 @@ class QuadrotorSim:
         self.t_s = 0.0
         self.omega_rad_s = np.zeros(4)
         self.command = OnboardCommand((0.0, 0.0, 0.0), 0.0)
+        # set by :meth:`set_motor_outputs`: the motors driven directly (an external autopilot's mixer,
+        # PX4 SITL through sim.px4_sitl.bridge), the onboard rate loop and mixer bypassed
+        self.motor_outputs: tuple[float, float, float, float] | None = None
         self._closed = False
         self.collisions = True
         self.pool_key: tuple[object, ...] | None = None  # set by sim.build.lease_quadrotor
@@ -165,6 +168,7 @@ class QuadrotorSim:
             4, self.params.max_omega_rad_s * math.sqrt(hover_norm) if rotors_at_hover else 0.0
         )
         self.command = OnboardCommand((0.0, 0.0, 0.0), hover_norm if rotors_at_hover else 0.0)
+        self.motor_outputs = None  # the onboard loop flies again until set_motor_outputs
 
     # --- physics -----------------------------------------------------------------------------
     @property
@@ -177,9 +181,18 @@ class QuadrotorSim:
             raise ValueError(f"non-finite onboard command {cmd!r}")
         self.command = cmd
 
+    def set_motor_outputs(self, outputs: tuple[float, float, float, float]) -> None:
+        """Drive the four motors directly, each 0 .. 1 (PX4's quad-X order and range, as its mixer and
+        ``pwm_out_sim`` give them: thrust proportional to the output, THR_MDL_FAC 0), held until the
+        next call; the onboard rate loop and mixer no longer run. Out-of-range values are clipped."""
+        if len(outputs) != 4 or not all(math.isfinite(u) for u in outputs):
+            raise ValueError(f"motor outputs {outputs!r}: expected four finite numbers")
+        u1, u2, u3, u4 = (min(max(float(u), 0.0), 1.0) for u in outputs)
+        self.motor_outputs = (u1, u2, u3, u4)
+
     def step(self, n_steps: int = 1) -> None:
-        """Advance ``n_steps`` physics steps under the latched command."""
-        if self._kernel_module is not None:
+        """Advance ``n_steps`` physics steps under the latched command (or motor outputs)."""
+        if self._kernel_module is not None and self.motor_outputs is None:
             self._step_kernel(n_steps)
         else:
             self._step_python(n_steps)
@@ -281,7 +294,11 @@ class QuadrotorSim:
             wx = r00 * ang[0] + r10 * ang[1] + r20 * ang[2]
             wy = r01 * ang[0] + r11 * ang[1] + r21 * ang[2]
             wz = r02 * ang[0] + r12 * ang[1] + r22 * ang[2]
-            u1, u2, u3, u4 = self.onboard.step(self.command, (wx, -wy, -wz), self.dt_s)
+            direct = self.motor_outputs
+            if direct is None:
+                u1, u2, u3, u4 = self.onboard.step(self.command, (wx, -wy, -wz), self.dt_s)
+            else:
+                u1, u2, u3, u4 = direct
             # motor: speed target from the command (THR_MDL_FAC = 1), idle and max speed, first order
             o1, o2, o3, o4 = omega
             o1 += alpha * (min(max(w_max * math.sqrt(u1), w_min), w_max) - o1)

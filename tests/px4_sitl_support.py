@@ -6,6 +6,7 @@ types it.
 from __future__ import annotations
 
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -13,7 +14,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.px4_sitl.build import Px4Build, Px4BuildError, find_build
+
+from sim.px4_sitl.build import BRIDGE_AIRFRAME_FILE, SIH_AIRFRAME, Px4Build, Px4BuildError, find_build
 from sim.px4_sitl.process import GCS_REMOTE_PORT
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -202,3 +204,23 @@ class UdpRelay:
         self._stop.set()
         self._thread.join(2.0)
         self.sock.close()
+
+
+def fake_build(root: Path, *, elf: bool = True, executable: bool = True, airframe: bool = True) -> Path:
+    """A folder shaped like PX4's build/px4_sitl_default (what the finder checks; nothing runs it)."""
+    (root / "bin").mkdir(parents=True)
+    px4 = root / "bin" / "px4"
+    px4.write_bytes((b"\x7fELF" if elf else b"#!/bin/sh") + b"\0" * 60)
+    if executable:
+        px4.chmod(px4.stat().st_mode | stat.S_IXUSR)
+    (root / "bin" / "px4-shutdown").symlink_to("px4")
+    (root / "etc" / "init.d-posix" / "airframes").mkdir(parents=True)
+    (root / "etc" / "init.d-posix" / "rcS").write_text("#!/bin/sh\n")
+    if airframe:
+        for name in (SIH_AIRFRAME, BRIDGE_AIRFRAME_FILE):
+            (root / "etc" / "init.d-posix" / "airframes" / name).write_text("#!/bin/sh\n")
+    (root / "src" / "lib" / "version").mkdir(parents=True)
+    (root / "src" / "lib" / "version" / "build_git_version.h").write_text(
+        '#define PX4_GIT_TAG_STR "v1.15.2"\n'
+    )
+    return root

@@ -1,4 +1,6 @@
-"""Against real PX4 firmware: PX4 v1.15 SITL (SIH quad-X, headless), wherever a build is found.
+"""Against real PX4 firmware: PX4 v1.15 SITL with its built-in SIH quad-X (``--px4-physics sih``,
+headless), wherever a build is found. The flights on FlowDrone's own simulator, through the PX4
+simulator bridge, are in ``test_px4_bridge.py``.
 
 The build is looked for as ``flowdrone fly --backend px4-sitl`` looks for it (``FLOWDRONE_PX4_BUILD``,
 else ``~/PX4-Autopilot/build/px4_sitl_default``); without one every test here is skipped with the
@@ -29,7 +31,7 @@ FLIGHT_TIMEOUT_S = 240.0
 
 
 def _px4_args(*extra: str) -> list[str]:
-    return ["--backend", "px4-sitl", "--px4-speed-factor", f"{SPEED:g}", *extra]
+    return ["--backend", "px4-sitl", "--px4-physics", "sih", "--px4-speed-factor", f"{SPEED:g}", *extra]
 
 
 def _result(proc: subprocess.CompletedProcess[str]) -> dict:

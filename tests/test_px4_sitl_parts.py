@@ -7,7 +7,6 @@ The flights against a real PX4 SITL build are in ``test_px4_sitl.py`` (skipped w
 from __future__ import annotations
 
 import asyncio
-import stat
 import time
 from pathlib import Path
 
@@ -17,27 +16,9 @@ import pytest
 from flowdrone_app.cli import main
 from flowdrone_app.core.settle import SettleTest
 from flowdrone_app.runtime.clock import AutopilotClock
-from sim.px4_sitl.build import DEFAULT_BUILD, ENV_VAR, SIH_AIRFRAME, Px4BuildError, candidate, find_build
+from px4_sitl_support import fake_build
+from sim.px4_sitl.build import DEFAULT_BUILD, ENV_VAR, Px4BuildError, candidate, find_build
 from sim.px4_sitl.process import Px4Sitl, check_speed_factor
-
-
-def _fake_build(root: Path, *, elf: bool = True, executable: bool = True, airframe: bool = True) -> Path:
-    """A folder shaped like PX4's build/px4_sitl_default (what the finder checks; nothing runs it)."""
-    (root / "bin").mkdir(parents=True)
-    px4 = root / "bin" / "px4"
-    px4.write_bytes((b"\x7fELF" if elf else b"#!/bin/sh") + b"\0" * 60)
-    if executable:
-        px4.chmod(px4.stat().st_mode | stat.S_IXUSR)
-    (root / "bin" / "px4-shutdown").symlink_to("px4")
-    (root / "etc" / "init.d-posix" / "airframes").mkdir(parents=True)
-    (root / "etc" / "init.d-posix" / "rcS").write_text("#!/bin/sh\n")
-    if airframe:
-        (root / "etc" / "init.d-posix" / "airframes" / SIH_AIRFRAME).write_text("#!/bin/sh\n")
-    (root / "src" / "lib" / "version").mkdir(parents=True)
-    (root / "src" / "lib" / "version" / "build_git_version.h").write_text(
-        '#define PX4_GIT_TAG_STR "v1.15.2"\n'
-    )
-    return root
 
 
 # --- finding the build ---------------------------------------------------------------------------
@@ -49,7 +30,7 @@ def test_the_build_is_looked_for_in_the_option_then_the_environment_then_the_def
 
 
 def test_a_complete_build_is_found_with_its_version(tmp_path):
-    build = find_build(_fake_build(tmp_path / "b"))
+    build = find_build(fake_build(tmp_path / "b"))
     assert build.version == "v1.15.2" and build.is_v1_15 and build.source == "--px4-build"
     assert build.px4 == tmp_path / "b" / "bin" / "px4" and build.etc == tmp_path / "b" / "etc"
 
@@ -63,7 +44,7 @@ def test_a_complete_build_is_found_with_its_version(tmp_path):
     ],
 )
 def test_an_unusable_build_says_what_is_wrong(tmp_path, shape, message):
-    root = _fake_build(tmp_path / "b", **shape)
+    root = fake_build(tmp_path / "b", **shape)
     with pytest.raises(Px4BuildError, match=message):
         find_build(root)
 
@@ -107,7 +88,7 @@ def test_the_speed_factor_and_the_supervisor_settings_are_bounded(tmp_path):
     for bad in (0.0, -1.0, float("inf"), float("nan"), 11.0):
         with pytest.raises(ValueError, match="speed factor"):
             check_speed_factor(bad)
-    build = find_build(_fake_build(tmp_path / "b"))
+    build = find_build(fake_build(tmp_path / "b"))
     with pytest.raises(ValueError, match="instance"):
         Px4Sitl(build, instance=12)
     with pytest.raises(ValueError, match="startup_timeout_s"):
@@ -140,6 +121,21 @@ def test_a_vehicle_still_moving_or_away_from_the_point_never_settles():
     assert _settle_run(SettleTest(1.0, 0.15, 1.0, 0.5), np.zeros((n, 3)), moving) is None
     away = np.tile([0.4, 0.0, 0.0], (n, 1))
     assert _settle_run(SettleTest(0.15, 0.15, 1.0, 0.5), away, np.zeros((n, 3))) is None
+
+
+def test_a_vehicle_dropping_out_of_a_still_hover_does_not_settle_while_the_slow_filter_lags():
+    """Through PX4 SITL a 20 % heavier vehicle's Hold sank at 1.2 m/s: the 2 s low-pass still read
+    0.3 m/s and the test passed, offboard started 0.5 m low and falling. The quick filter sees it."""
+    dt, n = 0.02, 300
+    vel = np.zeros((n, 3))
+    pos = np.zeros((n, 3))
+    vel[200:, 2] = -1.2  # still for 4 s, then dropping
+    pos[200:, 2] = -1.2 * dt * np.arange(1, n - 199)
+    test = SettleTest(0.5, 0.4, 1.0, 2.0)
+    verdicts = [test.update(k * dt, pos[k], vel[k]) for k in range(n)]
+    assert any(verdicts[:200])  # settled while still
+    assert not any(verdicts[215:])  # not once the drop has lasted 0.3 s
+    assert "now" in test.describe()
 
 
 def test_the_settle_test_starts_over_after_a_gap_or_a_landing():

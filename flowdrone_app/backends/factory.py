@@ -28,6 +28,10 @@ class Px4SitlChoice:
     speed_factor: float = 1.0
     instance: int | None = None
     keep_dir: Path | None = None
+    physics: str = "flowdrone"  # "flowdrone": FlowDrone's vehicle as PX4's simulator; "sih": PX4's own
+    seed: int = 0  # the flight's seed (the bridge's gust, MAST and sensors)
+    sensor_noise: float = 1.0  # the bridge's sensor errors times this
+    gps_wander_m: float | None = None  # the bridge's GPS wander (None: Gazebo Classic's millimetres)
 
 
 BACKENDS = ("sim", "mavsdk", "px4-sitl")
@@ -43,12 +47,16 @@ def make_vehicle(
     url: str | None = None,
     faults: tuple[Fault, ...] = (),
     px4: Px4SitlChoice | None = None,
+    autopilot_holds: bool = False,
 ) -> VehicleBackend:
     """``sim``: the pybullet quadrotor in lockstep with ``clock``; ``mavsdk``: a PX4 autopilot at ``url``
     (default ``link.url``), real, SITL or ``flowdrone sim-vehicle``; ``px4-sitl``: a PX4 SITL build
     started for this flight (``px4``: which build, how fast, where its logs go) and flown through MAVSDK.
     ``faults``: ``link:*`` faults the simulated vehicle injects on the setpoints it receives (``sim``
-    only)."""
+    only). ``autopilot_holds``: the autopilot's own position controller holds the hover point, no
+    offboard (``--controller px4-hold``; MAVLink backends only)."""
+    if autopilot_holds and backend == "sim":
+        raise ValueError("the autopilot's own Hold flies only over MAVLink (px4-sitl, mavsdk)")
     if backend == "px4-sitl":
         from sim.px4_sitl.vehicle import Px4SitlVehicle
 
@@ -57,15 +65,20 @@ def make_vehicle(
             cfg,
             clock,
             mission.setpoint_enu_m,
+            autopilot_holds=autopilot_holds,
             build_dir=choice.build_dir,
             speed_factor=choice.speed_factor,
             instance=choice.instance,
             keep_dir=choice.keep_dir,
+            physics=choice.physics,
+            seed=choice.seed,
+            sensor_noise=choice.sensor_noise,
+            gps_wander_m=choice.gps_wander_m,
         )
     if backend == "mavsdk":
         from flowdrone_app.backends.mavsdk_vehicle import MavsdkVehicle
 
-        return MavsdkVehicle(cfg, clock, mission.setpoint_enu_m, url=url)
+        return MavsdkVehicle(cfg, clock, mission.setpoint_enu_m, url=url, autopilot_holds=autopilot_holds)
     if backend == "sim":
         from sim.backend import SimVehicle
         from sim.build import mission_gust

@@ -102,7 +102,12 @@ class MavsdkVehicle:
         clock: Clock,
         hover_point_enu_m: np.ndarray,
         url: str | None = None,
+        autopilot_holds: bool = False,
     ) -> None:
+        """``autopilot_holds``: never start offboard; at the hover point the mission starts with the
+        autopilot's own position controller holding it (PX4's Hold: ``--controller px4-hold``)."""
+        self.autopilot_holds = autopilot_holds
+        self._holding = False
         self.cfg = cfg
         self.link = cfg.link
         self.clock = clock
@@ -299,6 +304,13 @@ class MavsdkVehicle:
         if mode != self._last_mode:
             self._event("mode", f"flight mode {mode}")
             self._last_mode = mode
+        if self._holding and mode not in ("HOLD", "UNKNOWN"):
+            self._holding = False
+            self._handed_over = mode
+            self._event("left-hold", f"the autopilot left Hold for {mode}")
+            raise VehicleError(
+                f"the autopilot left Hold (now {mode}): whoever switched the mode is in charge"
+            )
         if self._offboard_active and mode not in ("OFFBOARD", "UNKNOWN"):
             # not ours any more: whoever took over stays in charge (a pilot on the RC, a ground station,
             # or the autopilot's own failsafe: Hold, Return, Land as COM_OBL_RC_ACT says), and the
@@ -362,8 +374,8 @@ class MavsdkVehicle:
         return ", ".join(f"not {m}" for m in missing)
 
     async def start_mission(self) -> None:
-        """Health, arm, take off to the hover point, initial setpoint, offboard."""
-        from mavsdk.plugins.offboard import AttitudeRate, OffboardError
+        """Health, arm, take off to the hover point, initial setpoint, offboard (or, with
+        ``autopilot_holds``, the autopilot's Hold)."""
         from mavsdk.plugins.telemetry import LandedState
 
         link = self.link
@@ -425,6 +437,19 @@ class MavsdkVehicle:
             )
 
         await self._until("hover point", at_hover, link.takeoff_timeout_s, where, progress_s=READY_PROGRESS_S)
+        if self.autopilot_holds:  # the reference: PX4's own position controller holds, no offboard
+            self._last_mode = self.flight_mode()
+            self._holding = True
+            self._t0_s = self.clock.now()
+            self._event(
+                "hold", f"the autopilot's own position controller holds the hover point ({self._last_mode})"
+            )
+            return
+        await self._start_offboard()
+
+    async def _start_offboard(self) -> None:
+        from mavsdk.plugins.offboard import AttitudeRate, OffboardError
+
         hover = AttitudeRate(0.0, 0.0, 0.0, self.cfg.vehicle.hover_thrust)
         try:
             # a setpoint first (else NO_SETPOINT_SET), and a stream of it (MAVSDK repeats it at 20 Hz)
@@ -486,6 +511,7 @@ class MavsdkVehicle:
             except OffboardError as exc:
                 raise VehicleError(f"offboard stop (Hold) refused: {exc.result.name}") from exc
             self._event("offboard", "offboard stopped: Hold")
+        self._holding = False
         await self._action("land", "land")
         await self._wait_landed(raise_on_timeout=True)
 

@@ -26,6 +26,9 @@ from flowdrone_app.core.slot_init import slot_init
 
 # every controller a flight can fly, by the name ``flowdrone fly --controller`` and campaign files take
 CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward", "disturbance-observer")
+# the reference no FlowDrone controller flies: the autopilot's own position controller holds the hover
+# point (PX4's Hold, no offboard); only over MAVLink (a real PX4, PX4 SITL)
+AUTOPILOT_HOLD = "px4-hold"
 
 
 @slot_init  # built every tick: the cheaper __init__ (core.slot_init)
@@ -79,6 +82,21 @@ class BaselineController:
     ) -> ControlOutput:
         out = self.px4.step(state, setpoint, dt_s)
         return px4_only(out, self.name, "" if out.valid else f"PX4 refused the input: {out.reason}")
+
+
+class AutopilotHoldController(BaselineController):
+    """``px4-hold``: PX4's own position controller holds the hover point (Hold mode, no offboard), the
+    real baseline the port is measured against. Nothing is sent: the vehicle backend never starts
+    offboard for it. The log's commands are what the port would have commanded from the same state
+    (for comparison), marked ``in_charge`` "autopilot"."""
+
+    name = AUTOPILOT_HOLD
+
+    def step(
+        self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
+    ) -> ControlOutput:
+        out = self.px4.step(state, setpoint, dt_s)
+        return px4_only(out, "autopilot")
 
 
 SATURATED_ACTION = 0.95  # |tanh(action)|: at its limit

@@ -29,3 +29,56 @@ def axis_metrics(pos_enu_m: np.ndarray, setpoint_enu_m: np.ndarray, axis_unit: n
         mse_m2=float(np.mean(err * err)),
         range_m=float(np.ptp(along)),
     )
+
+
+@dataclass(frozen=True, slots=True)
+class TruthComparison:
+    """A simulated flight judged on the truth: the metrics of the true trajectory (as a motion-capture
+    system gives them, the paper's), and how far the state the controller saw was from it."""
+
+    metrics: AxisMetrics
+    estimate_error_rms_m: tuple[float, float, float]  # per ENU axis, estimate - truth
+    estimate_error_max_m: float  # the largest |estimate - truth| (3D)
+    samples: int
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "metrics": self.metrics.as_dict(),
+            "estimate_error_rms_enu_m": list(self.estimate_error_rms_m),
+            "estimate_error_max_m": self.estimate_error_max_m,
+            "samples": self.samples,
+        }
+
+
+def truth_comparison(
+    truth_t_s: np.ndarray,
+    truth_pos_enu_m: np.ndarray,
+    mission_t0_s: float,
+    estimate_t_s: np.ndarray,
+    estimate_pos_enu_m: np.ndarray,
+    setpoint_enu_m: np.ndarray,
+    axis_unit: np.ndarray,
+) -> TruthComparison:
+    """The true trajectory (times on the truth's clock, mission time 0 at ``mission_t0_s``) over the
+    mission's ticks (``estimate_t_s``, mission time), against what the controller saw at those ticks."""
+    t = np.asarray(truth_t_s, dtype=float)
+    pos = np.asarray(truth_pos_enu_m, dtype=float)
+    est_t = np.asarray(estimate_t_s, dtype=float)
+    est = np.asarray(estimate_pos_enu_m, dtype=float)
+    if len(t) < 2 or pos.shape != (len(t), 3) or est.shape != (len(est_t), 3) or len(est_t) == 0:
+        raise ValueError(
+            "truth_comparison: expected N x 3 truth and M x 3 estimate trajectories, N > 1, M > 0"
+        )
+    at = est_t + mission_t0_s
+    if at[0] < t[0] or at[-1] > t[-1]:
+        raise ValueError(
+            f"the truth covers {t[0]:.2f} .. {t[-1]:.2f} s, the mission {at[0]:.2f} .. {at[-1]:.2f} s"
+        )
+    truth = np.column_stack([np.interp(at, t, pos[:, i]) for i in range(3)])
+    err = est - truth
+    return TruthComparison(
+        metrics=axis_metrics(truth, setpoint_enu_m, axis_unit),
+        estimate_error_rms_m=tuple(float(v) for v in np.sqrt(np.mean(err * err, axis=0))),  # type: ignore[arg-type]
+        estimate_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
+        samples=len(at),
+    )

@@ -130,6 +130,12 @@ class FlightResult:
     envelope: dict[str, Any] | None = None
     faults: list[dict[str, Any]] | None = None  # what the injected faults did (drills)
     storage: dict[str, Any] | None = None  # what reached the disk: flight log and DAQ recording
+    # what ``metrics`` were taken from: the state the controller saw, which is the simulator's truth
+    # (lockstep) or an autopilot's estimate (MAVLink: a real vehicle's, PX4 SITL's EKF2)
+    metrics_source: str = "estimate"
+    truth: dict[str, Any] | None = None  # a simulated vehicle's truth against what the controller saw
+    # (mission time s, position ENU m) of every tick, as the controller saw them (not serialized)
+    trajectory: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     @property
     def outcome(self) -> str:
@@ -158,6 +164,7 @@ class FlightResult:
             "seed": self.seed,
             "metrics": self.metrics.as_dict(),
             "metrics_axis": self.metrics_axis,
+            "metrics_source": self.metrics_source,
             "sim_time_s": self.sim_time_s,
             "wall_time_s": self.wall_time_s,
             "log_path": str(self.log_path),
@@ -167,7 +174,7 @@ class FlightResult:
             "envelope": self.envelope,
             "faults": self.faults,
             "storage": self.storage,
-        }
+        } | ({"truth": self.truth} if self.truth is not None else {})
 
 
 def axis_label(axis_enu: np.ndarray) -> str:
@@ -252,6 +259,7 @@ async def _control_loop(
     sensing: SensingPipeline | None,
     overrun_margin_s: float,
     positions: list[np.ndarray],
+    tick_times: list[float],
     stats: LoopStats,
     watchdog: LoopWatchdog | None,
     fault: LoopFault | None,
@@ -295,6 +303,7 @@ async def _control_loop(
         stats.fallback_ticks += bool(out.fallback_reason)
         stats.limited_ticks += bool(limit_reason)
         positions.append(state.pos_enu_m)
+        tick_times.append(t_s)
         log.append(
             make_row(
                 t_s=t_s,
@@ -377,6 +386,7 @@ async def run_flight(
     result's ``success`` is False either way.
     """
     positions: list[np.ndarray] = []
+    tick_times: list[float] = []
     stats = LoopStats()
     done = asyncio.Event()
     wall0 = time.perf_counter()
@@ -406,6 +416,7 @@ async def run_flight(
                     sensing=sensing,
                     overrun_margin_s=overrun_margin_s,
                     positions=positions,
+                    tick_times=tick_times,
                     stats=stats,
                     watchdog=watchdog,
                     fault=fault,
@@ -431,6 +442,7 @@ async def run_flight(
         seed=seed,
         metrics=metrics,
         metrics_axis=axis_label(mission.gust_axis_enu),
+        metrics_source="truth" if getattr(vehicle, "state_is_truth", False) else "estimate",
         sim_time_s=sim_time_s,
         wall_time_s=wall_time_s,
         log_path=log.csv_path,
@@ -439,4 +451,5 @@ async def run_flight(
         vehicle_events=list(getattr(vehicle, "events", [])),
         envelope=envelope.summary() if envelope is not None else None,
         faults=injector.summary() if injector is not None else None,
+        trajectory=(np.array(tick_times), np.array(positions)),
     )

@@ -21,6 +21,7 @@ from pathlib import Path
 ENV_VAR = "FLOWDRONE_PX4_BUILD"
 DEFAULT_BUILD = Path("~/PX4-Autopilot/build/px4_sitl_default")
 SIH_AIRFRAME = "10040_sihsim_quadx"  # PX4's SIH quad-X (SYS_AUTOSTART 10040)
+BRIDGE_AIRFRAME_FILE = "10016_none_iris"  # a quad-X flown by an external simulator (simulator_mavlink)
 HOW_TO_BUILD = (
     "build PX4 v1.15's px4_sitl_default target as PX4's developer guide describes (Building PX4 "
     f"Software), then name its build/px4_sitl_default folder with --px4-build DIR or {ENV_VAR}=DIR, or "
@@ -82,12 +83,15 @@ def find_build(explicit: Path | str | None = None, environ: dict[str, str] | Non
     rcs = root / "etc" / "init.d-posix" / "rcS"
     if not rcs.is_file():
         raise Px4BuildError(f"{where} has no etc/init.d-posix/rcS: not a SITL (posix) build, or incomplete")
-    airframe = root / "etc" / "init.d-posix" / "airframes" / SIH_AIRFRAME
-    if not airframe.is_file():
-        raise Px4BuildError(
-            f"{where} has no SIH quad-X airframe (etc/init.d-posix/airframes/{SIH_AIRFRAME}): "
-            "FlowDrone flies PX4's built-in SIH physics; build px4_sitl_default of PX4 v1.15"
-        )
+    for airframe, what in (
+        (SIH_AIRFRAME, "SIH quad-X airframe (--px4-physics sih)"),
+        (BRIDGE_AIRFRAME_FILE, "generic quad-X airframe for an external simulator (FlowDrone's bridge)"),
+    ):
+        if not (root / "etc" / "init.d-posix" / "airframes" / airframe).is_file():
+            raise Px4BuildError(
+                f"{where} has no {what} (etc/init.d-posix/airframes/{airframe}): build px4_sitl_default "
+                "of PX4 v1.15"
+            )
     if not (root / "bin" / "px4-shutdown").exists():
         raise Px4BuildError(f"{where} has no bin/px4-shutdown: the bin/ folder is incomplete (copy it whole)")
     return Px4Build(root=root, source=source, version=read_version(root))

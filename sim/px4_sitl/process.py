@@ -32,7 +32,7 @@ import signal
 import socket
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from types import TracebackType
 from typing import Self
@@ -47,6 +47,8 @@ GCS_LOCAL_PORT = 18570  # + instance: PX4's end of the ground-station link
 GCS_REMOTE_PORT = 14550  # a ground station (QGroundControl) listens here, for every instance
 MAX_INSTANCES = 10
 SPEED_FACTOR_RANGE = (0.5, 10.0)  # PX4 SITL measured 9.4x real time at 10 with SIH
+SIMULATORS = ("sih", "bridge")  # PX4's built-in SIH quad-X, or FlowDrone's vehicle (sim.px4_sitl.bridge)
+BRIDGE_AIRFRAME = "none_iris"  # 10016: a generic quad-X for an external simulator (simulator_mavlink)
 STARTED_LINE = "Startup script returned successfully"
 READY_LINE = "Ready for takeoff!"
 
@@ -149,7 +151,15 @@ class Px4Sitl:
         on_line: Callable[[str], None] | None = None,
         say: Callable[[str], None] | None = None,
         params: dict[str, float] | None = None,
+        simulator: str = "sih",
+        before_start: Callable[[int], Awaitable[None]] | None = None,
     ) -> None:
+        """``before_start``: awaited with the instance once it is claimed, before PX4 starts (the
+        bridge PX4 connects to is started there)."""
+        if simulator not in SIMULATORS:
+            raise ValueError(f"PX4 SITL simulator {simulator!r}: expected one of {', '.join(SIMULATORS)}")
+        self.simulator = simulator
+        self.before_start = before_start
         self.build = build
         self.params = check_params(params or {})
         self.speed_factor = check_speed_factor(speed_factor)
@@ -189,6 +199,11 @@ class Px4Sitl:
         return GCS_LOCAL_PORT + self.instance
 
     @property
+    def pid(self) -> int | None:
+        """PX4's process id (its process group's too: it runs in a session of its own)."""
+        return None if self._proc is None else self._proc.pid
+
+    @property
     def running(self) -> bool:
         return self._proc is not None and self._proc.returncode is None
 
@@ -222,12 +237,11 @@ class Px4Sitl:
         if self.params:  # rcS sources px4-rc.params from PATH ("user defined params for instances")
             assert self.workdir is not None
             env["PATH"] = f"{self.workdir / 'rc'}{os.pathsep}{env.get('PATH', '')}"
-        env.update(
-            PX4_SIM_MODEL="sihsim_quadx",
-            PX4_SIMULATOR="sihsim",
-            HEADLESS="1",
-            PX4_SIM_SPEED_FACTOR=f"{self.speed_factor:g}",
-        )
+        if self.simulator == "sih":
+            env.update(PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim")
+        else:  # simulator_mavlink: PX4 connects to TCP 4560+N, where sim.px4_sitl.bridge listens
+            env.update(PX4_SIM_MODEL=BRIDGE_AIRFRAME)
+        env.update(HEADLESS="1", PX4_SIM_SPEED_FACTOR=f"{self.speed_factor:g}")
         return env
 
     async def __aenter__(self) -> Self:
@@ -247,6 +261,8 @@ class Px4Sitl:
             )
         self.workdir = Path(tempfile.mkdtemp(prefix=f"flowdrone-px4-i{self.instance}-"))
         try:
+            if self.before_start is not None:
+                await self.before_start(self.instance)
             await self._start()
         except BaseException:
             await self._stop()
@@ -262,8 +278,9 @@ class Px4Sitl:
                 "#!/bin/sh\n# FlowDrone: parameters asked for this PX4 SITL\n" + "\n".join(lines) + "\n"
             )
         self._console = (self.workdir / "px4_console.log").open("w", encoding="utf-8")
+        physics = "SIH quad-X" if self.simulator == "sih" else f"{BRIDGE_AIRFRAME} on FlowDrone's simulator"
         self.say(
-            f"starting PX4 SITL {self.build.version} (SIH quad-X, headless, x{self.speed_factor:g} speed, "
+            f"starting PX4 SITL {self.build.version} ({physics}, headless, x{self.speed_factor:g} speed, "
             f"instance {self.instance}) from {self.build.root} in {self.workdir}"
         )
         self.started_monotonic_s = time.monotonic()
