@@ -33,7 +33,13 @@ def build_report(out_dir: str | Path) -> Report:
     report = compute(out_dir)
     rd = report.report_dir
     rd.mkdir(parents=True, exist_ok=True)
-    md = table_markdown(report.stats, f"Campaign {report.name}", report.condition_stats, report.conditions)
+    md = table_markdown(
+        report.stats,
+        f"Campaign {report.name}",
+        report.condition_stats,
+        report.conditions,
+        on_truth=sum(f.positions == "truth" for f in report.flights),
+    )
     if report.problems:
         md += "\nSkipped or noted:\n\n" + "".join(f"- `{p.name}`: {p.why}\n" for p in report.problems)
     (rd / "table.md").write_text(md, encoding="utf-8")

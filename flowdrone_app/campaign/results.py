@@ -52,6 +52,9 @@ class FlightData:
     mission: dict[str, Any]
     sweep: dict[str, Any] = field(default_factory=dict)
     condition: str = ""  # the campaign's [conditions] name; "" without conditions
+    # "truth": ``pos_enu_m`` is the simulator's true position (PX4 SITL on FlowDrone's simulator kept it
+    # beside the log); "log": what the controller saw, as logged (the truth itself, in the lockstep sim)
+    positions: str = "log"
 
     def along_axis_error_m(self) -> np.ndarray:
         return self.pos_enu_m @ self.axis_enu - float(self.setpoint_enu_m @ self.axis_enu)
@@ -165,10 +168,17 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
     direction = float(mission.get("direction_deg", 0.0))
     a = math.radians(direction)
     axis = np.array([math.cos(a), math.sin(a), 0.0])
+    true_pos = _true_positions(log.csv, t_s)
+    positions = "log"
+    if true_pos is not None:  # judged on the truth (the paper's motion capture), as the flight was
+        pos, positions = true_pos, "truth"
     metrics = axis_metrics(pos, setpoint, axis)
     ident = _identity(flight_dir, meta)
     problems = []
-    side = (meta.get("result") or {}).get("metrics") or {}
+    result = meta.get("result") or {}
+    side = (
+        (result.get("truth") or {}).get("metrics") if positions == "truth" else result.get("metrics")
+    ) or {}
     differs = [m for m in METRICS if m in side and abs(side[m] - getattr(metrics, m)) > METRIC_TOLERANCE]
     if differs:
         problems.append(Problem(rel, f"metrics recomputed from the CSV differ from the sidecar's: {differs}"))
@@ -185,9 +195,33 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
         axis_enu=axis,
         metrics=metrics,
         mission=mission,
+        positions=positions,
         **ident,
     )
     return flight, problems
+
+
+def _true_positions(csv: Path, t_s: np.ndarray) -> np.ndarray | None:
+    """The true positions at the log's ticks, where the flight kept the simulator's truth beside its log
+    (``<log>.px4/truth.npz``: PX4 SITL on FlowDrone's simulator); None where it did not."""
+    path = csv.with_suffix(".px4") / "truth.npz"
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            rows, columns, key_s = (
+                np.asarray(z["rows"]),
+                [str(c) for c in z["columns"]],
+                float(z["wind_key_s"]),
+            )
+        col = {name: i for i, name in enumerate(columns)}
+        t = rows[:, col["t_s"]]
+        at = t_s + key_s
+        if not np.isfinite(key_s) or at[0] < t[0] or at[-1] > t[-1]:
+            return None
+        return np.column_stack([np.interp(at, t, rows[:, col[c]]) for c in ("x_enu_m", "y_enu_m", "z_enu_m")])
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def _flight_dirs(out_dir: Path, campaign: dict[str, Any] | None) -> tuple[list[Path], list[Problem]]:

@@ -381,6 +381,12 @@ def run_campaign(
     if jobs is not None and jobs < 1:
         raise ConfigError(f"--jobs {jobs}: must be at least 1")
     campaign = load_campaign(campaign_file)
+    if campaign.spec.backend == "px4-sitl" and (executor != "local" or (jobs or 1) > 1):
+        raise ConfigError(
+            f"{campaign_file}: backend px4-sitl flies one flight at a time on the local executor (each "
+            "runs PX4, its simulator bridge and the app in lockstep: ~2 cores): leave --jobs and "
+            "--executor out"
+        )
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder")
@@ -404,9 +410,10 @@ def run_campaign(
         status_file.write(force=True)
         try:
             if todo:
-                ex = make_executor(
-                    executor, jobs=min(jobs or os.cpu_count() or 1, len(todo)), address=ray_address
+                workers = (
+                    1 if campaign.spec.backend == "px4-sitl" else min(jobs or os.cpu_count() or 1, len(todo))
                 )
+                ex = make_executor(executor, jobs=workers, address=ray_address)
                 with ex:
                     run.workers = ex.workers
                     this_run["workers"] = ex.workers

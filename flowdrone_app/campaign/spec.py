@@ -26,13 +26,13 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError
 
 from flowdrone_app.config.loader import PROFILES, ConfigError, load_config, parse_override
-from flowdrone_app.core.controllers import CONTROLLERS
+from flowdrone_app.core.controllers import AUTOPILOT_HOLD, CONTROLLERS
 from flowdrone_app.core.faults import Fault, FaultSpecError
 from flowdrone_app.config.models import FlowdroneConfig
 
 FORMAT_VERSION = 1
 # the flight controllers ``flowdrone fly`` knows: one list for the application and the campaigns
-KNOWN_CONTROLLERS: tuple[str, ...] = CONTROLLERS
+KNOWN_CONTROLLERS: tuple[str, ...] = (*CONTROLLERS, AUTOPILOT_HOLD)
 KNOWN_MISSIONS = ("hover-gust",)
 SWEPT_DIRECTION_KEY = "mission.direction_deg"
 _NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
@@ -103,8 +103,26 @@ SweepValue = Annotated[
 ]
 
 
+class Px4CampaignOptions(_Strict):
+    """``[px4]`` of a ``backend = "px4-sitl"`` campaign: how PX4 SITL and its simulator bridge run."""
+
+    speed_factor: float = Field(4.0, ge=0.5, le=10.0, description="PX4_SIM_SPEED_FACTOR")
+    sensor_noise: float = Field(1.0, ge=0.0, le=10.0, description="the bridge's sensor errors times this")
+    gps_wander_m: float | None = Field(None, ge=0.0, le=5.0, description="None: Gazebo Classic's GPS (mm)")
+    build: str | None = Field(
+        None, description="the PX4 SITL build folder (default: FLOWDRONE_PX4_BUILD, ...)"
+    )
+
+
 class CampaignSpec(_Strict):
     """The campaign file as written (before expansion)."""
+
+    backend: Literal["sim", "px4-sitl"] = Field(
+        "sim",
+        description="sim: the lockstep simulator; px4-sitl: every flight through PX4 SITL with FlowDrone's "
+        "vehicle as its simulator (one flight at a time)",
+    )
+    px4: Px4CampaignOptions | None = None
 
     name: str = Field(pattern=_NAME)
     description: str = ""
@@ -156,6 +174,8 @@ class FlightSpec:
     faults: tuple[str, ...] = ()  # injected on purpose (``flowdrone fly --inject-fault``)
     fault_label: str = ""  # "fnone", "fmast2-stuck": in the id when the campaign injects faults
     condition: str = ""  # the [conditions] name ("" without conditions); its overrides are in overrides
+    backend: str = "sim"  # "px4-sitl": through PX4 SITL on FlowDrone's simulator (``px4`` says how)
+    px4: dict[str, Any] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
@@ -164,6 +184,8 @@ class FlightSpec:
         out["faults"] = list(self.faults)
         if not self.condition:  # a flight of a campaign without conditions is recorded as before
             del out["condition"]
+        if self.backend == "sim":  # so is a flight of the lockstep simulator
+            del out["backend"], out["px4"]
         return out
 
     @classmethod
@@ -520,6 +542,10 @@ def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
                     faults=() if fault in (None, "none") else (str(fault),),
                     fault_label=flabel,
                     condition=condition,
+                    backend=spec.backend,
+                    px4=None
+                    if spec.backend == "sim"
+                    else (spec.px4 or Px4CampaignOptions()).model_dump(mode="json"),
                 )
             )
     return tuple(flights)

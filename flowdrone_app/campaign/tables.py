@@ -206,10 +206,18 @@ def table_markdown(
     title: str = "",
     cstats: Sequence[ConditionStats] = (),
     conditions: Mapping[str, Sequence[str]] | None = None,
+    on_truth: int = 0,
 ) -> str:
     """``table.md``: the conditions' summary first (when there are conditions), then Table I per
-    condition and direction."""
+    condition and direction. ``on_truth``: how many flights' positions are the simulator's truth kept
+    beside the log (PX4 SITL on FlowDrone's simulator) rather than what the controller saw."""
     parts = [f"# {title}\n\n" if title else ""]
+    if on_truth:
+        parts.append(
+            f"{on_truth} flights are judged on the simulator's true positions (kept beside each log, as a "
+            "motion-capture system would give them), not on the autopilot's estimate the controller saw; "
+            "each flight's sidecar has both.\n\n"
+        )
     summary = condition_table(cstats, conditions)
     if summary is not None:
         parts.append(CONDITION_NOTE + "\n")

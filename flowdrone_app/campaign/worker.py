@@ -21,6 +21,7 @@ def fly_flight(flight: dict[str, Any], flight_dir: str) -> dict[str, Any]:
     with the error (and the log written so far, when there is one).
     """
     from flowdrone_app.app import FlightRequest, fly_sync
+    from flowdrone_app.backends.factory import Px4SitlChoice
 
     t0 = time.perf_counter()
     spec = FlightSpec.from_dict(flight)
@@ -29,7 +30,18 @@ def fly_flight(flight: dict[str, Any], flight_dir: str) -> dict[str, Any]:
     record: dict[str, Any] = {"id": spec.id, "worker_pid": os.getpid()}
     try:
         cfg = spec.load_config()
+        px4 = None
+        if spec.backend == "px4-sitl":
+            o = spec.px4 or {}
+            px4 = Px4SitlChoice(
+                build_dir=Path(o["build"]) if o.get("build") else None,
+                speed_factor=float(o.get("speed_factor", 4.0)),
+                sensor_noise=float(o.get("sensor_noise", 1.0)),
+                gps_wander_m=o.get("gps_wander_m"),
+            )
         req = FlightRequest(
+            backend=spec.backend,
+            px4=px4,
             controller=spec.controller,
             mission=spec.mission,
             seed=spec.seed,
@@ -50,11 +62,16 @@ def fly_flight(flight: dict[str, Any], flight_dir: str) -> dict[str, Any]:
         record.update(
             status="done",
             log=result.log_path.name,
-            metrics=result.metrics.as_dict(),
+            # judged on the truth where the vehicle has one to give (PX4 SITL on FlowDrone's simulator:
+            # the paper's motion-capture metric); what the controller saw beside it
+            metrics=result.truth["metrics"] if result.truth else result.metrics.as_dict(),
             sim_time_s=result.sim_time_s,
             success=result.success,  # False: it left the flight envelope (the log and sidecar say how)
             outcome=result.outcome,
         )
+        if result.truth:
+            record["metrics_estimate"] = result.metrics.as_dict()
+            record["estimate_error_rms_enu_m"] = result.truth["estimate_error_rms_enu_m"]
     record["wall_time_s"] = time.perf_counter() - t0
     return record
 
