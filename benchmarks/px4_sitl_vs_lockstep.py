@@ -75,7 +75,9 @@ def main(argv: list[str] | None = None) -> int:
             bad = sum(not r.get("success", False) for r in results)
             m = g["max_error_m"]
             lk = lock.get((cond, group))
-            lk_cell = f"{lk['max_error_m']['mean']:.3f} ({lk['max_error_m']['std']:.3f})" if lk else "(PX4 only)"
+            lk_cell = (
+                f"{lk['max_error_m']['mean']:.3f} ({lk['max_error_m']['std']:.3f})" if lk else "(PX4 only)"
+            )
             print(
                 f"| {cond} | {group} | {m['mean']:.3f} ({m['std']:.3f}) | {_cell(seen)} | {lk_cell} | "
                 f"{rms_cell} | {bad} of {g['flights']} |"

@@ -91,7 +91,7 @@ class MastStreamer:
         self._addr: tuple[str, int] | None = None
         self._transport: asyncio.DatagramTransport | None = None
 
-    async def open(self) -> None:
+    def _resolve(self) -> None:
         try:
             info = socket.getaddrinfo(self.host, self.port, socket.AF_INET, socket.SOCK_DGRAM)
         except socket.gaierror as exc:
@@ -99,6 +99,9 @@ class MastStreamer:
                 f"--mast-url udp://{self.host}:{self.port}: cannot resolve host: {exc.strerror}"
             ) from None
         self._addr = (info[0][4][0], self.port)
+
+    async def open(self) -> None:
+        self._resolve()
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(lambda: _Sender(self), local_addr=(self.bind, 0))
         self._transport = transport  # type: ignore[assignment]
@@ -111,13 +114,7 @@ class MastStreamer:
 
     def open_blocking(self) -> None:
         """:meth:`open` for a synchronous caller: a plain non-blocking UDP socket."""
-        try:
-            info = socket.getaddrinfo(self.host, self.port, socket.AF_INET, socket.SOCK_DGRAM)
-        except socket.gaierror as exc:
-            raise LinkError(
-                f"--mast-url udp://{self.host}:{self.port}: cannot resolve host: {exc.strerror}"
-            ) from None
-        self._addr = (info[0][4][0], self.port)
+        self._resolve()
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind((self.bind, 0))
         sock.setblocking(False)

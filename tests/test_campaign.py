@@ -954,3 +954,14 @@ def test_the_campaign_command_writes_the_table_figures_and_html(
     for name in ("table.md", "table.csv", "report.html", "mean_gust_axis.png", "wind_estimate.png"):
         assert Path(res["report"][name]).is_file(), name
     assert res["flown"] == 0 and len(res["table"]) == 2
+
+
+def test_a_flight_the_app_aborted_is_judged_aborted_as_its_log_writes_it(tmp_path: Path) -> None:
+    """``flowdrone fly`` closes an aborted flight's log with ``{"result": {"aborted": true, "error": ...}}``:
+    the report must not take its partial trajectory for a finished flight (a PX4 SITL flight the loop
+    watchdog ended at 0.3 s had counted in its cell's mean)."""
+    sidecar = tmp_path / "f.json"
+    (tmp_path / "f.csv").write_text("t_s\n0\n")
+    sidecar.write_text(json.dumps({"csv": "f.csv", "result": {"aborted": True, "error": "LoopStalled: x"}}))
+    found = logs._judge(sidecar)
+    assert found.state == "aborted" and "LoopStalled" in found.why and not found.finished

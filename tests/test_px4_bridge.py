@@ -16,6 +16,7 @@ import math
 import re
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -136,6 +137,40 @@ def test_px4s_own_hold_flies_the_gust_as_the_reference_without_offboard(tmp_path
     assert "hold" in kinds and "offboard" not in kinds, kinds
     assert any(e["kind"] == "px4-bridge" and "wind keyed" in e["text"] for e in result["vehicle_events"])
     assert 0.05 < result["truth"]["metrics"]["max_error_m"] < 2.0  # PX4's Hold pushed by the 5 m/s gust
+
+
+def test_flowdrone_px4_sitl_serves_any_client_and_keys_the_gust_at_its_first_offboard(tmp_path):
+    """``flowdrone px4-sitl`` (PX4 and the bridge) for a client it does not know: ``flowdrone fly --backend
+    mavsdk`` with the options it prints; the wind starts at PX4's first OFFBOARD, the MAST arrives."""
+    server = subprocess.Popen(
+        [sys.executable, "-m", "flowdrone_app.cli", "px4-sitl", "--px4-speed-factor", f"{SPEED:g}",
+         "--duration-s", "200", "--keep-logs", str(tmp_path / "kept")],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    try:
+        assert server.stdout is not None
+        for line in server.stdout:
+            lines.append(line)
+            if "running; Ctrl-C stops it" in line:
+                break
+        fly_options = re.search(r"\(fly: (.*)\)", lines[-1]).group(1).split()
+        proc = run_app(
+            fly_command(
+                tmp_path, *fly_options, "--set", "link.follow_autopilot_time=true", "--controller", "baseline"
+            ),
+            FLIGHT_TIMEOUT_S,
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        result = json.loads([x for x in proc.stdout.splitlines() if x.startswith("{")][-1])
+        assert result["success"] and result["sensing"]["link"]["received"] > 5000
+        assert result["metrics_source"] == "estimate"  # over MAVLink the app sees the autopilot's estimate
+    finally:
+        server.send_signal(signal.SIGINT)
+        out, _ = server.communicate(timeout=60)
+    text = "".join(lines) + out
+    assert "wind keyed at t" in text, text[-3000:]
+    assert server.returncode == 0 and "truth.npz" in text
 
 
 def _leftovers() -> list[str]:

@@ -74,8 +74,11 @@ def _judge(sidecar: Path) -> FoundLog:
     except (OSError, ValueError) as exc:
         return FoundLog(csv, sidecar, "corrupt", None, f"sidecar not readable: {exc}")
     csv = sidecar.parent / str(meta.get("csv", csv.name))
-    if meta.get("aborted"):
-        return FoundLog(csv, sidecar, "aborted", meta, str(meta.get("error", "aborted")))
+    result = meta.get("result")
+    if meta.get("aborted") or (isinstance(result, dict) and result.get("aborted")):
+        # the flight log writes an aborted flight's ending as its result: {"aborted": true, "error": ...}
+        why = meta.get("error") or (result.get("error") if isinstance(result, dict) else None)
+        return FoundLog(csv, sidecar, "aborted", meta, str(why or "aborted"))
     if "result" not in meta:
         return FoundLog(csv, sidecar, "partial", meta, "no result in the sidecar: the flight did not end")
     if not csv.is_file():
