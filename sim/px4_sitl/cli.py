@@ -57,77 +57,96 @@ def add_px4_sitl_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run_px4_sitl(args: argparse.Namespace) -> int:
-    from sim.px4_sitl.build import Px4BuildError, find_build
-    from sim.px4_sitl.process import Px4Sitl, Px4SitlError, check_speed_factor
+    from sim.px4_sitl.bridge_process import BridgeProcessError
+    from sim.px4_sitl.build import Px4BuildError
+    from sim.px4_sitl.process import Px4SitlError
 
-    say = lambda text: print(f"px4-sitl: {text}", flush=True)  # noqa: E731
     bridges: list[Any] = []
     try:
-        build = find_build(args.px4_build)
-        speed = check_speed_factor(args.px4_speed_factor)
-        if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
-            raise ValueError(f"--duration-s {args.duration_s}: must be positive")
-        if args.physics == "sih" and (args.config or args.overrides or args.seed):
-            raise ValueError("--config, --set, --seed: only --physics flowdrone simulates the vehicle")
-        cfg = None
-        if args.physics == "flowdrone":
-            from sim.px4_sitl.bridge import BridgeOptions, px4_airframe_params
-
-            cfg = load_config(args.config, args.overrides)
-            options = BridgeOptions(seed=args.seed, speed_factor=speed).validated()
-        px4 = Px4Sitl(
-            build,
-            speed_factor=speed,
-            instance=args.px4_instance,
-            keep_dir=args.keep_logs,
-            say=say,
-            on_line=_echo_warnings,
-            simulator="sih" if cfg is None else "bridge",
-            params=None if cfg is None else px4_airframe_params(cfg),
-            before_start=None
-            if cfg is None
-            else lambda instance: _start_bridge(cfg, options, instance, args, bridges),
-        )
+        px4 = _px4_from_args(args, bridges)
     except (Px4BuildError, ValueError) as exc:
         raise ConfigError(str(exc)) from None
-
-    async def run() -> None:
-        stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, stop.set)
-        try:
-            async with px4, contextlib.AsyncExitStack() as stack:
-                fly = f"--backend mavsdk --url {px4.mavsdk_url}"
-                if bridges:
-                    from sim.px4_sitl.offboard_watch import OffboardWatch
-
-                    bridge = bridges[0]
-                    await bridge.tell_px4(px4.pid)
-                    await stack.enter_async_context(OffboardWatch(px4.instance, bridge.key_wind))
-                    fly += f" --daq udp:{bridge.options.mast_url.removeprefix('udp://')}"
-                else:
-                    fly += " --daq none"
-                print(f"px4-sitl: running; Ctrl-C stops it (fly: {fly})", flush=True)
-                waiters = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(px4.wait_exit())]
-                await asyncio.wait(waiters, timeout=args.duration_s, return_when=asyncio.FIRST_COMPLETED)
-                for w in waiters:
-                    w.cancel()
-                if not px4.running:
-                    raise Px4SitlError(f"PX4 SITL exited by itself{px4.tail()}")
-        finally:
-            for bridge in bridges:
-                await bridge.__aexit__(None, None, None)
-        kept = [*px4.kept, *(k for b in bridges for k in b.kept)]
-        print(f"px4-sitl: stopped (status {px4.returncode}); kept: {', '.join(map(str, kept)) or 'nothing'}")
-
     try:
-        asyncio.run(run())
-    except Px4SitlError as exc:
+        asyncio.run(_serve(px4, bridges, args.duration_s))
+    except (Px4SitlError, BridgeProcessError) as exc:
         print(f"px4-sitl: error: {exc}", file=sys.stderr)
         return 1
     return 0
+
+
+def _px4_from_args(args: argparse.Namespace, bridges: list[Any]) -> Any:
+    """The PX4 SITL the options ask for (its bridge, with FlowDrone's physics, started before it into
+    ``bridges``); ValueError or Px4BuildError names a bad option."""
+    from sim.px4_sitl.build import find_build
+    from sim.px4_sitl.process import Px4Sitl, check_speed_factor
+
+    build = find_build(args.px4_build)
+    speed = check_speed_factor(args.px4_speed_factor)
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s > 0):
+        raise ValueError(f"--duration-s {args.duration_s}: must be positive")
+    if args.physics == "sih":
+        if args.config or args.overrides or args.seed:
+            raise ValueError("--config, --set, --seed: only --physics flowdrone simulates the vehicle")
+        return Px4Sitl(build, speed_factor=speed, instance=args.px4_instance, keep_dir=args.keep_logs,
+                       say=_say, on_line=_echo_warnings)  # fmt: skip
+    from sim.px4_sitl.bridge import BridgeOptions, px4_airframe_params
+
+    cfg = load_config(args.config, args.overrides)
+    options = BridgeOptions(seed=args.seed, speed_factor=speed).validated()
+    return Px4Sitl(
+        build,
+        speed_factor=speed,
+        instance=args.px4_instance,
+        keep_dir=args.keep_logs,
+        say=_say,
+        on_line=_echo_warnings,
+        simulator="bridge",
+        params=px4_airframe_params(cfg),
+        before_start=lambda instance: _start_bridge(cfg, options, instance, args, bridges),
+    )
+
+
+def _say(text: str) -> None:
+    print(f"px4-sitl: {text}", flush=True)
+
+
+async def _serve(px4: Any, bridges: list[Any], duration_s: float | None) -> None:
+    """Until Ctrl-C / SIGTERM, ``duration_s``, or PX4 or its bridge ending (an error then)."""
+    from sim.px4_sitl.process import Px4SitlError
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        async with px4, contextlib.AsyncExitStack() as stack:
+            fly = f"--backend mavsdk --url {px4.mavsdk_url}"
+            if bridges:
+                from sim.px4_sitl.offboard_watch import OffboardWatch
+
+                bridge = bridges[0]
+                await bridge.tell_px4(px4.pid)
+                await stack.enter_async_context(OffboardWatch(px4.instance, bridge.key_wind))
+                fly += f" --daq udp:{bridge.options.mast_url.removeprefix('udp://')}"
+            else:
+                fly += " --daq none"
+            print(f"px4-sitl: running; Ctrl-C stops it (fly: {fly})", flush=True)
+            waiters = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(px4.wait_exit())]
+            waiters += [asyncio.ensure_future(b.wait_ended()) for b in bridges]  # PX4 stops with it
+            await asyncio.wait(waiters, timeout=duration_s, return_when=asyncio.FIRST_COMPLETED)
+            for w in waiters:
+                w.cancel()
+            if not px4.running:
+                raise Px4SitlError(f"PX4 SITL exited by itself{px4.tail()}")
+            for b in bridges:
+                if not b.running:
+                    raise Px4SitlError(f"the PX4 simulator bridge stopped: PX4 has no physics{b.tail()}")
+    finally:
+        for bridge in bridges:
+            await bridge.__aexit__(None, None, None)
+    kept = [*px4.kept, *(k for b in bridges for k in b.kept)]
+    print(f"px4-sitl: stopped (status {px4.returncode}); kept: {', '.join(map(str, kept)) or 'nothing'}")
 
 
 async def _start_bridge(
