@@ -128,6 +128,16 @@ def test_every_controller_flies_the_gust_through_px4_inside_its_envelope(
     assert (kept / "truth.npz").is_file() and any(kept.glob("*.ulg"))
 
 
+def test_a_heavier_vehicle_is_handed_over_from_px4s_hold_without_falling(tmp_path):
+    """Mass x1.2: PX4's Hold flew it on its hover-thrust estimate, the app's first setpoints carry the
+    nominal hover thrust. With the controller taking over only once the telemetry showed OFFBOARD (~0.5 s
+    of PX4 time after the switch) this flight fell below FDE_MIN_ALT within 0.3 s; it takes over at the
+    acknowledgement now."""
+    result, _ = _fly(tmp_path, "wind-aware", "--seed", "0", "--set", "sim.mass_scale=1.2")
+    assert result["success"], result["outcome"]
+    assert result["truth"]["metrics"]["max_error_m"] < 0.1
+
+
 def test_px4s_own_hold_flies_the_gust_as_the_reference_without_offboard(tmp_path):
     """``--controller px4-hold``: at the hover point the mission starts with PX4's own position
     controller holding it (Hold): no offboard, nothing commanded, the gust keyed all the same."""

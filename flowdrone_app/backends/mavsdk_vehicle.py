@@ -65,6 +65,7 @@ log = logging.getLogger(__name__)
 # PX4 modes flown by a pilot on the RC (leaving offboard for one is a takeover; the events say "pilot")
 PILOT_MODES = frozenset({"MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED", "RATTITUDE"})
 OFFBOARD_PRESTREAM_S = 0.5  # hover setpoints streamed before offboard is asked for
+OFFBOARD_CONFIRM_S = 2.0  # after the acknowledgement, the telemetry must show OFFBOARD within this
 READY_PROGRESS_S = 5.0  # while waiting for the autopilot's health, say what is missing this often
 URL_SCHEMES = ("udpin://", "udpout://", "tcpin://", "tcpout://", "serial://")
 
@@ -108,6 +109,9 @@ class MavsdkVehicle:
         autopilot's own position controller holding it (PX4's Hold: ``--controller px4-hold``)."""
         self.autopilot_holds = autopilot_holds
         self._holding = False
+        self._offboard_confirmed = False
+        self._mode_before_offboard = ""
+        self._confirm_by_s = 0.0
         self.cfg = cfg
         self.link = cfg.link
         self.clock = clock
@@ -311,6 +315,11 @@ class MavsdkVehicle:
             raise VehicleError(
                 f"the autopilot left Hold (now {mode}): whoever switched the mode is in charge"
             )
+        if self._offboard_active and not self._offboard_confirmed:
+            if mode == "OFFBOARD":
+                self._offboard_confirmed = True
+            elif mode in (self._mode_before_offboard, "UNKNOWN") and self.clock.now() < self._confirm_by_s:
+                return self._state_now()  # acknowledged, the telemetry not there yet
         if self._offboard_active and mode not in ("OFFBOARD", "UNKNOWN"):
             # not ours any more: whoever took over stays in charge (a pilot on the RC, a ground station,
             # or the autopilot's own failsafe: Hold, Return, Land as COM_OBL_RC_ACT says), and the
@@ -459,12 +468,16 @@ class MavsdkVehicle:
             await self._blocking(self._plugins["offboard"].start)
         except OffboardError as exc:
             raise VehicleError(f"offboard start refused by the autopilot: {exc.result.name}") from exc
-        # the mode in telemetry follows the acknowledgement by a heartbeat or so
-        in_offboard = lambda: self.flight_mode() == "OFFBOARD"  # noqa: E731
-        await self._until("offboard mode", in_offboard, 2.0, lambda: f"mode {self.flight_mode()}")
-        self._last_mode = "OFFBOARD"
+        # The autopilot switched when it acknowledged; its telemetry says so a heartbeat or so later
+        # (~0.5 s of PX4 time). The controller takes over now: until then the autopilot would fly the
+        # pre-streamed setpoint, whose nominal hover thrust lets a heavier vehicle fall (measured
+        # through PX4 SITL at mass x1.2: 1.3-1.5 m/s down by the first tick). read_state tolerates the
+        # old mode in telemetry for OFFBOARD_CONFIRM_S, then wants OFFBOARD.
+        self._mode_before_offboard = self.flight_mode()
+        self._offboard_confirmed = self._mode_before_offboard == "OFFBOARD"
         self._offboard_active = True
         self._t0_s = self.clock.now()
+        self._confirm_by_s = self._t0_s + OFFBOARD_CONFIRM_S
         self._event("offboard", "offboard started: the controller under test is in charge")
 
     def _anchor_at_arming(self) -> None:
