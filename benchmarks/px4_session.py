@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     try:
         if args.target == "px4-sitl":
-            from sim.px4_sitl.build import find_build
+            from sim.px4_sitl.locate import find_build
             from sim.px4_sitl.process import Px4Sitl
 
             async def run_px4() -> dict[str, Any]:

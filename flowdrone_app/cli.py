@@ -437,7 +437,7 @@ def _px4_choice(args: argparse.Namespace) -> Px4SitlChoice | None:
         raise ConfigError(f"--px4-speed-factor: {exc}") from None
     if args.px4_instance is not None and not 0 <= args.px4_instance < MAX_INSTANCES:
         raise ConfigError(f"--px4-instance {args.px4_instance}: must be 0..{MAX_INSTANCES - 1}")
-    from sim.px4_sitl.build import Px4BuildError, find_build
+    from sim.px4_sitl.locate import Px4BuildError, find_build
 
     try:
         find_build(args.px4_build)  # before anything is written: say now that there is no build

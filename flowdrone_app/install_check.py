@@ -206,7 +206,7 @@ def _torch() -> tuple[str, str]:
 
 def _px4_build(build_dir: Path | None) -> Callable[[], tuple[str, str]]:
     def check() -> tuple[str, str]:
-        from sim.px4_sitl.build import Px4BuildError, find_build
+        from sim.px4_sitl.locate import Px4BuildError, find_build
 
         try:
             build = find_build(build_dir)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
-from sim.px4_sitl.build import BRIDGE_AIRFRAME_FILE, SIH_AIRFRAME, Px4Build, Px4BuildError, find_build
+from sim.px4_sitl.locate import BRIDGE_AIRFRAME_FILE, SIH_AIRFRAME, Px4Build, Px4BuildError, find_build
 from sim.px4_sitl.process import GCS_REMOTE_PORT
 
 ROOT = Path(__file__).resolve().parents[1]

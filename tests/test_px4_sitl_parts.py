@@ -17,7 +17,7 @@ from flowdrone_app.cli import main
 from flowdrone_app.core.settle import SettleTest
 from flowdrone_app.runtime.clock import AutopilotClock
 from px4_sitl_support import fake_build
-from sim.px4_sitl.build import DEFAULT_BUILD, ENV_VAR, Px4BuildError, candidate, find_build
+from sim.px4_sitl.locate import DEFAULT_BUILD, ENV_VAR, Px4BuildError, candidate, find_build
 from sim.px4_sitl.process import Px4Sitl, check_speed_factor
 
 

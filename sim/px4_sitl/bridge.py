@@ -278,7 +278,6 @@ class Px4Bridge:
         speed = self.options.speed_factor
         wall0 = time.monotonic()
         report_at = 10.0
-        buf = bytearray()
         while not self.stop_requested:
             self._step()
             self._send_sensors(conn)
@@ -286,9 +285,9 @@ class Px4Bridge:
                 self.mast.send_now()
                 self._next_mast_s += 0.005
             if self.lockstep:
-                self._await_actuators(conn, buf)
+                self._await_actuators(conn)
             else:
-                self._drain(conn, buf, block=False)
+                self._drain(conn, block=False)
             ahead = wall0 + self.t_s / speed - time.monotonic()
             if ahead > 0:
                 time.sleep(ahead)
@@ -347,7 +346,7 @@ class Px4Bridge:
                     os.killpg(self.px4_pgid, signal.SIGTERM)
             self.stop_requested = True
 
-    def _await_actuators(self, conn: socket.socket, buf: bytearray) -> None:
+    def _await_actuators(self, conn: socket.socket) -> None:
         """Block until PX4's HIL_ACTUATOR_CONTROLS for this step arrives."""
         before = self.actuator_messages
         deadline = time.monotonic() + ACTUATOR_TIMEOUT_S
@@ -358,9 +357,9 @@ class Px4Bridge:
                     f"PX4 sent no actuator outputs for {ACTUATOR_TIMEOUT_S:.0f} s at t {self.t_s:.3f} s "
                     "(lockstep broken: PX4 hung or stopped)"
                 )
-            self._drain(conn, buf, block=True, timeout_s=left)
+            self._drain(conn, block=True, timeout_s=left)
 
-    def _drain(self, conn: socket.socket, buf: bytearray, block: bool, timeout_s: float = 0.0) -> None:
+    def _drain(self, conn: socket.socket, block: bool, timeout_s: float = 0.0) -> None:
         ready, _, _ = select.select([conn], [], [], timeout_s if block else 0.0)
         if not ready:
             return

@@ -58,7 +58,7 @@ def add_px4_sitl_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_px4_sitl(args: argparse.Namespace) -> int:
     from sim.px4_sitl.bridge_process import BridgeProcessError
-    from sim.px4_sitl.build import Px4BuildError
+    from sim.px4_sitl.locate import Px4BuildError
     from sim.px4_sitl.process import Px4SitlError
 
     bridges: list[Any] = []
@@ -77,7 +77,7 @@ def run_px4_sitl(args: argparse.Namespace) -> int:
 def _px4_from_args(args: argparse.Namespace, bridges: list[Any]) -> Any:
     """The PX4 SITL the options ask for (its bridge, with FlowDrone's physics, started before it into
     ``bridges``); ValueError or Px4BuildError names a bad option."""
-    from sim.px4_sitl.build import find_build
+    from sim.px4_sitl.locate import find_build
     from sim.px4_sitl.process import Px4Sitl, check_speed_factor
 
     build = find_build(args.px4_build)

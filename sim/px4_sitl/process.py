@@ -37,7 +37,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-from sim.px4_sitl.build import Px4Build
+from sim.px4_sitl.locate import Px4Build
 
 log = logging.getLogger(__name__)
 

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowdrone_app.core.frames import quat_to_rotmat
 from flowdrone_app.core.types import VehicleState
 
 GRAVITY_M_S2 = 9.80665
@@ -76,17 +77,11 @@ def isa_temperature_c(alt_amsl_m: float) -> float:
 
 def rotmat_ned_frd(q_enu_flu: np.ndarray) -> np.ndarray:
     """The body FRD -> NED rotation of a vehicle whose attitude is ``q_enu_flu`` (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q_enu_flu)
-    r_enu_flu = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-    swap = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # ENU <-> NED
-    flip = np.diag([1.0, -1.0, -1.0])  # FLU <-> FRD
-    return swap @ r_enu_flu @ flip
+    return np.asarray(_ENU_NED @ quat_to_rotmat(np.asarray(q_enu_flu, dtype=float)) @ _FLU_FRD)
+
+
+_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # ENU <-> NED (its own inverse)
+_FLU_FRD = np.diag([1.0, -1.0, -1.0])  # FLU <-> FRD
 
 
 @dataclass(frozen=True)

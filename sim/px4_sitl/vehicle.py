@@ -29,7 +29,7 @@ from flowdrone_app.core.clock import Clock
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 from sim.px4_sitl.bridge import BridgeOptions, px4_airframe_params
 from sim.px4_sitl.bridge_process import BridgeProcess, BridgeProcessError
-from sim.px4_sitl.build import Px4BuildError, find_build
+from sim.px4_sitl.locate import Px4BuildError, find_build
 from sim.px4_sitl.process import Px4Sitl, Px4SitlError
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """Where the user's PX4 SITL build is, and whether it can be flown.
 
-A PX4 SITL build is the folder PX4's ``make px4_sitl_default`` leaves in ``build/px4_sitl_default``:
+A PX4 SITL build is the ``build/px4_sitl_default`` folder of the user's own PX4 checkout:
 ``bin/px4`` (with its ``px4-*`` links and ``px4-alias.sh``) and ``etc/`` (the startup scripts and
 airframes) are all it needs at run time. It is looked for, first to last:
 
