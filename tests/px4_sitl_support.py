@@ -5,12 +5,14 @@ types it.
 
 from __future__ import annotations
 
+import functools
 import socket
 import stat
 import subprocess
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -107,8 +109,18 @@ class GroundStation:
             self.sysid, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0, 1, main, sub, 0, 0, 0, 0
         )
 
+    def forget(self) -> None:
+        """What was seen so far forgotten: a flight flown again starts a fresh record."""
+        self.modes.clear()
+        self.texts.clear()
+        self.params.clear()
+
     def mode_names(self) -> list[str]:
         return [s.mode + ("" if s.armed else " (disarmed)") for s in self.modes]
+
+    def story(self) -> str:
+        """The modes seen and PX4's last status texts: what a failed wait shows."""
+        return f"modes seen: {self.mode_names()}; PX4 said: {self.texts[-12:]}"
 
     def wait_mode(self, mode: str, timeout_s: float, armed: bool | None = None, after: int = 0) -> Seen:
         """The first heartbeat (from the ``after``-th change on) in ``mode``, waited for."""
@@ -118,7 +130,7 @@ class GroundStation:
                 if s.mode == mode and (armed is None or s.armed == armed):
                     return s
             time.sleep(0.02)
-        raise AssertionError(f"PX4 never reached {mode} (armed {armed}); modes seen: {self.mode_names()}")
+        raise AssertionError(f"PX4 never reached {mode} (armed {armed}); {self.story()}")
 
     def wait_change(self, timeout_s: float, after: int) -> Seen:
         """The first change of mode or arming from the ``after``-th on, waited for."""
@@ -127,7 +139,7 @@ class GroundStation:
             if len(self.modes) > after:
                 return self.modes[after]
             time.sleep(0.02)
-        raise AssertionError(f"PX4's mode did not change; modes seen: {self.mode_names()}")
+        raise AssertionError(f"PX4's mode did not change; {self.story()}")
 
     def wait_disarmed(self, timeout_s: float) -> Seen:
         deadline = time.monotonic() + timeout_s
@@ -135,12 +147,64 @@ class GroundStation:
             if self.modes and not self.modes[-1].armed:
                 return self.modes[-1]
             time.sleep(0.05)
-        raise AssertionError(f"PX4 did not disarm; modes seen: {self.mode_names()}")
+        raise AssertionError(f"PX4 did not disarm; {self.story()}")
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(2.0)
         self.conn.close()
+
+
+SIH_STALL_SIGN = "Preflight Fail: No valid data from Baro 0"
+
+
+def sih_stalls(log_dir: Path) -> list[Path]:
+    """The PX4 console logs under ``log_dir`` of SIH flights whose simulated sensors stopped after arming.
+
+    PX4 v1.15's SIH, now and then, stops publishing baro, magnetometer, battery and its PWM outputs
+    right after arming (the whole ``hp_default`` work queue goes quiet while the IMU and the clock go on:
+    EKF2 loses position, PX4 blind-lands and locks down): 1 of 17 SIH flights kept on the test machine,
+    none of 279 through FlowDrone's simulator bridge. It is PX4's simulator failing, not what a test
+    here asks about."""
+    stalled = []
+    for log in sorted(log_dir.rglob("px4_console.log")):
+        text = log.read_text(errors="replace")
+        if "simulator_sih" not in text:
+            continue
+        armed_at = text.find("Armed by external command")
+        if armed_at >= 0 and SIH_STALL_SIGN in text[armed_at:]:
+            stalled.append(log)
+    return stalled
+
+
+def px4_console(log_dir: Path) -> str:
+    """The console log PX4 left under ``log_dir`` (the one flight flown there)."""
+    logs = sorted(log_dir.rglob("px4_console.log"))
+    assert len(logs) == 1, f"one PX4 console log expected under {log_dir}, found {logs}"
+    return logs[0].read_text(errors="replace")
+
+
+def rerun_once_if_sih_stalled(test):
+    """A flight test against SIH flown once more, in a fresh folder, when its first flight failed and
+    PX4's console log shows SIH's sensor stall (``sih_stalls``); any other failure stands."""
+
+    @functools.wraps(test)
+    def run(tmp_path: Path, gcs: GroundStation):
+        try:
+            return test(tmp_path, gcs)
+        except AssertionError:
+            stalled = sih_stalls(tmp_path)
+            if not stalled:
+                raise
+        warnings.warn(
+            f"PX4's SIH stopped its simulated sensors after arming ({stalled[0]}): flown again", stacklevel=2
+        )
+        gcs.forget()
+        again = tmp_path / "flown-again"
+        again.mkdir()
+        return test(again, gcs)
+
+    return run
 
 
 def fly_command(log_dir: Path, *args: str) -> list[str]:

@@ -297,3 +297,24 @@ def test_a_px4_sitl_campaign_flies_one_flight_at_a_time(tmp_path):
     assert [f.id for f in lockstep.flights] == [f.id for f in campaign.flights if f.controller != "px4-hold"]
     with pytest.raises(ConfigError, match="one flight at a time"):
         run_campaign("missions/campaigns/px4_sitl.toml", tmp_path / "out", jobs=2)
+
+
+def test_the_sih_sensor_stall_is_told_from_other_failures(tmp_path):
+    """The test support's sign of PX4 SIH's own stall: the stale-baro check after arming, in a SIH log."""
+    from px4_sitl_support import SIH_STALL_SIGN, sih_stalls
+
+    def log(name: str, *lines: str) -> None:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "px4_console.log").write_text("\n".join(lines) + "\n")
+
+    log(
+        "stalled",
+        "INFO  [simulator_sih] Simulation loop",
+        "INFO  [commander] Armed by external command",
+        SIH_STALL_SIGN,
+    )
+    log("before-arming", "INFO  [simulator_sih] Simulation loop", SIH_STALL_SIGN, "Armed by external command")
+    log(
+        "bridge", "INFO  [simulator_mavlink] Simulator connected", "Armed by external command", SIH_STALL_SIGN
+    )
+    assert sih_stalls(tmp_path) == [tmp_path / "stalled" / "px4_console.log"]

@@ -21,7 +21,17 @@ from pathlib import Path
 
 import pytest
 
-from px4_sitl_support import ROOT, SPEED, GroundStation, UdpRelay, fly_command, px4_build_or_reason, run_app
+from px4_sitl_support import (
+    ROOT,
+    SPEED,
+    GroundStation,
+    UdpRelay,
+    fly_command,
+    px4_build_or_reason,
+    px4_console,
+    rerun_once_if_sih_stalled,
+    run_app,
+)
 from sim.px4_sitl.process import ONBOARD_REMOTE_PORT, Px4Sitl, instance_free
 
 BUILD, WHY = px4_build_or_reason()
@@ -38,6 +48,20 @@ def _result(proc: subprocess.CompletedProcess[str]) -> dict:
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
     assert lines, f"no JSON result (exit {proc.returncode}):\n{proc.stderr[-3000:]}"
     return json.loads(lines[-1])
+
+
+def _wait_offboard(gcs: GroundStation, proc: subprocess.Popen[str]) -> None:
+    """Offboard reached, waited for; if it is not, the app is stopped and its story told."""
+    try:
+        gcs.wait_mode("OFFBOARD", 120.0, armed=True)
+    except AssertionError as exc:
+        proc.send_signal(signal.SIGINT)  # the app ends its flight, stops PX4 and keeps its logs
+        try:
+            _, err = proc.communicate(timeout=60.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+        raise AssertionError(f"{exc}\napp stderr:\n{(err or '')[-3000:]}") from None
 
 
 @pytest.fixture
@@ -69,6 +93,7 @@ def test_px4_sitl_starts_in_a_fresh_folder_and_leaves_nothing_behind(tmp_path):
     assert instance_free(px4.instance)
 
 
+@rerun_once_if_sih_stalled
 def test_the_hover_mission_flies_through_px4_with_a_ground_station_beside_the_app(tmp_path, gcs):
     """``flowdrone fly --backend px4-sitl``: PX4 boots, EKF2 converges, the app arms, takes off, flies 30 s
     of offboard attitude rates, lands and disarms; exit 0, 1200 rows. Meanwhile a ground station on 14550
@@ -81,7 +106,7 @@ def test_the_hover_mission_flies_through_px4_with_a_ground_station_beside_the_ap
         text=True,
     )
     try:
-        gcs.wait_mode("OFFBOARD", 120.0, armed=True)
+        _wait_offboard(gcs, proc)
         of_loss_t = gcs.read_param("COM_OF_LOSS_T")
         out, err = proc.communicate(timeout=FLIGHT_TIMEOUT_S)
     finally:
@@ -99,7 +124,7 @@ def test_the_hover_mission_flies_through_px4_with_a_ground_station_beside_the_ap
     order = ["AUTO_TAKEOFF", "AUTO_LOITER", "OFFBOARD", "AUTO_LOITER", "AUTO_LAND"]
     idx = [modes.index(m, modes.index(order[0])) for m in order[:3]]
     assert idx == sorted(idx), modes
-    assert modes[-1].endswith("(disarmed)"), modes
+    assert "Disarmed by landing" in px4_console(tmp_path), modes
     kinds = [e["kind"] for e in res["vehicle_events"]]
     assert "anchor" in kinds and kinds[-1] == "px4-logs"
     progress = err.splitlines()
@@ -107,13 +132,14 @@ def test_the_hover_mission_flies_through_px4_with_a_ground_station_beside_the_ap
     assert any("autopilot ready:" in line and "waiting" in line for line in progress)  # it said why it waits
 
 
+@rerun_once_if_sih_stalled
 def test_the_app_killed_mid_offboard_leaves_px4_to_its_offboard_loss_failsafe(tmp_path, gcs):
     """SIGKILL mid-flight: the setpoints stop, no goodbye. PX4 leaves OFFBOARD after COM_OF_LOSS_T for
     COM_OBL_RC_ACT's mode (PX4 v1.15's default, 0: Position), and with no pilot on the sticks brings the
     vehicle down and disarms by itself."""
 
     async def run() -> tuple[float, float]:
-        async with Px4Sitl(BUILD, speed_factor=SPEED, instance=0) as px4:
+        async with Px4Sitl(BUILD, speed_factor=SPEED, instance=0, keep_dir=tmp_path / "px4") as px4:
             app = subprocess.Popen(
                 fly_command(
                     tmp_path,
@@ -154,6 +180,7 @@ def test_the_app_killed_mid_offboard_leaves_px4_to_its_offboard_loss_failsafe(tm
     assert 0.2 < t_left - t_kill < 3.0, gcs.mode_names()
 
 
+@rerun_once_if_sih_stalled
 def test_a_ground_station_holding_the_vehicle_is_left_in_charge(tmp_path, gcs):
     """Hold from the ground station mid-offboard: the app sees PX4 leave offboard, stops commanding,
     exits 1 naming the mode, and sends no Land: PX4 stays in Hold."""
@@ -165,7 +192,7 @@ def test_a_ground_station_holding_the_vehicle_is_left_in_charge(tmp_path, gcs):
         text=True,
     )
     try:
-        gcs.wait_mode("OFFBOARD", 120.0, armed=True)
+        _wait_offboard(gcs, proc)
         time.sleep(0.5)
         after = len(gcs.modes)
         gcs.set_mode(4, 3)  # AUTO.LOITER: Hold
@@ -181,6 +208,7 @@ def test_a_ground_station_holding_the_vehicle_is_left_in_charge(tmp_path, gcs):
     assert not any(m.startswith("AUTO_LAND") for m in modes_after), modes_after  # nobody landed it
 
 
+@rerun_once_if_sih_stalled
 def test_a_flight_the_envelope_ends_is_held_then_landed_by_px4(tmp_path, gcs):
     """A policy that flies away (the wind-unaware's roll output biased to saturation) is handed back to
     the baseline, which gets 0.5 s to be back inside: too little, so the app stops offboard (PX4 Hold),
@@ -205,11 +233,14 @@ def test_a_flight_the_envelope_ends_is_held_then_landed_by_px4(tmp_path, gcs):
     # Hold (offboard stopped), then Land: the Hold lasts less than one heartbeat, PX4's may not show it
     after = [m for m in modes[i + 1 :] if m != "AUTO_LOITER"]
     assert after[0] == "AUTO_LAND", modes
-    assert modes[-1].endswith("(disarmed)"), modes
+    # the app ends when PX4 reports itself disarmed, and stops PX4 then: the ground station's link may
+    # not have carried a disarmed heartbeat yet, PX4's console has the word
+    assert "Disarmed by landing" in px4_console(tmp_path), modes
     kinds = [e["kind"] for e in res["vehicle_events"]]
     assert kinds.count("emergency-stop") == 1 and "landed" in kinds
 
 
+@rerun_once_if_sih_stalled
 def test_a_lost_link_ends_the_flight_and_px4s_failsafe_brings_the_vehicle_down(tmp_path, gcs):
     """The link between the app and PX4 is cut mid-offboard (both still running): the app sees its
     telemetry age past link.link_lost_s and ends the flight (exit 1, "link lost"); its Hold and Land
@@ -221,7 +252,7 @@ def test_a_lost_link_ends_the_flight_and_px4s_failsafe_brings_the_vehicle_down(t
         app_port = probe.getsockname()[1]
 
     async def run() -> tuple[subprocess.CompletedProcess[str], float]:
-        async with Px4Sitl(BUILD, speed_factor=SPEED, instance=0) as px4:
+        async with Px4Sitl(BUILD, speed_factor=SPEED, instance=0, keep_dir=tmp_path / "px4") as px4:
             relay = UdpRelay(ONBOARD_REMOTE_PORT + px4.instance, app_port)
             try:
                 cmd = fly_command(
