@@ -201,6 +201,22 @@ def _judge_on_truth(
     return {"source": getattr(vehicle, "truth_source", "simulator"), **judged.as_dict()}
 
 
+def _keep_truth(vehicle: VehicleBackend | None, result: FlightResult, flight_log: FlightLog) -> None:
+    """The true state beside the log (``<log>.truth.npz``) where the vehicle keeps one itself (the
+    lockstep simulator under an estimate model); the PX4 bridge keeps its own in ``<log>.px4/``."""
+    keep = getattr(vehicle, "keep_truth", None)
+    if keep is None or result.truth is None:
+        return
+    path = flight_log.csv_path.with_suffix(".truth.npz")
+    try:
+        kept = keep(path)
+    except OSError as exc:
+        log.warning("the true state could not be kept in %s: %s", path, exc)
+        return
+    if kept is not None:
+        result.truth["kept"] = str(kept)
+
+
 def _storage(flight_log: FlightLog, sensing: SensingPipeline | None) -> dict[str, object]:
     recorder = sensing.recorder if sensing is not None else None
     return {
@@ -289,6 +305,7 @@ async def fly(
         result.wall_time_s = time.perf_counter() - t0
         result.vehicle_events = list(getattr(vehicle, "events", []))  # with what leaving the vehicle did
         result.truth = _judge_on_truth(vehicle, result, mission)
+        _keep_truth(vehicle, result, flight_log)
         _count_link_effects(result, vehicle)
         return result
     except (KeyboardInterrupt, asyncio.CancelledError):

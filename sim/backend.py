@@ -10,11 +10,17 @@ drops them, intermittent drops every other one, delayed latches each 0.3 s after
 the vehicle flies the last command it received; with none for ``COM_OF_LOSS_T`` (1 s, PX4's default)
 PX4 leaves offboard for its failsafe, which this lockstep backend does not fly: the flight ends there,
 as it does over MAVSDK when the autopilot leaves offboard.
+
+With an estimate model (``sim.estimate_errors``, ``core.estimate_errors``) the controllers read what
+PX4's EKF2 would report, not the truth: ``read_state`` gives the estimate, the true state of every tick
+is recorded (``truth_record``, kept beside the flight log by ``keep_truth``) and the flight is judged on
+it, as the PX4 SITL backend's flights are.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from pathlib import Path
 from types import TracebackType
 from typing import Self
 
@@ -26,6 +32,7 @@ from flowdrone_app.core.px4_units import px4_rate_thrust
 from flowdrone_app.core.faults import LINK_DELAY_S, Fault
 from flowdrone_app.core.types import RateThrustCommand, VehicleState, WindEstimate
 from flowdrone_app.core.clock import Clock
+from flowdrone_app.core.estimate_errors import EstimateErrors, EstimateErrorSpec
 from sim.build import lease_quadrotor, release_quadrotor
 from sim.px4_onboard import OnboardCommand
 from sim.quadrotor import GRAVITY_M_S2, QuadrotorSim
@@ -35,9 +42,18 @@ from sim.wind import WindProfile
 COM_OF_LOSS_T_S = 1.0  # PX4's default offboard-loss timeout
 
 
+TRUTH_COLUMNS = (
+    "t_s",
+    *("x_enu_m", "y_enu_m", "z_enu_m"),
+    *("vx_enu_m_s", "vy_enu_m_s", "vz_enu_m_s"),
+    *("qw", "qx", "qy", "qz"),
+    *("p_flu_rad_s", "q_flu_rad_s", "r_flu_rad_s"),
+)  # the PX4 simulator bridge's first columns, named alike
+
+
 class SimVehicle:
     name = "sim"
-    state_is_truth = True  # read_state gives the simulator's true state: the metrics are the truth's
+    truth_source = "the lockstep simulator's true state (the controllers read an EKF2-like estimate)"
 
     def __init__(
         self,
@@ -46,6 +62,8 @@ class SimVehicle:
         wind: WindProfile,
         start_pos_enu_m: np.ndarray,
         faults: tuple[Fault, ...] = (),
+        estimate: EstimateErrorSpec | None = None,
+        estimate_rng: np.random.Generator | None = None,
     ) -> None:
         self.cfg = cfg
         self.clock = clock
@@ -65,6 +83,16 @@ class SimVehicle:
         self._sent = 0
         self._delayed: deque[tuple[float, OnboardCommand]] = deque()
         self._last_setpoint_s = 0.0
+        self._estimate_spec = estimate if estimate is not None and not estimate.is_none else None
+        if self._estimate_spec is not None and estimate_rng is None:
+            raise ValueError("SimVehicle: an estimate model needs its random generator")
+        self._estimate_rng = estimate_rng
+        self._errors: EstimateErrors | None = None
+        self._estimated: VehicleState | None = None
+        self._truth_rows: list[list[float]] = []
+        # read_state gives the simulator's true state unless an estimate model is on: the metrics are
+        # then the recorded truth's
+        self.state_is_truth = self._estimate_spec is None
 
     async def __aenter__(self) -> Self:
         self._sim = lease_quadrotor(self.cfg, self.wind)
@@ -97,9 +125,17 @@ class SimVehicle:
         self._t0_s = self.clock.now()
         self._delayed.clear()
         self._last_setpoint_s = 0.0
+        self._truth_rows.clear()
+        self._estimated = None
+        if self._estimate_spec is not None:
+            assert self._estimate_rng is not None
+            dt_s = 1.0 / self.cfg.sim.control_rate_hz
+            self._errors = EstimateErrors(self._estimate_spec, dt_s, self._estimate_rng)
 
     async def read_state(self) -> VehicleState:
         st = self.sync()
+        if self._errors is not None:
+            st = self._estimate(st)
         if self.link_faults:
             self._release_delayed()
             lost_s = self.sim.t_s - self._last_setpoint_s
@@ -112,6 +148,44 @@ class SimVehicle:
                 self.events.append({"t_s": round(self.sim.t_s, 3), "kind": "left-offboard", "text": text})
                 raise VehicleError(text)
         return st
+
+    def _estimate(self, truth: VehicleState) -> VehicleState:
+        """The tick's estimate (one per tick: the errors advance with the ticks), its truth recorded."""
+        assert self._errors is not None
+        est = self._estimated
+        if est is None or est.t_s != truth.t_s:
+            self._truth_rows.append(
+                [
+                    truth.t_s,
+                    *truth.pos_enu_m.tolist(),
+                    *truth.vel_enu_m_s.tolist(),
+                    *truth.quat_enu_flu.tolist(),
+                    *truth.rate_flu_rad_s.tolist(),
+                ]
+            )
+            est = self._estimated = self._errors.estimate(truth)
+        return est
+
+    def truth_record(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """With an estimate model, after the flight: (mission time s, true position ENU m at every tick,
+        the mission's time 0 on that clock: 0), else None (the log is the truth)."""
+        if self._errors is None or len(self._truth_rows) < 2:
+            return None
+        rows = np.array(self._truth_rows)
+        return rows[:, 0], rows[:, 1:4], 0.0
+
+    def keep_truth(self, path: Path) -> Path | None:
+        """The recorded truth into ``path`` (``.npz``: rows, columns, wind_key_s as the PX4 simulator
+        bridge writes it), where an estimate model was on."""
+        if self._errors is None or not self._truth_rows:
+            return None
+        np.savez_compressed(
+            path,
+            rows=np.array(self._truth_rows),
+            columns=np.array(TRUTH_COLUMNS),
+            wind_key_s=np.array(0.0),
+        )
+        return path
 
     def sync(self) -> VehicleState:
         """Catch the physics up to the clock; the true state now (also used by ``sim.daq.SimDaq``)."""

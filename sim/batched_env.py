@@ -10,6 +10,12 @@ The wind a wind-aware policy sees is the simulated wind at the MAST's 1 kHz (25 
 ``Scenario.wind_noise_m_s`` of white noise per sample (the sensor model's error), through the paper's
 0.1 s rolling maximum (exactly ``core.wind_filter.RollingWindFilter``: the 100-sample window is the last
 four ticks) and the 5-values-5-ticks-apart history.
+
+The controllers (the policy, the prior, PX4's position and attitude loops) read the state through the
+scenario's estimate model (``core.estimate_errors``; EKF2's errors through PX4 by default, their sizes
+drawn per episode from ``Scenario.estimate_errors_scale``); the reward and the episode's end are the
+truth's, as the flight's metric is (the reward's distance less the estimate's own position error, which
+no action changes: ``_reward_distance``).
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import numpy as np
 from flowdrone_app.config import FlowdroneConfig, load_config
 from flowdrone_app.config.builders import build_batched_prior, build_batched_px4
 from flowdrone_app.core.px4_units import px4_rate_thrust_rows
+from flowdrone_app.core.estimate_errors import BatchedEstimateErrors, estimate_model
 from flowdrone_app.core.frames import quat_from_euler_batch
 from flowdrone_app.core.observation import LAYOUTS, build_observation
 from flowdrone_app.core.residual import ResidualSpec, compose, scale_residual
@@ -63,6 +70,9 @@ class BatchedHoverEnv:
         self._tick_max = np.zeros((n, WINDOW_TICKS))  # per-tick max horizontal speed
         self._tick_mean = np.zeros((n, WINDOW_TICKS, 3))  # per-tick mean wind vector
         self._hist = np.zeros((n, HISTORY_TICKS, 3))  # filtered wind, newest last
+        # what the controllers read (the reward and the episode's end are the truth's)
+        self.errors = BatchedEstimateErrors(estimate_model(sc.estimate_errors), n, self.dt_s)
+        self._est: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # --- episodes -------------------------------------------------------------------------------
     def _reset_envs(self, mask: np.ndarray) -> None:
@@ -91,6 +101,24 @@ class BatchedHoverEnv:
         self.gusts.resample(mask, rng, self.ranges)
         self.k[mask] = 0
         self._fill_wind(mask)
+        if not self.errors.off:
+            lo, hi = sc.estimate_errors_scale
+            self.errors.reset(mask, rng, rng.uniform(lo, hi, m) if hi > lo else np.full(m, lo))
+        self._estimate(mask)
+
+    def _estimate(self, mask: np.ndarray | None = None) -> None:
+        """This tick's estimate (of the vehicles in ``mask`` only: just reset) from the true state."""
+        sim = self.sim
+        truth = (sim.pos_enu_m, sim.vel_enu_m_s, sim.quat_enu_flu, sim.rate_flu_rad_s)
+        if self.errors.off:
+            self._est = truth
+            return
+        if mask is None or self._est is None or mask.all():
+            self._est = self.errors.apply(*truth, self.rng)
+            return
+        parts = self.errors.apply(*truth, self.rng, mask=mask)
+        for whole, part in zip(self._est, parts, strict=True):
+            whole[mask] = part
 
     def _wind_samples(self, t0: np.ndarray) -> np.ndarray:
         """Wind samples (N, 25, 3) at the 1 kHz instants after ``t0`` (N,), with the sensor's noise."""
@@ -125,16 +153,20 @@ class BatchedHoverEnv:
         self._tick_mean[mask] = w[:, None, :]
         self._hist[mask] = w[:, None, :]
 
+    def _reward_distance(self, true_dist: np.ndarray) -> np.ndarray:
+        """The distance the reward counts: the truth's, less the estimate's own position error (offset
+        and wander), which no action changes. EKF2's height is off by ~13 cm per flight and wanders by
+        8 cm, several times the few centimetres a policy can win horizontally: in the reward it only
+        drowns the advantage. Where nothing is modelled it is the true distance."""
+        if self.errors.off:
+            return true_dist
+        return np.linalg.norm(self.sim.pos_enu_m + self.errors.position_error_m - self.target, axis=1)
+
     def observe(self) -> np.ndarray:
         hist = self._hist[:, ::-5][:, :5] if self.layout.wind_axes else None  # newest first, 5 apart
-        return build_observation(
-            self.layout,
-            self.sim.pos_enu_m - self.target,
-            self.sim.quat_enu_flu,
-            self.sim.vel_enu_m_s,
-            self.sim.rate_flu_rad_s,
-            hist,
-        )
+        assert self._est is not None
+        pos, vel, quat, rate = self._est
+        return build_observation(self.layout, pos - self.target, quat, vel, rate, hist)
 
     def reset(self) -> np.ndarray:
         self._reset_envs(np.ones(self.n_envs, dtype=bool))
@@ -143,20 +175,22 @@ class BatchedHoverEnv:
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
         sim = self.sim
+        assert self._est is not None
+        est_pos, est_vel, est_quat, _est_rate = self._est
         acc_ff = None
         if self.prior is not None:  # ResidualController with a prior: the wind filter's newest value
             acc_ff, hover = self.prior.step(
-                sim.quat_enu_flu,
-                sim.vel_enu_m_s,
+                est_quat,
+                est_vel,
                 self._hist[:, -1],
                 self._last_thrust_n,
                 self.px4.nominal_hover_thrust_norm,
             )
             self.px4.update_hover_thrust(hover)
         out = self.px4.step(
-            sim.pos_enu_m,
-            sim.vel_enu_m_s,
-            sim.quat_enu_flu,
+            est_pos,
+            est_vel,
+            est_quat,
             self.target,
             0.0,
             self.dt_s,
@@ -172,13 +206,14 @@ class BatchedHoverEnv:
         self.gusts.advance_turbulence(self.dt_s, self.rng)
         self._push_wind(self._wind_samples(t0))
         self.k += 1
+        self._estimate()
         dist = np.linalg.norm(sim.pos_enu_m - self.target, axis=1)
         self.last_distance_m = dist  # before any auto-reset
         terminated = (dist > self.scenario.max_distance_m) | sim.crashed
         truncated = (self.k >= self.scenario.n_steps) & ~terminated
         q = sim.quat_enu_flu
         yaw = np.arctan2(2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2))
-        reward = hover_reward(dist, yaw, a, self.scenario)
+        reward = hover_reward(self._reward_distance(dist), yaw, a, self.scenario)
         obs = self.observe()
         done = terminated | truncated
         final_obs = obs.copy()

@@ -4,7 +4,8 @@ The same ``QuadrotorSim`` (physics, PX4 onboard rate loop and mixer), the same `
 same residual composition (``flowdrone_app.core.residual``), wind filter (``core.wind_filter``) and
 observation layout (``core.observation``) that ``flowdrone fly`` uses. The wind fed to a wind-aware
 policy is the simulated wind (the paper treats the sensor as perfect in training), sampled at 1 kHz and
-filtered by the paper's 0.1 s rolling maximum.
+filtered by the paper's 0.1 s rolling maximum. The controllers read the state through the scenario's
+estimate model (``core.estimate_errors``: EKF2's errors by default); reward and termination are the truth's.
 
 Action: the squashed residual in [-1, 1]^4 (rates x, y, z FLU, thrust), scaled to +-0.3 rad/s and +-1 N.
 This env serves checks and evaluation; training uses ``sim.batched_env`` (the same model, vectorized).
@@ -19,6 +20,7 @@ import numpy as np
 
 from flowdrone_app.config.builders import build_px4
 from flowdrone_app.config import FlowdroneConfig, load_config
+from flowdrone_app.core.estimate_errors import EstimateErrors, estimate_model
 from flowdrone_app.core.px4_units import px4_rate_thrust
 from flowdrone_app.core.frames import quat_from_euler
 from flowdrone_app.core.observation import LAYOUTS, build_observation
@@ -60,7 +62,7 @@ class HoverGustEnv(gym.Env):
         self._sim.close()
 
     def _observe(self) -> np.ndarray:
-        st = self._sim.state()
+        st = self._est
         hist = self._history.values() if self.layout.wind_axes else None
         return build_observation(
             self.layout,
@@ -90,13 +92,17 @@ class HoverGustEnv(gym.Env):
         self._filter = RollingWindFilter(100)
         self._history = WindHistory(5, 5)
         self._update_wind(0.0, 0.0)
+        spec = estimate_model(self.scenario.estimate_errors)
+        if not spec.is_none:
+            spec = spec.scaled(float(rng.uniform(*self.scenario.estimate_errors_scale)))
+        self._errors = EstimateErrors(spec, self._dt, rng)
+        self._est = self._errors.estimate(self._sim.state())
         self._k = 0
         return self._observe(), {"gust": self._gust, "drag_scale": scale}
 
     def step(self, action: np.ndarray):
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-        st = self._sim.state()
-        out = self._px4.step(st, self._sp, self._dt)
+        out = self._px4.step(self._est, self._sp, self._dt)
         rate, thrust = compose(
             out.rate_sp_flu_rad_s, out.thrust_n, *scale_residual(a, self.residual), self.residual
         )
@@ -110,5 +116,9 @@ class HoverGustEnv(gym.Env):
         dist = float(np.linalg.norm(pos - self._sp.pos_enu_m))
         terminated = bool(dist > self.scenario.max_distance_m or pos[2] < 0.05)
         truncated = self._k >= self.scenario.n_steps
-        reward = float(hover_reward(np.array(dist), np.array(st.euler_rad[2]), a, self.scenario))
+        self._est = self._errors.estimate(st)
+        # the reward's distance less the estimate's own position error (as the batched env's)
+        seen = st.pos_enu_m + self._errors.position_error_m
+        reward_dist = dist if self._errors.off else float(np.linalg.norm(seen - self._sp.pos_enu_m))
+        reward = float(hover_reward(np.array(reward_dist), np.array(st.euler_rad[2]), a, self.scenario))
         return self._observe(), reward, terminated, truncated, {"distance_m": dist}

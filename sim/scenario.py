@@ -45,6 +45,10 @@ class Scenario:
     px4_rate_clip_rad_s: float = 0.1  # the PX4 rate setpoint's clip under the residual (ResidualSpec)
     max_distance_m: float = 3.0  # episode ends (terminated) beyond this
     wind_noise_m_s: float = 0.1  # white noise per 1 kHz wind sample: the sensor model's error
+    # what the controllers read: EKF2's estimate (core.estimate_errors' model, its sizes drawn per episode
+    # from this scale range), or "none": the truth
+    estimate_errors: str = "ekf2"
+    estimate_errors_scale: tuple[float, float] = (0.5, 1.5)
     yaw_weight_m_per_rad: float = 0.5
     action_weight: float = 0.01
 

@@ -215,6 +215,19 @@ def test_shipped_campaigns() -> None:
     assert "wind-feedforward_d225_s102" in {f.id for f in directions.flights}
 
 
+def test_every_shipped_campaign_loads_with_configs_that_validate() -> None:
+    """Each file in missions/campaigns/ loads, and each of its cells' overrides make a valid config."""
+    from flowdrone_app.config import load_config
+
+    files = sorted(CAMPAIGNS.glob("*.toml"))
+    assert {"estimate_ablation.toml", "paper_estimate.toml", "paper_px4_sitl.toml"} <= {f.name for f in files}
+    for path in files:
+        camp = load_campaign(path)
+        assert camp.flights, path
+        for overrides in {f.overrides for f in camp.flights}:
+            load_config(overrides=[o for o in overrides if not o.startswith("mission.direction_deg")])
+
+
 def test_randomized_sweep_is_reproducible_and_paired() -> None:
     camp = load_campaign(CAMPAIGNS / "randomized.toml")
     assert len(camp.flights) == 300 and len({f.id for f in camp.flights}) == 300

@@ -18,7 +18,7 @@ def test_check_env(layout):
 
 
 def test_episode_is_10s_and_reward_is_minus_distance_yaw_and_effort():
-    env = HoverGustEnv("wind-aware")
+    env = HoverGustEnv("wind-aware", Scenario(estimate_errors="none"))
     obs, info = env.reset(seed=3)
     assert obs.shape == (22,) and 0.7 <= info["drag_scale"] <= 1.3
     steps, done = 0, False
@@ -34,7 +34,13 @@ def test_episode_is_10s_and_reward_is_minus_distance_yaw_and_effort():
 
 def test_batched_env_matches_the_gym_env_on_a_shared_episode():
     """Same gust (no turbulence, no sensor noise), same start: the two envs give the same observations."""
-    sc = Scenario(turbulence_m_s=0.0, wind_noise_m_s=0.0, drag_scale=(1.0, 1.0), random_direction=True)
+    sc = Scenario(
+        turbulence_m_s=0.0,
+        wind_noise_m_s=0.0,
+        drag_scale=(1.0, 1.0),
+        random_direction=True,
+        estimate_errors="none",
+    )
     gym_env = HoverGustEnv("wind-aware", sc)
     obs_g, _ = gym_env.reset(seed=11)
     batched = BatchedHoverEnv("wind-aware", 2, seed=0, scenario=sc)
@@ -45,6 +51,7 @@ def test_batched_env_matches_the_gym_env_on_a_shared_episode():
     batched.sim.reset(None, pos_enu_m=st.pos_enu_m, quat_enu_flu=st.quat_enu_flu)
     batched.px4.reset()
     batched._fill_wind(np.ones(2, dtype=bool))
+    batched._estimate()
     rng = np.random.default_rng(0)
     obs_b = batched.observe()
     assert np.allclose(obs_b[0], obs_g, atol=1e-5)

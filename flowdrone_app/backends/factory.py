@@ -83,13 +83,18 @@ def make_vehicle(
         from sim.backend import SimVehicle
         from sim.build import mission_gust
 
-        gust_rng, start_rng = rng.spawn(2)
+        from flowdrone_app.core.estimate_errors import estimate_model
+
+        # a third child for the estimate: the first two are what they were before it
+        gust_rng, start_rng, estimate_rng = rng.spawn(3)
         return SimVehicle(
             cfg,
             clock,
             wind=mission_gust(cfg.mission, gust_rng),
             start_pos_enu_m=mission.initial_position(start_rng),
             faults=faults,
+            estimate=estimate_model(cfg.sim.estimate_errors, cfg.sim.estimate_errors_scale),
+            estimate_rng=estimate_rng,
         )
     raise ValueError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
 

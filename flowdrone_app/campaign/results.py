@@ -203,9 +203,13 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
 
 def _true_positions(csv: Path, t_s: np.ndarray) -> np.ndarray | None:
     """The true positions at the log's ticks, where the flight kept the simulator's truth beside its log
-    (``<log>.px4/truth.npz``: PX4 SITL on FlowDrone's simulator); None where it did not."""
-    path = csv.with_suffix(".px4") / "truth.npz"
-    if not path.is_file():
+    (``<log>.px4/truth.npz``: PX4 SITL on FlowDrone's simulator; ``<log>.truth.npz``: the lockstep
+    simulator under an estimate model); None where it did not."""
+    path = next(
+        (p for p in (csv.with_suffix(".px4") / "truth.npz", csv.with_suffix(".truth.npz")) if p.is_file()),
+        None,
+    )
+    if path is None:
         return None
     try:
         with np.load(path) as z:
@@ -217,7 +221,7 @@ def _true_positions(csv: Path, t_s: np.ndarray) -> np.ndarray | None:
         col = {name: i for i, name in enumerate(columns)}
         t = rows[:, col["t_s"]]
         at = t_s + key_s
-        if not np.isfinite(key_s) or at[0] < t[0] or at[-1] > t[-1]:
+        if not np.isfinite(key_s) or at[0] < t[0] - 1e-6 or at[-1] > t[-1] + 1e-6:  # summed clocks
             return None
         return np.column_stack([np.interp(at, t, rows[:, col[c]]) for c in ("x_enu_m", "y_enu_m", "z_enu_m")])
     except (OSError, ValueError, KeyError):

@@ -235,6 +235,17 @@ class SimConfig(_Strict):
         "controllers keep the nominal): worn propellers, a sagging battery",
     )
     rate_loop: RateLoopConfig = Field(default_factory=RateLoopConfig)
+    estimate_errors: Literal["none", "ekf2", "ekf2-position", "ekf2-attitude", "ekf2-rates", "ekf2-delay"] = (
+        Field(
+            "none",
+            description="what the lockstep backend's controllers read: the true state, or an EKF2-like "
+            "estimate (core.estimate_errors: the errors measured through PX4 SITL; ekf2-*: one part of "
+            "them); the flight is judged on the truth",
+        )
+    )
+    estimate_errors_scale: Annotated[float, In(0.25, 4.0)] = Field(
+        1.0, description="the estimate model's sizes (offsets, wander, noise) times this; its delay kept"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> SimConfig:

@@ -70,7 +70,8 @@ def truth_comparison(
             "truth_comparison: expected N x 3 truth and M x 3 estimate trajectories, N > 1, M > 0"
         )
     at = est_t + mission_t0_s
-    if at[0] < t[0] or at[-1] > t[-1]:
+    tol = 1e-6  # clocks summed in other steps (a physics step's 1/240 s against the tick's 1/40 s)
+    if at[0] < t[0] - tol or at[-1] > t[-1] + tol:
         raise ValueError(
             f"the truth covers {t[0]:.2f} .. {t[-1]:.2f} s, the mission {at[0]:.2f} .. {at[-1]:.2f} s"
         )
