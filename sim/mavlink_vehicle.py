@@ -57,6 +57,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, Self
 
@@ -119,6 +120,7 @@ OF_LOSS_ACTIONS = dict(zip(OF_LOSS_ACTION_NAMES, (OBL_ACT_HOLD, OBL_ACT_LAND, OB
 PX4_SITL_READY_S = 36.0  # PX4 v1.15.2 SITL (SIH): "Ready for takeoff!" 35.1-36.5 s after boot
 MAX_READY_AFTER_S = 600.0
 ESTIMATE_STREAM = 7  # the seed's spawn key for the estimate's errors
+TRUTH_PERIOD_S = 0.02  # --truth-out: the true state at 50 Hz, as the PX4 simulator bridge keeps it
 
 
 @dataclass(frozen=True)
@@ -145,6 +147,7 @@ class SimVehicleOptions:
     sysid: int = 1
     origin: tuple[float, float, float] = PX4_SITL_ORIGIN  # lat deg, lon deg, alt m AMSL of ENU (0, 0, 0)
     start_enu_m: tuple[float, float, float] | None = None  # None: under the mission's setpoint, on z = 0
+    truth_out: Path | None = None  # --truth-out: the true state kept here (.npz) when the vehicle stops
 
     def validated(self) -> SimVehicleOptions:
         """Check every option; :class:`ConfigError` names the bad one."""
@@ -169,6 +172,7 @@ class SimVehicleOptions:
                 f"--ready-after-s {self.ready_after_s}: must be within 0 .. {MAX_READY_AFTER_S:g} s"
             )
         self._check_estimator()
+        self._check_truth_out()
         for fault in self.faults:
             if fault.target != "link":
                 raise ConfigError(
@@ -180,6 +184,14 @@ class SimVehicleOptions:
         except ParamError as exc:
             raise ConfigError(f"{_OPTION_OF_PARAM.get(exc.name, 'vehicle parameter')}: {exc}") from None
         return self
+
+    def _check_truth_out(self) -> None:
+        if self.truth_out is not None:
+            out = Path(self.truth_out)
+            if out.suffix != ".npz" or out.is_dir() or not out.parent.is_dir():
+                raise ConfigError(
+                    f"--truth-out {out}: a .npz file in an existing folder (the true state is kept there)"
+                )
 
     def _check_estimator(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -245,6 +257,8 @@ class MavlinkSimVehicle:
         self._announced: tuple[bool, FlightMode] | None = None
         self._home_announced: tuple[float, ...] | None = None
         self._text_id = 0
+        self._truth_rows: list[list[float]] = []
+        self._next_truth_s = 0.0
 
     # --- lifecycle -----------------------------------------------------------------------------
     async def __aenter__(self) -> Self:
@@ -306,6 +320,7 @@ class MavlinkSimVehicle:
         self._close()
 
     def _close(self) -> None:
+        self.keep_truth()
         for link in self.links:
             link.close()
         if self.mast is not None:
@@ -461,6 +476,7 @@ class MavlinkSimVehicle:
         if self._on_ground:
             if not (commander.armed and cmd.thrust_norm > sim.hover_thrust_norm):
                 self._state = self._ground_state(t_s + dt_s)
+                self._record_truth(self._state)
                 return
             # lift-off: the rotors spun up against the ground; the thrust now exceeds the weight
             st = self._state
@@ -479,6 +495,42 @@ class MavlinkSimVehicle:
             self._ground_quat = quat_from_euler(0.0, 0.0, quat_to_euler(st.quat_enu_flu)[2])
             st = self._ground_state(st.t_s)
         self._state = st
+        self._record_truth(st)
+
+    def _record_truth(self, st: VehicleState) -> None:
+        if self.options.truth_out is None or st.t_s + 1e-9 < self._next_truth_s:
+            return
+        self._truth_rows.append(
+            [
+                st.t_s,
+                *st.pos_enu_m.tolist(),
+                *st.vel_enu_m_s.tolist(),
+                *st.quat_enu_flu.tolist(),
+                *st.rate_flu_rad_s.tolist(),
+            ]
+        )
+        self._next_truth_s = st.t_s + TRUTH_PERIOD_S
+
+    def keep_truth(self) -> Path | None:
+        """The true state so far into ``--truth-out`` (rows, columns, wind_key_s: the wind's start, NaN
+        if never keyed), as the PX4 simulator bridge keeps it; None without ``--truth-out``."""
+        out = self.options.truth_out
+        if out is None or not self._truth_rows:
+            return None
+        from sim.backend import TRUTH_COLUMNS
+
+        key = self.wind.key_s
+        try:
+            np.savez_compressed(
+                out,
+                rows=np.array(self._truth_rows),
+                columns=np.array(TRUTH_COLUMNS),
+                wind_key_s=np.array(math.nan if key is None else key),
+            )
+        except OSError as exc:
+            self._say(f"the true state could not be kept in {out}: {exc}")
+            return None
+        return Path(out)
 
     def _ground_state(self, t_s: float) -> VehicleState:
         """At rest on the ground where it came down (level, its heading kept)."""
@@ -562,6 +614,7 @@ def options_from_args(args: argparse.Namespace, cfg: FlowdroneConfig) -> SimVehi
         ignore_setpoints=args.ignore_setpoints,
         faults=faults,
         sysid=args.sysid,
+        truth_out=args.truth_out,
     ).validated()
 
 

@@ -7,6 +7,7 @@ pymavlink, the PX4 port) is imported only when ``sim-vehicle`` runs (:func:`run_
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import asyncio
 from typing import Any
 
@@ -118,6 +119,14 @@ def add_sim_vehicle_parser(subparsers: Any) -> argparse.ArgumentParser:
         "(every other one dropped); repeatable, e.g. --inject-fault link:off@10:2",
     )
     p.add_argument("--no-mast-truth", action="store_true", help="send the voltages only, not the true wind")
+    p.add_argument(
+        "--truth-out",
+        type=Path,
+        default=None,
+        metavar="FILE.npz",
+        help="keep the vehicle's true state (50 Hz, and the wind's start: a client's mission time 0) in "
+        "this file when the vehicle stops, in the PX4 simulator bridge's truth.npz format",
+    )
     p.set_defaults(func=run_sim_vehicle)
     return p
 

@@ -553,6 +553,9 @@ def test_cli_bad_url_and_port_in_use_exit_2(capsys):
     assert f"127.0.0.1:{port}: the port is in use" in capsys.readouterr().err
     assert main(["--mast-url", "udp://nowhere", "--duration-s", "1"]) == 2
     assert "--mast-url" in capsys.readouterr().err
+    for bad in ("/no/such/folder/truth.npz", "truth.csv"):
+        assert main(["--truth-out", bad, "--duration-s", "1"]) == 2
+        assert f"--truth-out {bad}" in capsys.readouterr().err
 
 
 def _readline(proc: subprocess.Popen, timeout_s: float) -> str:
@@ -752,9 +755,9 @@ def test_return_flies_home_and_lands_in_the_physics(cfg):
     asyncio.run(scenario())
 
 
-def test_mavsdk_flies_the_vehicle(cfg):
+def test_mavsdk_flies_the_vehicle(cfg, tmp_path):
     """The real MAVSDK: connect, health ok, arm, take off, AttitudeRate offboard for ~1 s, stop (Hold),
-    land, disarm."""
+    land, disarm; the vehicle keeps its true state (``--truth-out``) when it stops."""
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import AttitudeRate, OffboardAsync
@@ -774,7 +777,7 @@ def test_mavsdk_flies_the_vehicle(cfg):
             await asyncio.sleep(0.01)
 
     async def scenario() -> None:
-        async with MavlinkSimVehicle(cfg, options(port, disarm_land_s=5.0)) as v:
+        async with MavlinkSimVehicle(cfg, options(port, disarm_land_s=5.0, truth_out=truth_out)) as v:
             mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
             tasks: list[asyncio.Task] = []
             try:
@@ -843,7 +846,18 @@ def test_mavsdk_flies_the_vehicle(cfg):
                 await asyncio.gather(*tasks, return_exceptions=True)
                 mavsdk.destroy()
 
+    truth_out = tmp_path / "truth.npz"
     asyncio.run(scenario())
+    from sim.backend import TRUTH_COLUMNS
+
+    with np.load(truth_out) as z:
+        rows, columns, key_s = z["rows"], [str(c) for c in z["columns"]], float(z["wind_key_s"])
+    assert columns == list(TRUTH_COLUMNS) and rows.shape[1] == len(TRUTH_COLUMNS)
+    assert np.allclose(np.diff(rows[:, 0]), 0.02, atol=0.005)  # 50 Hz of vehicle time
+    assert rows[0, 0] < key_s < rows[-1, 0]  # the wind keyed at the first OFFBOARD entry
+    flying = rows[rows[:, 0] > key_s]
+    assert 0.85 < flying[:50, 3].mean() < 1.15 and rows[-1, 3] == 0.0  # hovered at 1 m, landed
+    assert np.allclose(np.linalg.norm(rows[:, 7:11], axis=1), 1.0)
 
 
 def test_two_vehicles_side_by_side_with_their_mast_streams(cfg):
