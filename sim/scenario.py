@@ -13,7 +13,7 @@ heading drifted 2 rad in a 30 s flight and the body-frame residual then pushed t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -109,6 +109,12 @@ ROBUST = Scenario(
     prior="wind-model-observer",
     px4_rate_clip_rad_s=0.5,  # over the prior, PX4's rates carry the model's correction: clipped less
 )
+
+
+# the shipped wind-unaware policy's: the paper's residual over PX4 alone (its 0.1 rad/s clip, no prior),
+# on ROBUST's gusts, turbulence and airframes: trained on the nominal task only it flew away under a 20 %
+# heavier vehicle and 1 m/s turbulence once the controllers read EKF2's estimate (docs/TRAINING.md)
+ROBUST_UNAWARE = replace(ROBUST, prior="none", px4_rate_clip_rad_s=0.1)
 
 
 def hover_reward(

@@ -17,7 +17,7 @@ import torch
 
 from flowdrone_app.models.policy import ResidualPolicy
 from sim.parallel_env import ParallelHoverEnv
-from sim.scenario import PAPER_X_ONLY, ROBUST, Scenario
+from sim.scenario import PAPER_X_ONLY, ROBUST, ROBUST_UNAWARE, Scenario
 from sim.training.ppo import PpoRecipe, PpoTrainer
 from sim.training.sac import SacRecipe, SacTrainer
 
@@ -45,10 +45,13 @@ RECIPES: dict[str, PpoRecipe | SacRecipe] = {
 
 
 def scenario_for(controller: str) -> Scenario:
-    """The paper's faithful comparison (wind-aware-x): +X gusts only, over PX4 alone; the wind-unaware
-    baseline policy: gusts from any direction; the shipped wind-aware: a residual over the model prior,
-    on wider gusts, turbulence and airframes (``sim.scenario.ROBUST``)."""
-    return {"wind-aware-x": PAPER_X_ONLY, "wind-aware": ROBUST}.get(controller, Scenario())
+    """The paper's faithful comparison (wind-aware-x): +X gusts only, over PX4 alone; the shipped
+    wind-aware: a residual over the model prior, on wider gusts, turbulence and airframes
+    (``sim.scenario.ROBUST``); the wind-unaware: the paper's residual over PX4 alone on those
+    (``ROBUST_UNAWARE``)."""
+    return {"wind-aware-x": PAPER_X_ONLY, "wind-aware": ROBUST, "wind-unaware": ROBUST_UNAWARE}.get(
+        controller, Scenario()
+    )
 
 
 def plot_curve(curve: list[dict[str, float]], out_png: Path, title: str) -> None:
