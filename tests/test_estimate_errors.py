@@ -171,8 +171,8 @@ def test_a_lockstep_flight_on_the_estimate_is_judged_on_the_truth_it_keeps(tmp_p
     cols = read_log(Path(res.log_path))
     t = np.array(cols["t_s"], dtype=float)
     logged = np.column_stack([np.array(cols[f"pos_enu_{a}_m"], dtype=float) for a in "xyz"])
-    true = _true_positions(Path(res.log_path), t)
-    assert true is not None and true.shape == logged.shape
+    true, trouble = _true_positions(Path(res.log_path), t)
+    assert trouble is None and true is not None and true.shape == logged.shape
     gap = np.linalg.norm(logged - true, axis=1)
     assert 0.001 < np.median(gap) < 0.6  # the log is the estimate, not the truth
     assert res.truth["estimate_error_rms_enu_m"][2] > res.truth["estimate_error_rms_enu_m"][0]  # height worst
@@ -229,3 +229,34 @@ def test_every_named_model_can_be_chosen_in_the_config_and_no_other():
     assert set(typing.get_args(SimConfig.model_fields["estimate_errors"].annotation)) == set(ESTIMATE_MODELS)
     parts = [ESTIMATE_MODELS[n] for n in ESTIMATE_MODELS if n.startswith("ekf2-")]
     assert all(not p.is_none for p in parts) and ESTIMATE_MODELS["none"].is_none
+
+
+def test_a_report_says_when_a_kept_truth_cannot_be_used(tmp_path):
+    """A flight judged on its kept truth whose truth file is then damaged, or gone: the report uses the
+    logged estimate and says so, naming the file and why."""
+    import asyncio
+    import shutil
+
+    from flowdrone_app.app import FlightRequest, fly
+    from flowdrone_app.campaign.results import load_flights
+    from flowdrone_app.config import load_config
+
+    flight_dir = tmp_path / "flights" / "disturbance-observer_d000_s00"
+    flight_dir.mkdir(parents=True)
+    req = FlightRequest(
+        log_dir=flight_dir, controller="disturbance-observer", wind_source="truth", daq="none"
+    )
+    res = asyncio.run(fly(req, load_config(overrides=["sim.estimate_errors=ekf2"])))
+    kept = Path(res.truth["kept"])
+    good = load_flights(tmp_path)
+    assert good.flights[0].positions == "truth" and not good.problems
+    saved = kept.read_bytes()
+    kept.write_bytes(saved[:100])  # cut short
+    cut = load_flights(tmp_path)
+    assert cut.flights[0].positions == "log"
+    assert any(kept.name in p.why and "unreadable" in p.why and "estimate" in p.why for p in cut.problems)
+    kept.unlink()
+    gone = load_flights(tmp_path)
+    assert gone.flights[0].positions == "log"
+    assert any("not beside its log" in p.why for p in gone.problems)
+    shutil.rmtree(tmp_path / "flights")

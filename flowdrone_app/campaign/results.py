@@ -13,6 +13,7 @@ and the flight-log reader (``runtime``); no statistics across flights, no output
 from __future__ import annotations
 
 import math
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -168,7 +169,7 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
     direction = float(mission.get("direction_deg", 0.0))
     a = math.radians(direction)
     axis = np.array([math.cos(a), math.sin(a), 0.0])
-    true_pos = _true_positions(log.csv, t_s)
+    true_pos, truth_trouble = _true_positions(log.csv, t_s)
     positions = "log"
     if true_pos is not None:  # judged on the truth (the paper's motion capture), as the flight was
         pos, positions = true_pos, "truth"
@@ -176,6 +177,10 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
     ident = _identity(flight_dir, meta)
     problems = []
     result = meta.get("result") or {}
+    if truth_trouble is None and true_pos is None and result.get("truth"):
+        truth_trouble = "the flight was judged on a truth that is not beside its log"
+    if truth_trouble is not None:
+        problems.append(Problem(rel, f"{truth_trouble}: judged on the logged estimate instead"))
     side = (
         (result.get("truth") or {}).get("metrics") if positions == "truth" else result.get("metrics")
     ) or {}
@@ -201,31 +206,43 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
     return flight, problems
 
 
-def _true_positions(csv: Path, t_s: np.ndarray) -> np.ndarray | None:
+def _true_positions(csv: Path, t_s: np.ndarray) -> tuple[np.ndarray | None, str | None]:
     """The true positions at the log's ticks, where the flight kept the simulator's truth beside its log
     (``<log>.px4/truth.npz``: PX4 SITL on FlowDrone's simulator; ``<log>.truth.npz``: the lockstep
-    simulator under an estimate model); None where it did not."""
+    simulator under an estimate model), and why a truth file there cannot be used; (None, None) where
+    there is none."""
     path = next(
         (p for p in (csv.with_suffix(".px4") / "truth.npz", csv.with_suffix(".truth.npz")) if p.is_file()),
         None,
     )
     if path is None:
-        return None
+        return None, None
+    name = path.name if path.parent == csv.parent else f"{path.parent.name}/{path.name}"
     try:
         with np.load(path) as z:
             rows, columns, key_s = (
-                np.asarray(z["rows"]),
+                np.asarray(z["rows"], dtype=float),
                 [str(c) for c in z["columns"]],
                 float(z["wind_key_s"]),
             )
         col = {name: i for i, name in enumerate(columns)}
         t = rows[:, col["t_s"]]
-        at = t_s + key_s
-        if not np.isfinite(key_s) or at[0] < t[0] - 1e-6 or at[-1] > t[-1] + 1e-6:  # summed clocks
-            return None
-        return np.column_stack([np.interp(at, t, rows[:, col[c]]) for c in ("x_enu_m", "y_enu_m", "z_enu_m")])
-    except (OSError, ValueError, KeyError):
-        return None
+        pos = np.column_stack([rows[:, col[c]] for c in ("x_enu_m", "y_enu_m", "z_enu_m")])
+    except (OSError, ValueError, KeyError, IndexError, EOFError, zipfile.BadZipFile) as exc:
+        return None, f"{name} unreadable ({type(exc).__name__}: {exc})"
+    if not np.isfinite(key_s):
+        return None, f"{name}: the mission's start was never keyed"
+    if len(t) < 2:
+        return None, f"{name}: fewer than two rows"
+    at = t_s + key_s
+    if at[0] < t[0] - 1e-6 or at[-1] > t[-1] + 1e-6:  # summed clocks
+        return (
+            None,
+            f"{name} covers {t[0]:.2f} .. {t[-1]:.2f} s, not the mission's {at[0]:.2f} .. {at[-1]:.2f} s",
+        )
+    if not np.isfinite(pos).all():
+        return None, f"{name}: non-finite positions"
+    return np.column_stack([np.interp(at, t, pos[:, i]) for i in range(3)]), None
 
 
 def _flight_dirs(out_dir: Path, campaign: dict[str, Any] | None) -> tuple[list[Path], list[Problem]]:
