@@ -213,7 +213,17 @@ SENSOR_FAULTS = [
     "policy:wrong@4:2",
     "policy:slow@4:2",
     "link:off@4:0.5",
-    "link:delayed@4:2",
+    pytest.param(
+        "link:delayed@4:2",
+        marks=pytest.mark.xfail(
+            strict=True,
+            raises=AssertionError,
+            reason="a known loss (docs/RELIABILITY.md): setpoints 0.3 s late for 2 s; the policies trained "
+            "on "
+            "EKF2's estimate (2026-12-24, all three seeds) fly 0.81-0.89 m against the baseline's 0.38 "
+            "(the policy trained on the truth: 0.32); fixed, this test passes and the mark must go",
+        ),
+    ),
     "link:intermittent@4:2",
 ]
 

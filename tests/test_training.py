@@ -13,14 +13,19 @@ from flowdrone_app.cli import main
 from flowdrone_app.models.policy import PolicyError, ResidualPolicy
 from flowdrone_app.runtime.flight_log import read_log
 from sim.batched_env import BatchedHoverEnv
+from sim.scenario import Scenario
 from sim.training.ppo import PpoTrainer
 
 
 def test_short_ppo_run_improves_on_the_untrained_policy():
     recipe = replace(run.RECIPES["ppo-smoke"], total_steps=64 * 50 * 16)
     torch.set_num_threads(1)
-    env = BatchedHoverEnv("wind-unaware", recipe.n_envs, seed=3)
-    eval_env = BatchedHoverEnv("wind-unaware", 64, seed=99)
+    # PPO's learning itself, on the truth: with EKF2's estimate (the default) the evaluation's 3D distance
+    # carries the estimate's ~13 cm height offset, which no policy can change and a run this short
+    # cannot be told apart under (docs/TRAINING.md)
+    truth = Scenario(estimate_errors="none")
+    env = BatchedHoverEnv("wind-unaware", recipe.n_envs, seed=3, scenario=truth)
+    eval_env = BatchedHoverEnv("wind-unaware", 64, seed=99, scenario=truth)
     trainer = PpoTrainer(env, recipe, seed=3)
 
     def act(obs):
