@@ -197,6 +197,13 @@ def test_the_estimate_settings_are_checked():
     for bad in ("sim.estimate_errors=ekf3", "sim.estimate_errors_scale=0", "sim.estimate_errors_scale=nan"):
         with pytest.raises(ConfigError, match="estimate_errors"):
             load_config(overrides=[bad])
+    with pytest.raises(ConfigError, match="more than one tick at control_rate_hz 60"):
+        load_config(
+            overrides=["sim.estimate_errors=ekf2", "sim.control_rate_hz=60", "sim.physics_rate_hz=240"]
+        )
+    load_config(
+        overrides=["sim.estimate_errors=ekf2-position", "sim.control_rate_hz=60", "sim.physics_rate_hz=240"]
+    )
 
 
 def test_training_reads_the_estimate_by_default_and_is_rewarded_on_the_truth():

@@ -249,6 +249,15 @@ class SimConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> SimConfig:
+        from flowdrone_app.core.estimate_errors import ESTIMATE_MODELS
+
+        delay_s = max(ESTIMATE_MODELS[self.estimate_errors].delay_s)
+        if delay_s > 1.0 / self.control_rate_hz + 1e-12:
+            raise ValueError(
+                f"estimate_errors {self.estimate_errors!r} delays the estimate by {delay_s * 1000:g} ms, "
+                f"more than one tick at control_rate_hz {self.control_rate_hz:g}: at most "
+                f"{1.0 / delay_s:g} Hz with it"
+            )
         ratio = self.physics_rate_hz / self.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
             raise ValueError(
