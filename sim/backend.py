@@ -48,7 +48,7 @@ TRUTH_COLUMNS = (
     *("vx_enu_m_s", "vy_enu_m_s", "vz_enu_m_s"),
     *("qw", "qx", "qy", "qz"),
     *("p_flu_rad_s", "q_flu_rad_s", "r_flu_rad_s"),
-)  # the PX4 simulator bridge's first columns, named alike
+)  # the true state kept beside a log; the PX4 simulator bridge's rows begin with these
 
 
 class SimVehicle:

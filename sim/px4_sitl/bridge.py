@@ -58,6 +58,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from flowdrone_app.config.models import FlowdroneConfig
 from flowdrone_app.core.types import VehicleState
+from sim.backend import TRUTH_COLUMNS as STATE_TRUTH_COLUMNS
 from sim.px4_sitl.sensors import HOME, SensorErrors, SensorModel
 
 SIMULATOR_PORT = 4560  # + instance: where PX4's simulator_mavlink connects
@@ -76,12 +77,9 @@ HARD_LANDING_M_S = 2.0
 # HIL_SENSOR fields_updated (PX4's SensorSource)
 ACCEL, GYRO, MAG, BARO = 0b111, 0b111000, 0b111000000, 0b1101000000000
 
+# the true state as every simulated vehicle keeps it (sim.backend), then the air, the motors, the ground
 TRUTH_COLUMNS = (
-    "t_s",
-    "x_enu_m", "y_enu_m", "z_enu_m",
-    "vx_enu_m_s", "vy_enu_m_s", "vz_enu_m_s",
-    "qw", "qx", "qy", "qz",
-    "p_flu_rad_s", "q_flu_rad_s", "r_flu_rad_s",
+    *STATE_TRUTH_COLUMNS,
     "wind_x_enu_m_s", "wind_y_enu_m_s", "wind_z_enu_m_s",
     "u1", "u2", "u3", "u4",
     "on_ground",
