@@ -193,7 +193,14 @@ def _judge_on_truth(
     tick_t, tick_pos = result.trajectory
     try:
         judged = truth_comparison(
-            t_s, pos, mission_t0_s, tick_t, tick_pos, mission.setpoint_enu_m, mission.gust_axis_enu
+            t_s,
+            pos,
+            mission_t0_s,
+            tick_t,
+            tick_pos,
+            mission.setpoint_enu_m,
+            mission.gust_axis_enu,
+            mission.config.calm_time_s,
         )
     except ValueError as exc:
         log.warning("the flight could not be judged on the truth: %s", exc)

@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from typing import Any
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -308,6 +309,20 @@ def _estimate_line(truth: dict | None, console: Console) -> None:
         )
 
 
+_METRIC_ROWS = (
+    ("max error (m)", "max_error_m"),
+    ("  from the gust's onset (m)", "gust_max_error_m"),
+    ("  start-up, before it (m)", "startup_max_error_m"),
+    ("MSE (m²)", "mse_m2"),
+    ("range (m)", "range_m"),
+)
+
+
+def _metric_cell(metrics: dict[str, Any], key: str) -> str:
+    v = metrics.get(key)
+    return "-" if v is None else f"{v:.3f}"
+
+
 def _metrics_table(result: dict, console: Console) -> None:
     m = result["metrics"]
     paper = PAPER_TABLE_I.get(result["controller"])
@@ -333,12 +348,12 @@ def _metrics_table(result: dict, console: Console) -> None:
         table.add_column("true (simulator)", justify="right")
     if paper:
         table.add_column("paper, hardware (mean of 10)", justify="right")
-    for key, label in (("max_error_m", "max error (m)"), ("mse_m2", "MSE (m²)"), ("range_m", "range (m)")):
-        row = [label, f"{m[key]:.3f}"]
+    for label, key in _METRIC_ROWS:
+        row = [label, _metric_cell(m, key)]
         if truth is not None:
-            row.append(f"{truth['metrics'][key]:.3f}")
+            row.append(_metric_cell(truth["metrics"], key))
         if paper:
-            row.append(f"{paper[key]:.3f}")
+            row.append(_metric_cell(paper, key))
         table.add_row(*row)
     console.print(table)
     _estimate_line(truth, console)

@@ -34,6 +34,7 @@ from flowdrone_app.core.controllers import (
     FlightController,
     ResidualController,
     WindFeedforwardController,
+    WindModelObserverController,
 )
 from flowdrone_app.core.faults import Fault, faults_for
 from flowdrone_app.core.wind_prior import PRIOR_NAME
@@ -68,6 +69,8 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
         )
     if name == "disturbance-observer":
         return DisturbanceObserverController(build_px4(cfg), build_observer(cfg))
+    if name == PRIOR_NAME:
+        return WindModelObserverController(build_px4(cfg), build_prior(cfg))
     if name == "wind-unaware":
         policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name), expect_layout="wind-unaware")
         if policy.prior != "none":  # a residual flown without the prior it learned over is a wrong controller
@@ -77,22 +80,32 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
             )
         return ResidualController(name, build_px4(cfg), policy)
     if name == "wind-aware":
-        policy = ResidualPolicy.load(policy_dir or shipped_policy_dir(name))
-        if not policy.layout.wind_axes:
-            raise PolicyError(
-                f"{policy_dir or shipped_policy_dir(name)}: a wind-aware policy must observe the wind"
-            )
-        px4 = build_px4(cfg)
-        if policy.prior == PRIOR_NAME:  # over the model prior, whose observer flies when the wind is lost
-            return ResidualController(name, px4, policy, prior=build_prior(cfg))
-        fallback = None
-        unaware_dir = shipped_policy_dir("wind-unaware")
-        if (unaware_dir / "card.json").is_file():
-            fallback = ResidualController(
-                "wind-unaware", px4, ResidualPolicy.load(unaware_dir, "wind-unaware")
-            )
-        return ResidualController(name, px4, policy, fallback)
+        return _wind_aware(cfg, policy_dir)
     raise ValueError(f"unknown controller {name!r}; known: {', '.join((*CONTROLLERS, AUTOPILOT_HOLD))}")
+
+
+def _wind_aware(cfg: FlowdroneConfig, policy_dir: Path | None) -> FlightController:
+    """The wind-aware controller: its policy over the model prior its card names (or over PX4 alone, with
+    the shipped wind-unaware policy as its fallback when the wind is lost)."""
+    from flowdrone_app.models.policy import ResidualPolicy, shipped_policy_dir
+
+    where = policy_dir or shipped_policy_dir("wind-aware")
+    policy = ResidualPolicy.load(where)
+    if not policy.layout.wind_axes:
+        raise PolicyError(f"{where}: a wind-aware policy must observe the wind")
+    px4 = build_px4(cfg)
+    if policy.prior == PRIOR_NAME:  # over the model prior, whose observer flies when the wind is lost
+        return ResidualController("wind-aware", px4, policy, prior=build_prior(cfg))
+    if policy.layout.prior_inputs:
+        raise PolicyError(
+            f"{where}: layout {policy.layout.name!r} observes the model "
+            f"prior, but prior = {policy.prior!r}: a card that observes it must name it ({PRIOR_NAME})"
+        )
+    fallback = None
+    unaware_dir = shipped_policy_dir("wind-unaware")
+    if (unaware_dir / "card.json").is_file():
+        fallback = ResidualController("wind-unaware", px4, ResidualPolicy.load(unaware_dir, "wind-unaware"))
+    return ResidualController("wind-aware", px4, policy, fallback)
 
 
 def build_mission(name: str, cfg: FlowdroneConfig) -> HoverGustMission:

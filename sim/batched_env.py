@@ -66,6 +66,9 @@ class BatchedHoverEnv:
         self.norm_per_n = self.cfg.vehicle.thrust_n_to_norm(1.0)
         self.prior = build_batched_prior(self.cfg, n) if sc.prior != "none" else None
         self._last_thrust_n = np.full(n, self.px4._nominal_hover_thrust_n)
+        self._prior_acc = np.zeros((n, 3))  # the prior's acceleration of the last tick (observed by some)
+        if self.layout.prior_inputs and self.prior is None:
+            raise ValueError(f"layout {layout!r} observes the model prior: the scenario must fly one")
         self.k = np.zeros(n, dtype=int)
         self._tick_max = np.zeros((n, WINDOW_TICKS))  # per-tick max horizontal speed
         self._tick_mean = np.zeros((n, WINDOW_TICKS, 3))  # per-tick mean wind vector
@@ -96,6 +99,7 @@ class BatchedHoverEnv:
         self.sim.reset(mask, pos_enu_m=pos, quat_enu_flu=quat)
         self.px4.reset(mask)
         self._last_thrust_n[mask] = self.px4._nominal_hover_thrust_n
+        self._prior_acc[mask] = 0.0
         if self.prior is not None:
             self.prior.reset(mask)
         self.gusts.resample(mask, rng, self.ranges)
@@ -166,7 +170,8 @@ class BatchedHoverEnv:
         hist = self._hist[:, ::-5][:, :5] if self.layout.wind_axes else None  # newest first, 5 apart
         assert self._est is not None
         pos, vel, quat, rate = self._est
-        return build_observation(self.layout, pos - self.target, quat, vel, rate, hist)
+        prior = (self._prior_acc, self.px4.kappa - 1.0) if self.layout.prior_inputs else None
+        return build_observation(self.layout, pos - self.target, quat, vel, rate, hist, prior)
 
     def reset(self) -> np.ndarray:
         self._reset_envs(np.ones(self.n_envs, dtype=bool))
@@ -179,14 +184,10 @@ class BatchedHoverEnv:
         est_pos, est_vel, est_quat, _est_rate = self._est
         acc_ff = None
         if self.prior is not None:  # ResidualController with a prior: the wind filter's newest value
-            acc_ff, hover = self.prior.step(
-                est_quat,
-                est_vel,
-                self._hist[:, -1],
-                self._last_thrust_n,
-                self.px4.nominal_hover_thrust_norm,
+            acc_ff = self.prior.step(
+                est_quat, est_vel, self._hist[:, -1], self._last_thrust_n, self.px4.kappa
             )
-            self.px4.update_hover_thrust(hover)
+            self._prior_acc = acc_ff
         out = self.px4.step(
             est_pos,
             est_vel,
@@ -195,6 +196,7 @@ class BatchedHoverEnv:
             0.0,
             self.dt_s,
             acc_ff_enu_m_s2=acc_ff,
+            thrust_sent_n=self._last_thrust_n,
         )
         rate, thrust = compose(
             out.rate_sp_flu_rad_s, out.thrust_n, *scale_residual(a, self.residual), self.residual

@@ -46,6 +46,8 @@ class HoverGustEnv(gym.Env):
         super().__init__()
         self.cfg = cfg or load_config()
         self.layout = LAYOUTS[layout]
+        if self.layout.prior_inputs:
+            raise ValueError(f"layout {layout!r} observes the model prior, which this env does not fly")
         self.scenario = scenario or Scenario()
         self.residual = residual or self.scenario.residual_spec
         self.observation_space = gym.spaces.Box(-100.0, 100.0, (self.layout.size,), np.float32)
@@ -89,6 +91,7 @@ class HoverGustEnv(gym.Env):
         pos, euler = self.scenario.sample_initial(rng)
         self._sim.reset(pos_enu_m=pos, quat_enu_flu=quat_from_euler(*euler))
         self._px4.reset()
+        self._last_thrust_n: float | None = None  # the PX4 port's own, until a residual was sent
         self._filter = RollingWindFilter(100)
         self._history = WindHistory(5, 5)
         self._update_wind(0.0, 0.0)
@@ -102,10 +105,11 @@ class HoverGustEnv(gym.Env):
 
     def step(self, action: np.ndarray):
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-        out = self._px4.step(self._est, self._sp, self._dt)
+        out = self._px4.step(self._est, self._sp, self._dt, self._last_thrust_n)
         rate, thrust = compose(
             out.rate_sp_flu_rad_s, out.thrust_n, *scale_residual(a, self.residual), self.residual
         )
+        self._last_thrust_n = float(thrust)
         self._sim.set_command(OnboardCommand(*px4_rate_thrust(rate, float(thrust), self._norm_per_n)))
         t_prev = self._sim.t_s
         self._sim.step(self._steps_per_tick)

@@ -99,22 +99,26 @@ class Scenario:
 
 PAPER_X_ONLY = Scenario(random_direction=False)
 # the shipped wind-aware policy's (docs/TRAINING.md): a residual over the model prior, trained on wider
-# gusts, turbulence and airframes the controllers do not know, so that it is best outside the nominal too
+# gusts, turbulence and airframes the controllers do not know, so that it is best outside the nominal too;
+# the vehicle 35 % lighter to 35 % heavier than its model (issue 23's goals reach 30 % either way)
 ROBUST = Scenario(
     top_m_s=(2.0, 8.0),
     turbulence_m_s=(0.0, 1.0),
     drag_scale=(0.6, 1.4),
-    mass_scale=(0.75, 1.25),
-    thrust_scale=(0.85, 1.1),
+    mass_scale=(0.65, 1.35),
+    thrust_scale=(0.85, 1.15),
     prior="wind-model-observer",
     px4_rate_clip_rad_s=0.5,  # over the prior, PX4's rates carry the model's correction: clipped less
 )
 
 
 # the shipped wind-unaware policy's: the paper's residual over PX4 alone (its 0.1 rad/s clip, no prior),
-# on ROBUST's gusts, turbulence and airframes: trained on the nominal task only it flew away under a 20 %
-# heavier vehicle and 1 m/s turbulence once the controllers read EKF2's estimate (docs/TRAINING.md)
-ROBUST_UNAWARE = replace(ROBUST, prior="none", px4_rate_clip_rad_s=0.1)
+# on the gusts, turbulence and airframes ROBUST had when it was trained (mass x0.75-1.25, thrust
+# x0.85-1.1): trained on the nominal task only it flew away under a 20 % heavier vehicle and 1 m/s
+# turbulence once the controllers read EKF2's estimate (docs/TRAINING.md)
+ROBUST_UNAWARE = replace(
+    ROBUST, prior="none", px4_rate_clip_rad_s=0.1, mass_scale=(0.75, 1.25), thrust_scale=(0.85, 1.1)
+)
 
 
 def hover_reward(

@@ -845,6 +845,8 @@ def test_a_campaign_with_conditions_reports_each_and_their_summary(conditioned: 
     headings = [line for line in md.splitlines() if line.startswith("## ")]
     assert headings == [
         "## condition x controller: mean max error (std)",
+        "## condition x controller: mean gust-phase max error (std), from the gust's onset",
+        "## condition x controller: mean start-up max error (std), before the gust",
         "## condition nominal: gust toward 0 deg from +X (d000)",
         "## condition side-3: gust toward 90 deg from +X (d090)",
     ]

@@ -57,7 +57,7 @@ def _one_tick(wind: WindEstimate | None, *, volts=None, daq=None, in_charge="win
     state = VehicleState(3.0, np.array([0.1, 0.0, 1.05]), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3))
     sp = PositionSetpoint(np.array([0.0, 0.0, 1.0]))
     cmd = RateThrustCommand(np.zeros(3), 14.7)
-    px4 = Px4Output(np.zeros(3), 14.7, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]))
+    px4 = Px4Output(np.zeros(3), 14.7, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), 0.5)
     out = ControlOutput(cmd, px4, np.zeros(3), 0.0, in_charge, reason)
     return b.update(3.0, "calm", state, sp, out, cmd, wind, None, volts, None, 0.01, daq)
 

@@ -28,29 +28,28 @@ def _observer(**gains) -> DisturbanceObserver:
 
 
 def test_it_reads_a_constant_push_from_the_acceleration_it_causes():
-    """Level, thrust = weight, an external 1 N pushing +x on 2 kg: d -> (0.5, 0, 0) m/s^2, kappa stays 1."""
+    """Level, thrust = weight, an external 1 N pushing +x on 2 kg: d -> (0.5, 0, 0) m/s^2."""
     obs = _observer()
     v = np.zeros(3)
     for k in range(200):
         obs.update(_state(k * DT, v), 2.0 * GRAVITY_M_S2)
         v = v + DT * np.array([0.5, 0.0, 0.0])
     assert obs.estimate == pytest.approx([0.5, 0.0, 0.0], abs=1e-6)
-    assert obs.kappa == pytest.approx(1.0, abs=1e-9)
     assert obs.feedforward() == pytest.approx([-0.5, 0.0, 0.0], abs=1e-6)
 
 
-def test_a_lighter_vehicle_is_read_as_thrust_effectiveness_not_as_a_force():
-    """The same thrust lifts 1.6 kg instead of 2: kappa -> 1.25, the hover thrust PX4 should use drops by
-    as much, and a horizontal push is measured per true kilogram."""
-    obs = _observer()
-    v = np.zeros(3)
+def test_told_a_lighter_vehicle_it_measures_the_push_per_true_kilogram():
+    """The same thrust lifts 1.6 kg instead of 2: told kappa = 1.25 (what PX4's hover-thrust estimate
+    implies), the observer sees no vertical disturbance and a horizontal push per true kilogram; told the
+    nominal kappa, it reads the lift left over as a vertical force."""
     thrust = 1.6 * GRAVITY_M_S2  # what holds the true 1.6 kg up
-    for k in range(800):
-        obs.update(_state(k * DT, v), thrust)
-        v = v + DT * np.array([0.4, 0.0, 0.0])  # 0.64 N on 1.6 kg
-    assert obs.kappa == pytest.approx(1.25, rel=1e-6)
-    assert obs.hover_thrust_norm(0.5) == pytest.approx(0.4, rel=1e-6)
-    assert obs.estimate == pytest.approx([0.4, 0.0, 0.0], abs=1e-6)
+    for kappa, expected in ((1.25, [0.4, 0.0, 0.0]), (1.0, [0.4, 0.0, 0.2 * GRAVITY_M_S2])):
+        obs = _observer()
+        v = np.zeros(3)
+        for k in range(800):
+            obs.update(_state(k * DT, v), thrust, None, kappa)
+            v = v + DT * np.array([0.4, 0.0, 0.0])  # 0.64 N on 1.6 kg
+        assert obs.estimate == pytest.approx(expected, abs=1e-6), kappa
 
 
 def test_the_estimate_is_bounded_and_bad_input_restarts_it():
@@ -61,14 +60,16 @@ def test_the_estimate_is_bounded_and_bad_input_restarts_it():
         v = v + DT * np.array([50.0, 0.0, 0.0])  # no wind does this
     assert float(np.linalg.norm(obs.estimate)) == pytest.approx(3.0)
     obs.update(_state(3.0, [math.nan, 0.0, 0.0]), 2.0 * GRAVITY_M_S2)
-    assert obs.estimate.tolist() == [0.0, 0.0, 0.0] and obs.kappa == 1.0
+    assert obs.estimate.tolist() == [0.0, 0.0, 0.0]
     obs.update(_state(3.1, [0.0, 0.0, 0.0]), math.inf)
     assert np.isfinite(obs.estimate).all()
+    obs.update(_state(3.2, [0.0, 0.0, 0.0]), 2.0 * GRAVITY_M_S2, None, math.nan)  # a NaN kappa restarts it
+    assert obs.estimate.tolist() == [0.0, 0.0, 0.0]
 
 
 @pytest.mark.parametrize(
     "gains",
-    [{"cutoff_hz": 0.0}, {"cutoff_hz": math.nan}, {"max_accel_m_s2": -1.0}, {"kappa_range": (1.2, 2.0)}],
+    [{"cutoff_hz": 0.0}, {"cutoff_hz": math.nan}, {"max_accel_m_s2": -1.0}, {"max_accel_m_s2": 100.0}],
 )
 def test_gains_out_of_range_are_refused(gains):
     with pytest.raises(ValueError):
@@ -81,8 +82,8 @@ def test_observer_settings_are_checked_like_every_other_number():
     for bad in (
         "controller.observer.cutoff_hz=nan",
         "controller.observer.cutoff_hz=100",
-        "controller.observer.kappa_cutoff_hz=10",
-        "controller.observer.kappa_min=0",
+        "controller.observer.max_accel_m_s2=0",
+        "controller.observer.kappa_cutoff_hz=0.5",  # gone: PX4's hover-thrust estimator gives kappa
     ):
         with pytest.raises(ConfigError, match=r"controller\.observer"):
             load_config(overrides=[bad])
@@ -111,7 +112,7 @@ def test_hover_thrust_updates_without_a_bump(cfg):
     setpoint gives the same thrust under the new hover thrust."""
     from flowdrone_app.core.types import PositionSetpoint
 
-    b = build_px4(cfg)
+    b = build_px4(load_config(overrides=["controller.MPC_USE_HTE=false"]))
     sp = PositionSetpoint(np.array([0.5, 0.0, 1.2]))
     for k in range(5):
         out = b.step(_state(k * DT, [0.1, 0.0, 0.3 - 0.05 * k]), sp, DT)
@@ -122,8 +123,11 @@ def test_hover_thrust_updates_without_a_bump(cfg):
     absorbed = (acc[0], acc[1], acc[2] + b.vel_int[2] - int_before)  # the same setpoint, integrator moved
     assert b.thrust_vector(absorbed) == pytest.approx(thrust_before, rel=1e-12)
     assert b.hover_thrust_norm == pytest.approx(0.8 * b.nominal_hover_thrust_norm)
-    b.update_hover_thrust(math.nan)  # ignored, as are values PX4 could not hover with
-    b.update_hover_thrust(1.5)
+    b.update_hover_thrust(math.nan)  # ignored
     assert b.hover_thrust_norm == pytest.approx(0.8 * b.nominal_hover_thrust_norm)
+    # PositionControl::setHoverThrust bounds it to [HOVER_THRUST_MIN, HOVER_THRUST_MAX] = [0.05, 0.9]
+    for asked, flown in ((1.5, 0.9), (0.95, 0.9), (0.01, 0.05), (-1.0, 0.05)):
+        b.update_hover_thrust(asked)
+        assert b.hover_thrust_norm == pytest.approx(flown), asked
     b.reset()
     assert b.hover_thrust_norm == b.nominal_hover_thrust_norm

@@ -757,7 +757,7 @@ def test_the_link_counters_reach_the_sensing_summary_the_sidecar_the_snapshot_an
         mission="hover-gust", controller="baseline", backend="mavsdk", duration_s=30.0, rate_hz=40.0
     )
     cmd = RateThrustCommand(np.zeros(3), 14.7)
-    px4 = Px4Output(np.zeros(3), 14.7, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]))
+    px4 = Px4Output(np.zeros(3), 14.7, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), 0.5)
     out = ControlOutput(cmd, px4, np.zeros(3), 0.0, "baseline", "")
     sp = PositionSetpoint(np.array([0.0, 0.0, 1.0]))
     snap = b.update(3.0, "calm", _hover_state(), sp, out, cmd, None, None, None, None, 0.01, pipe.stats)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from conftest import fly_closed_loop
 
+from flowdrone_app.config import load_config
 from flowdrone_app.config.builders import build_px4
 from flowdrone_app.core.frames import quat_from_euler, tilt_rad
 from flowdrone_app.core.px4_control import attitude_rate_setpoint, body_z_to_quat, limit_tilt
@@ -74,7 +75,9 @@ def test_attitude_control_is_tilt_first_and_zero_at_setpoint():
 
 
 def test_vertical_integrator_does_not_wind_up_when_thrust_saturates(cfg):
-    ctl = build_px4(cfg)
+    # the integrator alone: PX4's hover-thrust estimator would read this impossible state (full thrust,
+    # no acceleration) as a heavier vehicle and move the integrator through updateHoverThrust
+    ctl = build_px4(load_config(overrides=["controller.MPC_USE_HTE=false"]))
     far_below = _state(pos=(0.0, 0.0, -100.0))
     for _ in range(400):
         out = ctl.step(far_below, SP, 0.025)

@@ -140,7 +140,7 @@ def test_builder_fields_from_real_types():
     )
     sp = PositionSetpoint(np.array([1.0, 2.0, 1.0]))
     cmd = RateThrustCommand(np.array([0.1, 0.2, 0.3]), 12.0)
-    px4 = Px4Output(np.zeros(3), 12.0, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]))
+    px4 = Px4Output(np.zeros(3), 12.0, np.zeros(3), np.zeros(3), np.array([1.0, 0, 0, 0]), 0.5)
     out = ControlOutput(cmd, px4, np.zeros(3), 0.0, "baseline", "policy error: boom")
     wind = WindEstimate(
         1.0, np.array([0.0, 3.0, 0.0]), np.zeros(3), True, "sensor", "", np.array([-3.0, 0.0, 0.0])

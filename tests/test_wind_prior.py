@@ -41,15 +41,13 @@ def test_the_batched_prior_is_the_prior_vehicle_by_vehicle(cfg):
     quat, vel, wind, thrust = _trajectory(rng, n, ticks)
     batched = build_batched_prior(cfg, n)
     scalars = [build_prior(cfg) for _ in range(n)]
-    nominal = cfg.vehicle.hover_thrust
+    kappa = 1.0 + 0.2 * np.sin(np.arange(ticks)[:, None] / 30.0 + np.arange(n))  # PX4's, moving
     for k in range(ticks):
-        acc_b, hover_b = batched.step(quat[k], vel[k], wind[k], thrust[k], nominal)
+        acc_b = batched.step(quat[k], vel[k], wind[k], thrust[k], kappa[k])
         for i, prior in enumerate(scalars):
             st = VehicleState(k * DT, np.zeros(3), vel[k, i], quat[k, i], np.zeros(3))
-            out = prior.step(st, wind[k, i], float(thrust[k, i]), nominal)
-            assert acc_b[i] == pytest.approx(out.acc_ff_enu_m_s2, abs=1e-9), (k, i)
-            assert hover_b[i] == pytest.approx(out.hover_thrust_norm, abs=1e-12)
-    assert np.abs(batched.observer.kappa - 1.0).max() > 1e-3  # the trajectory moved kappa: tested, not idle
+            acc = prior.step(st, wind[k, i], float(thrust[k, i]), float(kappa[k, i]))
+            assert acc_b[i] == pytest.approx(acc, abs=1e-9), (k, i)
 
 
 def test_the_batched_hover_thrust_update_is_the_scalar_one(cfg):
@@ -62,6 +60,8 @@ def test_the_batched_hover_thrust_update_is_the_scalar_one(cfg):
         hover = cfg.vehicle.hover_thrust * (1.0 + 0.1 * np.sin(k / 5.0 + np.arange(n)))
         if k % 7 == 3:
             hover[1] = np.nan  # ignored, as by the scalar port
+        if k % 9 == 4:
+            hover[2] = 0.97  # bounded to 0.9, as by the scalar port (setHoverThrust)
         batched.update_hover_thrust(hover)
         out_b = batched.step(pos[k], vel[k], quat[k], SP.pos_enu_m, 0.0, DT)
         for i, px4 in enumerate(scalars):
@@ -70,6 +70,7 @@ def test_the_batched_hover_thrust_update_is_the_scalar_one(cfg):
             out = px4.step(st, SP, DT)
             assert out_b.thrust_n[i] == pytest.approx(out.thrust_n, rel=1e-12)
             assert out_b.rate_sp_flu_rad_s[i] == pytest.approx(out.rate_sp_flu_rad_s, abs=1e-10)
+            assert batched.hover_thrust_n[i] == pytest.approx(px4.hover_thrust_n, rel=1e-12)
 
 
 class _Policy:
@@ -107,8 +108,8 @@ def test_over_its_prior_the_residual_falls_back_to_the_observer_and_never_to_not
     out = err.step(_state(), SP, _wind(), DT)
     assert out.in_charge == "wind-model-observer" and "policy error" in out.fallback_reason
     ctl.px4.update_hover_thrust(0.9 * ctl.px4.nominal_hover_thrust_norm)
-    ctl.hand_back("FDE_TILT")
-    assert ctl.px4.hover_thrust_norm == pytest.approx(ctl.px4.nominal_hover_thrust_norm)
+    ctl.hand_back("FDE_TILT")  # PX4's hover-thrust estimate is the baseline's own: it stays
+    assert ctl.px4.hover_thrust_norm == pytest.approx(0.9 * ctl.px4.nominal_hover_thrust_norm)
     back = ctl.step(_state(1.05), SP, _wind(), DT)
     assert back.in_charge == "baseline" and back.px4.acc_sp_enu_m_s2[0] > -1.0  # no feedforward any more
 
@@ -148,3 +149,70 @@ def test_a_residual_is_never_flown_without_the_prior_it_learned_over(tmp_path, c
         build_controller("wind-unaware", cfg, tmp_path / "u")
     ctl = build_controller("wind-aware", cfg)  # the shipped one names its prior and gets it
     assert isinstance(ctl, ResidualController) and ctl.prior is not None
+
+
+def test_the_prior_alone_is_a_controller_with_the_wind_aware_fallbacks_but_no_policy(cfg):
+    """``wind-model-observer``: the wind-aware's prior flown alone. Its feedforward cancels the measured
+    wind's drag (upwind acceleration), the observer alone flies a tick whose wind is lost, the baseline
+    flies after the envelope was left, and a refused PX4 input gives the baseline's safe command."""
+    from flowdrone_app.core.controllers import CONTROLLERS, WindModelObserverController
+    from flowdrone_app.flight_setup import build_controller
+
+    assert "wind-model-observer" in CONTROLLERS
+    ctl = build_controller("wind-model-observer", cfg)
+    assert isinstance(ctl, WindModelObserverController)
+    ok = ctl.step(_state(), SP, _wind(), DT)
+    assert ok.in_charge == "wind-model-observer" and not ok.fallback_reason
+    assert ok.px4.acc_sp_enu_m_s2[0] < -1.0 and ok.residual_thrust_n == 0.0
+    lost = ctl.step(_state(1.025), SP, _wind(valid=False), DT)
+    assert lost.in_charge == "disturbance-observer" and "observer only" in lost.fallback_reason
+    assert lost.px4.acc_sp_enu_m_s2[0] > -1.0  # no feedforward of a wind it does not have
+    ctl.hand_back("FDE_POS_ERR")
+    back = ctl.step(_state(1.05), SP, _wind(), DT)
+    assert back.in_charge == "baseline" and "FDE_POS_ERR" in back.fallback_reason
+    assert back.px4.acc_sp_enu_m_s2[0] > -1.0
+    ctl.reset()
+    bad = VehicleState(1.1, np.array([np.nan, 0.0, 1.0]), np.zeros(3), quat_from_euler(0, 0, 0), np.zeros(3))
+    refused = ctl.step(bad, SP, _wind(), DT)
+    assert refused.in_charge == "baseline" and "PX4 refused" in refused.fallback_reason
+
+
+def test_a_policy_that_observes_the_prior_sees_what_the_training_env_shows_it(cfg):
+    """``wind-aware-prior``: the observation's prior part is the prior's acceleration of the previous
+    tick and PX4's kappa - 1, in flight (ResidualController) as in the training env (BatchedHoverEnv)."""
+    from flowdrone_app.core.observation import LAYOUTS as L
+    from sim.batched_env import BatchedHoverEnv
+    from sim.scenario import ROBUST
+
+    layout = L["wind-aware-prior"]
+    assert layout.prior_inputs and layout.size == L["wind-aware"].size + 4
+
+    class Recorder:
+        def __init__(self):
+            self.layout, self.residual, self.seen = layout, ResidualSpec(), []
+
+        def act(self, obs):
+            self.seen.append(obs)
+            return np.zeros(4)
+
+    pol = Recorder()
+    ctl = ResidualController("wind-aware", build_px4(cfg), pol, prior=build_prior(cfg))
+    accs = []
+    for k in range(3):
+        ctl.step(_state(1.0 + k * DT), SP, _wind(), DT)
+        accs.append(ctl._last_prior_acc.copy())
+    tail = layout.scales[-4:]
+    assert np.allclose(pol.seen[0][-4:], 0.0)  # the first tick: no prior output yet, kappa 1
+    assert np.allclose(pol.seen[2][-4:-1] * tail[:3], accs[1], atol=1e-5)  # the previous tick's
+    assert pol.seen[2][-1] * tail[3] == pytest.approx(ctl.px4.kappa - 1.0, abs=1e-6)
+    env = BatchedHoverEnv("wind-aware-prior", 3, seed=1, scenario=ROBUST, cfg=cfg)
+    obs = env.reset()
+    assert np.allclose(obs[:, -4:], 0.0)
+    for _ in range(3):
+        acc = env._prior_acc.copy()
+        obs, *_ = env.step(np.zeros((3, 4)))
+        assert not np.allclose(env._prior_acc, acc)
+        assert np.allclose(obs[:, -4:-1] * tail[:3], env._prior_acc, atol=1e-5)
+        assert np.allclose(obs[:, -1] * tail[3], env.px4.kappa - 1.0, atol=1e-6)
+    with pytest.raises(ValueError, match="prior"):
+        BatchedHoverEnv("wind-aware-prior", 2, seed=1, cfg=cfg)  # a scenario with no prior to observe

@@ -56,13 +56,12 @@ def add_campaign_parsers(subparsers: Any) -> None:
 def _rich_tables(stats: list[Any], report: Any = None) -> list[Table]:
     """Table I per condition and direction; first the conditions' summary of ``report`` when it has
     conditions."""
-    from flowdrone_app.campaign.tables import CONDITION_NOTE, TABLE_NOTE, condition_table, tables_by_direction
+    from flowdrone_app.campaign.tables import TABLE_NOTE, summary_tables, tables_by_direction
 
     out = []
     tables = [(t, TABLE_NOTE) for t in tables_by_direction(stats)]
-    summary = condition_table(report.condition_stats, report.conditions) if report is not None else None
-    if summary is not None:
-        tables.insert(0, (summary, CONDITION_NOTE))
+    if report is not None:
+        tables = summary_tables(report.condition_stats, report.conditions) + tables
     for (heading, header, rows), note in tables:
         table = Table(title=heading, caption=note)
         for i, h in enumerate(header):

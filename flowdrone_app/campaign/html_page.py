@@ -17,13 +17,7 @@ from typing import Any
 
 from flowdrone_app.campaign.results import FlightData
 from flowdrone_app.campaign.summary import Report
-from flowdrone_app.campaign.tables import (
-    CONDITION_NOTE,
-    CONDITION_TABLE_TITLE,
-    TABLE_NOTE,
-    condition_table,
-    tables_by_direction,
-)
+from flowdrone_app.campaign.tables import TABLE_NOTE, summary_tables, tables_by_direction
 
 _CSS = """
 body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
@@ -96,10 +90,9 @@ def write_html(report: Report, figures: dict[str, Path], path: Path) -> Path:
         "<p class='small'>Rebuilt from the flight logs in "
         f"<code>{html.escape(str(report.out_dir))}</code>.</p>",
     ]
-    summary = condition_table(report.condition_stats, report.conditions)
-    if summary is not None:
-        parts.append(f"<h2>{html.escape(CONDITION_TABLE_TITLE)}</h2>")
-        parts.append(f"<p class='small'>{html.escape(CONDITION_NOTE)}</p>")
+    for summary, note in summary_tables(report.condition_stats, report.conditions):
+        parts.append(f"<h2>{html.escape(summary.heading)}</h2>")
+        parts.append(f"<p class='small'>{html.escape(note)}</p>")
         parts.append(_html_table(summary.header, summary.rows))
     parts += ["<h2>Table I</h2>", f"<p class='small'>{html.escape(TABLE_NOTE)}</p>"]
     for table in tables_by_direction(report.stats):

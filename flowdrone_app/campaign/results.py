@@ -25,7 +25,7 @@ from flowdrone_app.campaign.spec import condition_of_id, direction_label
 from flowdrone_app.core.metrics import AxisMetrics, axis_metrics
 from flowdrone_app.runtime.flight_log import read_log
 
-METRICS = ("max_error_m", "mse_m2", "range_m")
+METRICS = ("max_error_m", "gust_max_error_m", "startup_max_error_m", "mse_m2", "range_m")
 ONSET_WINDOW_S = 0.75  # the paper shifted trajectories within +-0.75 s to align the gust onset
 METRIC_TOLERANCE = 1e-4  # CSV positions carry 7 significant digits; the sidecar's come from full precision
 
@@ -173,7 +173,8 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
     positions = "log"
     if true_pos is not None:  # judged on the truth (the paper's motion capture), as the flight was
         pos, positions = true_pos, "truth"
-    metrics = axis_metrics(pos, setpoint, axis)
+    gust_rows = np.flatnonzero(phase > 0)  # the log's phase column: the gust phase from calm_time_s on
+    metrics = axis_metrics(pos, setpoint, axis, int(gust_rows[0]) if len(gust_rows) else len(pos))
     ident = _identity(flight_dir, meta)
     problems = []
     result = meta.get("result") or {}
@@ -184,7 +185,11 @@ def _read_flight(out_dir: Path, flight_dir: Path, log: logs.FoundLog) -> tuple[F
     side = (
         (result.get("truth") or {}).get("metrics") if positions == "truth" else result.get("metrics")
     ) or {}
-    differs = [m for m in METRICS if m in side and abs(side[m] - getattr(metrics, m)) > METRIC_TOLERANCE]
+    differs = [
+        m
+        for m in METRICS
+        if isinstance(side.get(m), (int, float)) and abs(side[m] - getattr(metrics, m)) > METRIC_TOLERANCE
+    ]
     if differs:
         problems.append(Problem(rel, f"metrics recomputed from the CSV differ from the sidecar's: {differs}"))
     flight = FlightData(

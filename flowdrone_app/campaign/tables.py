@@ -16,13 +16,29 @@ from typing import Any, NamedTuple
 from flowdrone_app.campaign.results import METRICS
 from flowdrone_app.campaign.statistics import PAPER_TABLE_I, ConditionStats, GroupStats, is_baseline
 
-METRIC_LABELS = {"max_error_m": "max error (m)", "mse_m2": "MSE (m²)", "range_m": "range (m)"}
+METRIC_LABELS = {
+    "max_error_m": "max error (m)",
+    "gust_max_error_m": "gust-phase max error (m)",
+    "startup_max_error_m": "start-up max error (m)",
+    "mse_m2": "MSE (m²)",
+    "range_m": "range (m)",
+}
 TABLE_NOTE = (
     "Mean (sample std) over each group's flights of the paper's metrics along the gust axis, recomputed "
     "from the positions in each flight log; bold: the best simulated value of the row. 'paper, hardware': "
-    "the paper's Table I (10 hardware flights per controller)."
+    "the paper's Table I (10 hardware flights per controller). The max error is the paper's, over the whole "
+    "flight; split at the gust's onset (mission time calm_time_s): the gust-phase max error, from the onset "
+    "on, and the start-up max error before it (settling from the random start offset, in calm air)."
 )
 CONDITION_TABLE_TITLE = "condition x controller: mean max error (std)"
+SPLIT_TABLE_TITLES = {
+    "gust_max_error_m": "condition x controller: mean gust-phase max error (std), from the gust's onset",
+    "startup_max_error_m": "condition x controller: mean start-up max error (std), before the gust",
+}
+SPLIT_NOTE = (
+    "The max error split at the gust's onset (mission time calm_time_s), mean (sample std) along the gust "
+    "axis (m) over each group's flights under each condition; bold: the lowest of the row."
+)
 CONDITION_NOTE = (
     "Mean (sample std) of the max error along the gust axis (m) over each group's flights under each "
     "condition (all its directions); bold: the lowest of the row. 'vs baseline': the change of the mean "
@@ -58,8 +74,8 @@ def stats_row(s: GroupStats, condition: bool | None = None) -> dict[str, Any]:
         row[f"{m}_std"] = round(s.std[m], 6)
     paper = s.paper
     for m in METRICS:
-        row[f"paper_{m}_mean"] = paper[m].mean if paper else ""
-        row[f"paper_{m}_std"] = paper[m].std if paper else ""
+        row[f"paper_{m}_mean"] = paper[m].mean if paper and m in paper else ""
+        row[f"paper_{m}_std"] = paper[m].std if paper and m in paper else ""
     return row
 
 
@@ -101,7 +117,7 @@ def _table_cells(stats: Sequence[GroupStats]) -> tuple[list[str], list[list[str]
             cell = f"{s.mean[m]:.3f} ({s.std[m]:.3f})"
             row.append(f"**{cell}**" if len(stats) > 1 and s.mean[m] == best else cell)
             if s.paper:
-                row.append(f"{s.paper[m].mean:.3f} ({s.paper[m].std:.3f})")
+                row.append(f"{s.paper[m].mean:.3f} ({s.paper[m].std:.3f})" if m in s.paper else "")
         rows.append(row)
     if any(s.group == "baseline" for s in stats):
         paper_base = PAPER_TABLE_I["baseline"]["max_error_m"].mean
@@ -128,30 +144,48 @@ def _pct(value: float | None) -> str:
     return "" if value is None else f"{value:+.0f} %"
 
 
-def condition_table(
+def summary_tables(
     cstats: Sequence[ConditionStats], conditions: Mapping[str, Sequence[str]] | None = None
+) -> list[tuple[DirectionTable, str]]:
+    """The conditions' summaries with their notes: the max error (against the baseline), then the
+    gust-phase and the start-up max errors. Empty for a campaign without conditions."""
+    first = condition_table(cstats, conditions)
+    if first is None:
+        return []
+    out = [(first, CONDITION_NOTE)]
+    for metric in SPLIT_TABLE_TITLES:
+        table = condition_table(cstats, conditions, metric)
+        if table is not None:
+            out.append((table, SPLIT_NOTE))
+    return out
+
+
+def condition_table(
+    cstats: Sequence[ConditionStats],
+    conditions: Mapping[str, Sequence[str]] | None = None,
+    metric: str = "max_error_m",
 ) -> DirectionTable | None:
-    """The summary: one row per condition, each group's mean (std) max error (the lowest in bold), then
-    each other group's change against the baseline. ``conditions``: the overrides of each, to show them.
-    None for a campaign without conditions."""
+    """The summary: one row per condition, each group's mean (std) ``metric`` (the lowest in bold), then,
+    for the max error, each other group's change against the baseline. ``conditions``: the overrides of
+    each, to show them. None for a campaign without conditions."""
     if not cstats:
         return None
     groups = list(dict.fromkeys(c.group for c in cstats))
-    has_base = any(is_baseline(c.group, c.controller) for c in cstats)
+    has_base = any(is_baseline(c.group, c.controller) for c in cstats) and metric == "max_error_m"
     compared = [g for g in groups if g != "baseline"] if has_base else []
     header = ["condition", "overrides", *groups, *(f"{g} vs baseline" for g in compared)]
     rows = []
     for condition in dict.fromkeys(c.condition for c in cstats):
         cells = {c.group: c for c in cstats if c.condition == condition}
-        best = min(c.mean("max_error_m") for c in cells.values())
+        best = min(c.mean(metric) for c in cells.values())
         row = [condition, "; ".join((conditions or {}).get(condition, [])) or "(none)"]
         for g in groups:
             c = cells.get(g)
             if c is None:
                 row.append("")
                 continue
-            text = f"{c.mean('max_error_m'):.3f} ({c.std('max_error_m'):.3f})"
-            row.append(f"**{text}**" if len(cells) > 1 and c.mean("max_error_m") == best else text)
+            text = f"{c.mean(metric):.3f} ({c.std(metric):.3f})"
+            row.append(f"**{text}**" if len(cells) > 1 and c.mean(metric) == best else text)
         for g in compared:
             c = cells.get(g)
             if c is None or c.vs_baseline_pct is None:
@@ -160,7 +194,7 @@ def condition_table(
             worse = f" ({c.divergences}/{c.paired} worse)" if c.divergences is not None and c.paired else ""
             row.append(_pct(c.vs_baseline_pct) + worse)
         rows.append(row)
-    return DirectionTable(CONDITION_TABLE_TITLE, header, rows)
+    return DirectionTable(SPLIT_TABLE_TITLES.get(metric, CONDITION_TABLE_TITLE), header, rows)
 
 
 def condition_rows(
@@ -218,9 +252,8 @@ def table_markdown(
             "motion-capture system would give them), not on the autopilot's estimate the controller saw; "
             "each flight's sidecar has both.\n\n"
         )
-    summary = condition_table(cstats, conditions)
-    if summary is not None:
-        parts.append(CONDITION_NOTE + "\n")
+    for summary, note in summary_tables(cstats, conditions):
+        parts.append(note + "\n")
         parts.extend(_markdown_table(summary))
         parts.append("\n")
     parts.append(TABLE_NOTE + "\n")

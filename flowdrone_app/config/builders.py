@@ -15,11 +15,18 @@ from flowdrone_app.config.models import GRAVITY_M_S2, FlowdroneConfig
 from flowdrone_app.core.disturbance_observer import DisturbanceObserver, ObserverGains
 from flowdrone_app.core.aero import DragModel
 from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
+from flowdrone_app.core.hover_thrust_estimator import HteParams
 from flowdrone_app.core.wind_prior import WindModelPrior
 from flowdrone_app.core.wind_prior_batched import BatchedDisturbanceObserver, BatchedWindModelPrior
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
 from flowdrone_app.core.px4_control_batched import BatchedPx4Controller
 from flowdrone_app.core.safety import CommandLimits
+
+
+def hte_params(cfg: FlowdroneConfig) -> HteParams | None:
+    """PX4's hover-thrust estimator's parameters, None where MPC_USE_HTE is off."""
+    c = cfg.controller
+    return HteParams.from_params(c.model_dump()) if c.MPC_USE_HTE else None
 
 
 def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
@@ -28,13 +35,14 @@ def build_px4(cfg: FlowdroneConfig) -> Px4Controller:
         cfg.vehicle.mass_kg,
         cfg.vehicle.hover_thrust,
         cfg.controller.profile,
+        hte_params(cfg),
     )
 
 
 def observer_gains(cfg: FlowdroneConfig) -> ObserverGains:
     """``controller.observer``'s tuning, for the observer and its batched twin alike."""
     o = cfg.controller.observer
-    return ObserverGains(o.cutoff_hz, o.max_accel_m_s2, o.kappa_cutoff_hz, (o.kappa_min, o.kappa_max))
+    return ObserverGains(o.cutoff_hz, o.max_accel_m_s2)
 
 
 def build_observer(cfg: FlowdroneConfig) -> DisturbanceObserver:
@@ -98,4 +106,5 @@ def build_batched_px4(cfg: FlowdroneConfig, n: int) -> BatchedPx4Controller:
         cfg.vehicle.mass_kg,
         cfg.vehicle.hover_thrust,
         cfg.controller.profile,
+        hte_params(cfg),
     )

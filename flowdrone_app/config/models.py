@@ -136,19 +136,8 @@ class ObserverConfig(_Strict):
     max_accel_m_s2: Annotated[float, In(0.0, 30.0, open_lo=True)] = Field(
         8.0, description="bound of the estimate: beyond any wind the vehicle can hover in"
     )
-    kappa_cutoff_hz: Annotated[float, In(0.01, 20.0)] = Field(
-        0.5, description="low-pass of the thrust effectiveness (true / commanded acceleration)"
-    )
-    kappa_min: Annotated[float, In(0.1, 1.0, open_hi=True)] = 0.5
-    kappa_max: Annotated[float, In(1.0, 10.0, open_lo=True)] = 2.0
-
-    @model_validator(mode="after")
-    def _check(self) -> ObserverConfig:
-        if self.kappa_cutoff_hz > self.cutoff_hz:
-            raise ValueError(
-                f"kappa_cutoff_hz ({self.kappa_cutoff_hz}) must not exceed cutoff_hz ({self.cutoff_hz})"
-            )
-        return self
+    # The thrust effectiveness (mass or thrust off nominal) is PX4's hover-thrust estimate's
+    # (controller.MPC_USE_HTE), not the observer's own.
 
 
 class ControllerConfig(_Strict):
@@ -185,6 +174,17 @@ class ControllerConfig(_Strict):
     MC_ROLLRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(220.0, description="deg/s")
     MC_PITCHRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(220.0, description="deg/s")
     MC_YAWRATE_MAX: Annotated[float, In(0.0, 1800.0, open_lo=True)] = Field(200.0, description="deg/s")
+    MPC_USE_HTE: bool = Field(
+        True,
+        description="PX4's hover-thrust estimator sets the hover thrust in flight (PX4's default); false: "
+        "MPC_THR_HOVER throughout",
+    )
+    HTE_HT_NOISE: Annotated[float, In(0.0001, 1.0)] = Field(0.0036, description="normalized thrust/s")
+    HTE_ACC_GATE: Annotated[float, In(1.0, 10.0)] = Field(3.0, description="innovation gate, SD")
+    HTE_HT_ERR_INIT: Annotated[float, In(0.0, 1.0)] = Field(0.1, description="initial uncertainty")
+    HTE_VXY_THR: Annotated[float, In(1.0, 20.0)] = Field(10.0, description="m/s")
+    HTE_VZ_THR: Annotated[float, In(1.0, 10.0)] = Field(2.0, description="m/s")
+    HTE_THR_RANGE: Annotated[float, In(0.01, 0.4)] = Field(0.2, description="normalized thrust")
     observer: ObserverConfig = Field(default_factory=ObserverConfig)
 
     @model_validator(mode="after")

@@ -2,7 +2,10 @@
 
 ``BaselineController`` is PX4 alone (the paper's "baseline"); ``ResidualController`` adds a learned
 residual (``wind-aware``, ``wind-unaware``); ``WindFeedforwardController`` feeds the measured wind's
-expected drag forward. All share one interface, so the runtime never knows which one flies.
+expected drag forward; ``DisturbanceObserverController`` cancels the observed external force;
+``WindModelObserverController`` flies the wind-aware controller's model prior alone (the feedforward and
+the observer on what it misses, no policy). All share one interface, so the runtime never knows which one
+flies, and all fly PX4's port with its hover-thrust estimator (MPC_USE_HTE).
 """
 
 from __future__ import annotations
@@ -25,7 +28,14 @@ from flowdrone_app.core.slot_init import slot_init
 
 
 # every controller a flight can fly, by the name ``flowdrone fly --controller`` and campaign files take
-CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward", "disturbance-observer")
+CONTROLLERS = (
+    "baseline",
+    "wind-unaware",
+    "wind-aware",
+    "wind-feedforward",
+    "disturbance-observer",
+    PRIOR_NAME,  # "wind-model-observer": the wind-aware's prior alone, the reference its policy must beat
+)
 # the reference no FlowDrone controller flies: the autopilot's own position controller holds the hover
 # point (PX4's Hold, no offboard); only over MAVLink (a real PX4, PX4 SITL)
 AUTOPILOT_HOLD = "px4-hold"
@@ -131,7 +141,15 @@ class Policy(Protocol):
     def act(self, obs: np.ndarray) -> np.ndarray: ...
 
 
-def policy_observation(policy: Policy, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate):
+def policy_observation(
+    policy: Policy,
+    state: VehicleState,
+    setpoint: PositionSetpoint,
+    wind: WindEstimate,
+    prior: tuple[np.ndarray, float] | None = None,
+):
+    """The policy's observation; ``prior``: (the prior's acceleration of the previous tick, PX4's kappa
+    - 1), for a layout that observes the prior (``wind-aware-prior``)."""
     kin = state.kinematics
     return assemble_observation(
         policy.layout,
@@ -140,6 +158,7 @@ def policy_observation(policy: Policy, state: VehicleState, setpoint: PositionSe
         state.vel_enu_m_s,
         kin.rate_enu_rad_s,
         wind.history_enu_m_s,
+        None if prior is None else (prior[0], np.asarray(prior[1])),
     )
 
 
@@ -179,14 +198,13 @@ class ResidualController:
         self.handed_back = ""
         self._saturated_ticks = 0
         self._last_thrust_n = self.px4.hover_thrust_n
+        self._last_prior_acc = np.zeros(3)  # what the prior added on the previous tick (its observation)
         if self.prior is not None:
             self.prior.reset()
 
     def hand_back(self, reason: str) -> None:
-        if not self.handed_back:
+        if not self.handed_back:  # PX4's hover-thrust estimate stays: it is the baseline's own
             self.handed_back = f"flight envelope left ({reason}): baseline in charge"
-            if self.prior is not None:  # the baseline flies by its own hover thrust
-                self.px4.update_hover_thrust(self.px4.nominal_hover_thrust_norm)
 
     def _baseline(self, out: Px4Output, reason: str) -> ControlOutput:
         return px4_only(out, "baseline", reason)
@@ -233,12 +251,13 @@ class ResidualController:
         if not unusable and self.policy.layout.wind_axes and wind.history_enu_m_s is None:
             unusable = "wind estimate invalid (no history)"
         prior = self.prior if not self.handed_back else None
+        prior_obs = (self._last_prior_acc, self.px4.kappa - 1.0)  # as of the previous tick, as in training
         if prior is not None:  # every tick, so that the observer follows whoever flies
             wind_used = None if unusable else wind.wind_enu_m_s
-            p = prior.step(state, wind_used, self._last_thrust_n, self.px4.nominal_hover_thrust_norm)
-            self.px4.update_hover_thrust(p.hover_thrust_norm)
-            setpoint = replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + p.acc_ff_enu_m_s2)
-        out = self.px4.step(state, setpoint, dt_s)
+            acc = prior.step(state, wind_used, self._last_thrust_n, self.px4.kappa)
+            self._last_prior_acc = acc
+            setpoint = replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + acc)
+        out = self.px4.step(state, setpoint, dt_s, self._last_thrust_n)
         if not out.valid:  # its NaN command becomes level hover thrust in the safety limits
             return self._baseline(out, f"PX4 refused the input: {out.reason}")
         if self.handed_back:
@@ -252,9 +271,10 @@ class ResidualController:
                 return self._baseline(out, reason)
             policy, name = self.fallback.policy, self.fallback.name
         try:
-            return self._with_residual(
-                policy, name, policy_observation(policy, state, setpoint, wind), out, reason
+            obs = policy_observation(
+                policy, state, setpoint, wind, prior_obs if policy.layout.prior_inputs else None
             )
+            return self._with_residual(policy, name, obs, out, reason)
         except Exception as exc:  # a policy that errs must never take the vehicle down
             why = f"policy error: {type(exc).__name__}: {exc}"
             return self._baseline(out, why) if prior is None else self._prior_only(out, PRIOR_NAME, why)
@@ -341,20 +361,66 @@ class DisturbanceObserverController:
     def hand_back(self, reason: str) -> None:
         if not self.handed_back:
             self.handed_back = f"flight envelope left ({reason}): baseline in charge, no observer"
-            self.px4.update_hover_thrust(self.px4.nominal_hover_thrust_norm)  # the baseline's own
 
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
     ) -> ControlOutput:
-        self.observer.update(state, self._last_thrust_n)
+        self.observer.update(state, self._last_thrust_n, None, self.px4.kappa)
         reason = self.handed_back
-        if not reason:
-            self.px4.update_hover_thrust(self.observer.hover_thrust_norm(self.px4.nominal_hover_thrust_norm))
         acc = self.observer.feedforward()
         sp = setpoint if reason else replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + acc)
-        out = self.px4.step(state, sp, dt_s)
+        out = self.px4.step(state, sp, dt_s, self._last_thrust_n)
         if not out.valid:
             reason = f"PX4 refused the input: {out.reason}"
         else:
             self._last_thrust_n = out.thrust_n
         return px4_only(out, self.name if not reason else "baseline", reason)
+
+
+class WindModelObserverController:
+    """The wind-aware controller's model prior flown alone (``core.wind_prior``): PX4 with the measured
+    wind's drag fed forward and the disturbance observer on what that model misses, no policy. The
+    reference a wind-aware policy must beat for its learning to pay.
+
+    Its fallbacks are the wind-aware controller's without the policy: an unusable wind estimate leaves the
+    observer alone for the tick (``disturbance-observer`` in charge, the whole disturbance observed); after
+    :meth:`hand_back` (the flight envelope was left) the PX4 baseline flies the rest of the flight, the
+    prior still observing so that nothing jumps; PX4 refusing its input gives the baseline's safe command.
+    """
+
+    name = PRIOR_NAME
+
+    def __init__(self, px4: Px4Controller, prior: WindModelPrior) -> None:
+        self.px4 = px4
+        self.prior = prior
+        self.reset()
+
+    def reset(self) -> None:
+        self.px4.reset()
+        self.prior.reset()
+        self.handed_back = ""
+        self._last_thrust_n = self.px4.hover_thrust_n
+
+    def hand_back(self, reason: str) -> None:
+        if not self.handed_back:
+            self.handed_back = f"flight envelope left ({reason}): baseline in charge, no prior"
+
+    def step(
+        self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
+    ) -> ControlOutput:
+        unusable = wind_unusable(wind)
+        acc = self.prior.step(
+            state, None if unusable else wind.wind_enu_m_s, self._last_thrust_n, self.px4.kappa
+        )
+        if self.handed_back:
+            sp, in_charge, reason = setpoint, "baseline", self.handed_back
+        else:
+            sp = replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + acc)
+            in_charge, reason = self.name, ""
+            if unusable:
+                in_charge, reason = "disturbance-observer", f"{unusable}: observer only, no feedforward"
+        out = self.px4.step(state, sp, dt_s, self._last_thrust_n)
+        if not out.valid:
+            return px4_only(out, "baseline", f"PX4 refused the input: {out.reason}")
+        self._last_thrust_n = out.thrust_n
+        return px4_only(out, in_charge, reason)

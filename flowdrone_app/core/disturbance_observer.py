@@ -14,16 +14,13 @@ is as noisy as a differentiated velocity, so it is low-passed (``cutoff_hz``), a
 
 What the vehicle's own model gets wrong (a heavier or lighter vehicle, weaker propellers or a sagging
 battery, a thrust calibration off) scales the thrust's effect: ``a = kappa T z_b / m + g + F_ext / m_true``
-with ``kappa`` the thrust effectiveness (1 when the model is right). Counted as an external force it
-would be the wrong size: PX4 turns an acceleration setpoint into a tilt through its hover thrust, and
-with the hover thrust off, a horizontal correction of ``d`` would give only ``d / kappa``. So the
-observer estimates ``kappa`` from the vertical axis (what PX4's hover-thrust estimator does; the gusts
-here are horizontal: a vertical wind would be read as ``kappa``), slower (``kappa_cutoff_hz``), and then
-``d = a - kappa T z_b / m - g``: the external force per true kilogram, what PX4's setpoint must cancel.
-:meth:`feedforward` gives the acceleration setpoint that cancels it, ``-d``, and :meth:`hover_thrust_norm`
-the hover thrust that carries the true weight (``nominal / kappa``), for PX4's
-``updateHoverThrust`` (``Px4Controller.update_hover_thrust``): as a vertical acceleration instead, PX4's
-horizontal anti-windup would read the lower collective thrust as saturation and wind its integrator up.
+with ``kappa`` the thrust effectiveness (1 when the model is right). The observer does not estimate it:
+PX4's hover-thrust estimator does (``core.hover_thrust_estimator``, MPC_USE_HTE), and the hover thrust it
+sets implies ``kappa = MPC_THR_HOVER / hover thrust`` (``Px4Controller.kappa``), which each update takes.
+Then ``d = a - kappa T z_b / m - g``: the external force per true kilogram, what PX4's setpoint must
+cancel. Until PX4's estimate is valid (about 3 s after the start) ``kappa`` is 1 and ``d`` carries the
+weight's error on its vertical axis, which the feedforward then cancels. :meth:`feedforward` gives the
+acceleration setpoint that cancels ``d``: ``-d``.
 
 Pure: values in, values out; one instance per flight (it keeps the last tick's values).
 """
@@ -46,27 +43,19 @@ class ObserverGains:
 
     cutoff_hz: float = 8.0  # low-pass on the raw estimate: higher reacts faster and passes more noise
     max_accel_m_s2: float = 8.0  # |d| is bounded to this (a 25 m/s wind on an X500 is ~6 m/s^2)
-    kappa_cutoff_hz: float = 0.5  # the thrust effectiveness changes slowly (payload, battery)
-    kappa_range: tuple[float, float] = (0.5, 2.0)  # beyond this the vehicle cannot be flown by its model
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.cutoff_hz) and 0.1 <= self.cutoff_hz <= 20.0):
             raise ValueError(f"cutoff_hz = {self.cutoff_hz}: must be in [0.1, 20] Hz")
         if not (math.isfinite(self.max_accel_m_s2) and 0.0 < self.max_accel_m_s2 <= 30.0):
             raise ValueError(f"max_accel_m_s2 = {self.max_accel_m_s2}: must be in (0, 30] m/s^2")
-        if not (math.isfinite(self.kappa_cutoff_hz) and 0.01 <= self.kappa_cutoff_hz <= self.cutoff_hz):
-            raise ValueError(f"kappa_cutoff_hz = {self.kappa_cutoff_hz}: must be in [0.01, cutoff_hz] Hz")
-        lo, hi = self.kappa_range
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0.1 <= lo < 1.0 < hi <= 10.0):
-            raise ValueError(f"kappa_range = {self.kappa_range}: must hold 1 within [0.1, 10]")
 
-    def step_coefficients(self, dt_s: float, motor_time_constant_s: float) -> tuple[float, float, float]:
-        """The first-order steps per tick of ``dt_s``: (the motors' lag, the estimate's low-pass, the
-        thrust effectiveness's low-pass), for the observer and its batched twin alike."""
+    def step_coefficients(self, dt_s: float, motor_time_constant_s: float) -> tuple[float, float]:
+        """The first-order steps per tick of ``dt_s``: (the motors' lag, the estimate's low-pass), for
+        the observer and its batched twin alike."""
         return (
             1.0 - math.exp(-dt_s / motor_time_constant_s),
             1.0 - math.exp(-2.0 * math.pi * self.cutoff_hz * dt_s),
-            1.0 - math.exp(-2.0 * math.pi * self.kappa_cutoff_hz * dt_s),
         )
 
 
@@ -76,6 +65,7 @@ class DisturbanceObserver:
     ``thrust_n`` is the collective thrust commanded on the previous tick (what flew the vehicle from the
     last state to this one). ``modelled_m_s2``: the external acceleration a model already predicted for
     that tick (a wind sensor's drag, fed forward): the observer then estimates only what the model missed.
+    ``kappa``: the thrust effectiveness PX4's hover thrust implies (``Px4Controller.kappa``).
     Returns zeros until two states were seen; a non-finite input restarts it.
     """
 
@@ -87,9 +77,7 @@ class DisturbanceObserver:
         self.mass_kg = mass_kg
         self.dt_s = dt_s
         self.gains = gains or ObserverGains()
-        self._motor_alpha, self._lpf_alpha, self._kappa_alpha = self.gains.step_coefficients(
-            dt_s, motor_time_constant_s
-        )
+        self._motor_alpha, self._lpf_alpha = self.gains.step_coefficients(dt_s, motor_time_constant_s)
         self.reset()
 
     def reset(self) -> None:
@@ -98,23 +86,22 @@ class DisturbanceObserver:
         self._thrust_act_n: float | None = None  # the motors' thrust, lagging the commands
         self.estimate = np.zeros(3)  # d, m/s^2 ENU
         self.raw = np.zeros(3)  # the unfiltered d of the last tick
-        self.kappa = 1.0  # thrust effectiveness: true acceleration per commanded one
 
     def feedforward(self) -> np.ndarray:
         """The acceleration to add to PX4's setpoint: ``-d``."""
         return -self.estimate
 
-    def hover_thrust_norm(self, nominal: float) -> float:
-        """The hover thrust PX4 should fly by, from its ``nominal`` (MPC_THR_HOVER) and ``kappa``."""
-        return nominal / self.kappa
-
     def update(
-        self, state: VehicleState, thrust_n: float, modelled_m_s2: tuple[float, float, float] | None = None
+        self,
+        state: VehicleState,
+        thrust_n: float,
+        modelled_m_s2: tuple[float, float, float] | None = None,
+        kappa: float = 1.0,
     ) -> np.ndarray:
         v = state.vel_enu_m_s.tolist()
         rows = state.kinematics.rot_rows
         z = (rows[0][2], rows[1][2], rows[2][2])  # body up axis in the world
-        if not (math.isfinite(v[0] + v[1] + v[2] + z[0] + z[1] + z[2]) and math.isfinite(thrust_n)):
+        if not (math.isfinite(v[0] + v[1] + v[2] + z[0] + z[1] + z[2]) and math.isfinite(thrust_n + kappa)):
             self.reset()
             return self.estimate
         prev = self._v_prev
@@ -129,12 +116,7 @@ class DisturbanceObserver:
         zx, zy, zz = 0.5 * (z0[0] + z[0]), 0.5 * (z0[1] + z[1]), 0.5 * (z0[2] + z[2])
         ax, ay, az = (v[0] - prev[0]) / self.dt_s, (v[1] - prev[1]) / self.dt_s, (v[2] - prev[2]) / self.dt_s
         mx, my, mz = modelled_m_s2 if modelled_m_s2 is not None else (0.0, 0.0, 0.0)
-        lift = t_per_m * zz
-        if lift > 0.5 * GRAVITY_M_S2:  # kappa from the vertical axis, while the thrust carries the weight
-            lo, hi = self.gains.kappa_range
-            k_raw = min(max((az + GRAVITY_M_S2 - mz) / lift, lo), hi)
-            self.kappa += self._kappa_alpha * (k_raw - self.kappa)
-        k = self.kappa * t_per_m
+        k = kappa * t_per_m
         raw = (ax - k * zx - mx, ay - k * zy - my, az - k * zz + GRAVITY_M_S2 - mz)
         self.raw = np.array(raw)
         d = self.estimate + self._lpf_alpha * (self.raw - self.estimate)

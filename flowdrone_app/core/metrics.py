@@ -1,7 +1,10 @@
-"""The paper's metrics on one axis of a hover trajectory (Table I): max error, MSE, range."""
+"""The paper's metrics on one axis of a hover trajectory (Table I): max error, MSE, range; and the max error
+split at the gust's onset: before it the start-up (settling from the random start offset, in calm air),
+from it the gust phase (what a wind-rejecting controller is for)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,23 +15,48 @@ class AxisMetrics:
     max_error_m: float  # max |p - p_sp|
     mse_m2: float  # mean of (p - p_sp)^2 over the whole flight
     range_m: float  # max(p) - min(p)
+    gust_max_error_m: float = math.nan  # max |p - p_sp| from the gust's onset (NaN: no gust phase known)
+    startup_max_error_m: float = math.nan  # max |p - p_sp| before it: the start-up's settling, calm air
 
-    def as_dict(self) -> dict[str, float]:
-        return {"max_error_m": self.max_error_m, "mse_m2": self.mse_m2, "range_m": self.range_m}
+    def as_dict(self) -> dict[str, float | None]:
+        """By name; a split part the flight has not (a mission with no calm or no gust phase): None."""
+        split = {"gust_max_error_m": self.gust_max_error_m, "startup_max_error_m": self.startup_max_error_m}
+        return {
+            "max_error_m": self.max_error_m,
+            **{k: (v if math.isfinite(v) else None) for k, v in split.items()},
+            "mse_m2": self.mse_m2,
+            "range_m": self.range_m,
+        }
 
 
-def axis_metrics(pos_enu_m: np.ndarray, setpoint_enu_m: np.ndarray, axis_unit: np.ndarray) -> AxisMetrics:
-    """Metrics of the trajectory ``pos_enu_m`` (N x 3) projected on ``axis_unit`` (the paper: +X)."""
+def axis_metrics(
+    pos_enu_m: np.ndarray, setpoint_enu_m: np.ndarray, axis_unit: np.ndarray, gust_from: int | None = None
+) -> AxisMetrics:
+    """Metrics of the trajectory ``pos_enu_m`` (N x 3) projected on ``axis_unit`` (the paper: +X).
+    ``gust_from``: the index of the first sample of the gust phase (the mission's ``calm_time_s``), for the
+    max error split there; None: the split is not known (NaN)."""
     pos = np.asarray(pos_enu_m, dtype=float)
     if pos.ndim != 2 or pos.shape[1] != 3 or len(pos) == 0:
         raise ValueError(f"expected an N x 3 trajectory with N > 0, got shape {pos.shape}")
     along = pos @ axis_unit
-    err = along - float(np.asarray(setpoint_enu_m) @ axis_unit)
+    err = np.abs(along - float(np.asarray(setpoint_enu_m) @ axis_unit))
+    gust = startup = math.nan
+    if gust_from is not None:
+        k = min(max(int(gust_from), 0), len(err))
+        gust = float(np.max(err[k:])) if k < len(err) else math.nan
+        startup = float(np.max(err[:k])) if k > 0 else math.nan
     return AxisMetrics(
-        max_error_m=float(np.max(np.abs(err))),
+        max_error_m=float(np.max(err)),
         mse_m2=float(np.mean(err * err)),
         range_m=float(np.ptp(along)),
+        gust_max_error_m=gust,
+        startup_max_error_m=startup,
     )
+
+
+def gust_onset_index(t_s: np.ndarray, calm_time_s: float) -> int:
+    """The index of the first sample at or after the gust's onset (mission time ``calm_time_s``)."""
+    return int(np.searchsorted(np.asarray(t_s, dtype=float), calm_time_s - 1e-9, side="left"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,9 +86,11 @@ def truth_comparison(
     estimate_pos_enu_m: np.ndarray,
     setpoint_enu_m: np.ndarray,
     axis_unit: np.ndarray,
+    calm_time_s: float | None = None,
 ) -> TruthComparison:
     """The true trajectory (times on the truth's clock, mission time 0 at ``mission_t0_s``) over the
-    mission's ticks (``estimate_t_s``, mission time), against what the controller saw at those ticks."""
+    mission's ticks (``estimate_t_s``, mission time), against what the controller saw at those ticks;
+    ``calm_time_s``: the gust's onset (mission time), for the split max error."""
     t = np.asarray(truth_t_s, dtype=float)
     pos = np.asarray(truth_pos_enu_m, dtype=float)
     est_t = np.asarray(estimate_t_s, dtype=float)
@@ -78,7 +108,12 @@ def truth_comparison(
     truth = np.column_stack([np.interp(at, t, pos[:, i]) for i in range(3)])
     err = est - truth
     return TruthComparison(
-        metrics=axis_metrics(truth, setpoint_enu_m, axis_unit),
+        metrics=axis_metrics(
+            truth,
+            setpoint_enu_m,
+            axis_unit,
+            None if calm_time_s is None else gust_onset_index(est_t, calm_time_s),
+        ),
         estimate_error_rms_m=tuple(float(v) for v in np.sqrt(np.mean(err * err, axis=0))),  # type: ignore[arg-type]
         estimate_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
         samples=len(at),

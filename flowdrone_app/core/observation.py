@@ -10,6 +10,11 @@ Layouts, by name (saved with each policy and checked on load):
 * ``wind-unaware``: pos_err(3) euler(3) vel(3) rate_world(3)                  -> 12 inputs
 * ``wind-aware-x``: the above + wind_x history(5), the paper's +X-only policy  -> 17 inputs
 * ``wind-aware``:   the above + wind_x and wind_y history(5 + 5), any direction -> 22 inputs
+* ``wind-aware-prior``: the above + what the model prior it flies over knows -> 26 inputs: the
+  acceleration the prior added to PX4's setpoint on the previous tick (the measured wind's drag and the
+  observer's estimate of what that misses, 3) and the thrust effectiveness PX4's hover-thrust estimate
+  implies, less 1 (``Px4Controller.kappa - 1``: a heavier vehicle or weaker propulsion is negative, 1).
+  With them a policy can tell a heavier vehicle from a stronger wind.
 """
 
 from __future__ import annotations
@@ -27,6 +32,10 @@ BASE_FIELDS: tuple[tuple[str, int, float], ...] = (
     ("rate_enu_rad_s", 3, 2.0),
 )
 WIND_SCALE_M_S = 5.0
+PRIOR_FIELDS: tuple[tuple[str, int, float], ...] = (
+    ("prior_accel_enu_m_s2", 3, 2.0),
+    ("kappa_err", 1, 0.25),
+)
 
 
 @dataclass(frozen=True)
@@ -42,6 +51,11 @@ class ObservationLayout:
     def wind_axes(self) -> int:
         """0 (wind-unaware), 1 (world x only) or 2 (world x and y)."""
         return sum(1 for name, _, _ in self.fields if name.startswith("wind_"))
+
+    @property
+    def prior_inputs(self) -> bool:
+        """Whether the layout observes the model prior's state (``wind-aware-prior``)."""
+        return any(name == "prior_accel_enu_m_s2" for name, _, _ in self.fields)
 
     @property
     def scales(self) -> np.ndarray:
@@ -64,6 +78,15 @@ LAYOUTS = {
             ("wind_y_hist_enu_m_s", 5, WIND_SCALE_M_S),
         ),
     ),
+    "wind-aware-prior": ObservationLayout(
+        "wind-aware-prior",
+        (
+            *BASE_FIELDS,
+            ("wind_x_hist_enu_m_s", 5, WIND_SCALE_M_S),
+            ("wind_y_hist_enu_m_s", 5, WIND_SCALE_M_S),
+            *PRIOR_FIELDS,
+        ),
+    ),
 }
 
 
@@ -83,9 +106,11 @@ def build_observation(
     vel_enu_m_s: np.ndarray,
     rate_flu_rad_s: np.ndarray,
     wind_hist_enu_m_s: np.ndarray | None,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Observation (..., layout.size), float32, from quaternions and body rates (the training envs' form).
-    ``wind_hist_enu_m_s`` is (..., 5, 3), newest first."""
+    ``wind_hist_enu_m_s`` is (..., 5, 3), newest first; ``prior``: (the prior's acceleration (..., 3),
+    kappa - 1 (...,)) for a layout that observes it."""
     return assemble_observation(
         layout,
         pos_err_enu_m,
@@ -93,6 +118,7 @@ def build_observation(
         vel_enu_m_s,
         body_to_world_batch(quat_enu_flu, rate_flu_rad_s),
         wind_hist_enu_m_s,
+        prior,
     )
 
 
@@ -103,6 +129,7 @@ def assemble_observation(
     vel_enu_m_s: np.ndarray,
     rate_enu_rad_s: np.ndarray,
     wind_hist_enu_m_s: np.ndarray | None,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Observation (..., layout.size), float32, from the derived values (a flight's ``Kinematics``)."""
     parts = [pos_err_enu_m, euler_rad, vel_enu_m_s, rate_enu_rad_s]
@@ -112,5 +139,11 @@ def assemble_observation(
         parts.append(wind_hist_enu_m_s[..., 0])
         if layout.wind_axes == 2:
             parts.append(wind_hist_enu_m_s[..., 1])
+    if layout.prior_inputs:
+        if prior is None:
+            raise ValueError(f"layout {layout.name!r} needs the model prior's acceleration and kappa")
+        acc, kappa_err = prior
+        parts.append(np.asarray(acc, dtype=float))
+        parts.append(np.asarray(kappa_err, dtype=float)[..., None])
     obs = np.concatenate(parts, axis=-1) / layout.scales
     return obs.astype(np.float32)

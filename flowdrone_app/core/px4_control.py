@@ -37,12 +37,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flowdrone_app.core.hover_thrust_estimator import HoverThrustEstimator, HteParams
 from flowdrone_app.core.types import PositionSetpoint, VehicleState
 from flowdrone_app.core.slot_init import slot_init
 
 GRAVITY_M_S2 = 9.80665
 FLT_EPSILON = 1.1920929e-07  # float32 epsilon: PX4's matrix::Quaternion::canonical threshold
 QUAT_TWO_VECTORS_EPS = 1e-5  # matrix::Quaternion(src, dst)'s default eps for the anti-parallel case
+HOVER_THRUST_BOUNDS = (0.05, 0.9)  # PositionControl::HOVER_THRUST_MIN, _MAX (setHoverThrust's constrain)
 
 V3 = tuple[float, float, float]
 Q4 = tuple[float, float, float, float]
@@ -91,6 +93,7 @@ class Px4Output:
     acc_sp_enu_m_s2: np.ndarray
     vel_sp_enu_m_s: np.ndarray  # NaN on an acceleration-only axis (PX4's velocity setpoint there)
     quat_sp_enu_flu: np.ndarray
+    hover_thrust_norm: float  # the hover thrust this step flew by (MPC_THR_HOVER or the HTE's); NaN: refused
     valid: bool = True  # False: the input was refused, every setpoint above is NaN
     reason: str = ""  # why the input was refused ("" when valid)
 
@@ -327,13 +330,20 @@ class Px4Controller:
     """PX4 position + attitude control: ``step(state, setpoint, dt_s) -> Px4Output``."""
 
     def __init__(
-        self, gains: Px4Gains, mass_kg: float, hover_thrust_norm: float, profile: str = "px4"
+        self,
+        gains: Px4Gains,
+        mass_kg: float,
+        hover_thrust_norm: float,
+        profile: str = "px4",
+        hte: HteParams | None = None,
     ) -> None:
         if not 0.0 < hover_thrust_norm < 1.0:
             raise ValueError(f"hover_thrust_norm must be in (0, 1), got {hover_thrust_norm}")
         g = gains
         self.gains = gains
         self.profile = profile
+        # PX4's hover-thrust estimator (MPC_USE_HTE = 1, PX4's default); None: MPC_THR_HOVER throughout
+        self.hte = HoverThrustEstimator(hte, hover_thrust_norm) if hte is not None else None
         vel_scale = velocity_gain_scale(profile, mass_kg)
         self.hover_thrust_n = mass_kg * GRAVITY_M_S2
         self.max_thrust_n = self.hover_thrust_n / hover_thrust_norm
@@ -364,21 +374,34 @@ class Px4Controller:
         self._vel_prev: V3 | None = None
         self._vel_dot = [0.0, 0.0, 0.0]
         self._acc_sp_z = 0.0
-        self.hover_thrust_n = self._nominal_hover_thrust_n
+        lo, hi = HOVER_THRUST_BOUNDS  # PX4's setHoverThrust(MPC_THR_HOVER)
+        self.hover_thrust_n = self.max_thrust_n * min(max(self.nominal_hover_thrust_norm, lo), hi)
+        self._hte_prev: tuple[float, float] | None = None  # (v_z, body z_up) of the last tick
+        self._thrust_out_n = math.nan  # the collective thrust of the last step
+        if self.hte is not None:
+            self.hte.reset()
 
     @property
     def hover_thrust_norm(self) -> float:
         return self.hover_thrust_n / self.max_thrust_n
 
+    @property
+    def kappa(self) -> float:
+        """The thrust effectiveness PX4's hover thrust implies (MPC_THR_HOVER / the hover thrust flown):
+        1 while the estimate is the nominal one, below 1 for a heavier vehicle or weaker propulsion."""
+        return self.nominal_hover_thrust_norm / self.hover_thrust_norm
+
     def update_hover_thrust(self, hover_thrust_norm: float) -> None:
         """A new hover thrust (normalized) from an estimator, without a bump in the thrust: PX4's
-        PositionControl::updateHoverThrust (v1.15), what mc_pos_control does with the hover-thrust
-        estimate (MPC_USE_HTE): the vertical integrator absorbs the change so that the last acceleration
-        setpoint gives the same thrust under the new hover thrust. Out of (0, 1) or not finite: ignored."""
-        if not (math.isfinite(hover_thrust_norm) and 0.0 < hover_thrust_norm < 1.0):
+        PositionControl::updateHoverThrust (v1.15), what mc_pos_control does with a valid hover-thrust
+        estimate (MPC_USE_HTE): setHoverThrust bounds it to [0.05, 0.9], and the vertical integrator
+        absorbs the change so that the last acceleration setpoint gives the same thrust under the new
+        hover thrust. Not finite: ignored."""
+        if not math.isfinite(hover_thrust_norm):
             return
+        lo, hi = HOVER_THRUST_BOUNDS
         previous = self.hover_thrust_n
-        self.hover_thrust_n = self.max_thrust_n * hover_thrust_norm
+        self.hover_thrust_n = self.max_thrust_n * min(max(hover_thrust_norm, lo), hi)
         # ENU: T = Th (1 + a_z / g), so a_z' = (a_z + g) Th / Th' - g keeps T
         a = self._acc_sp_z
         self.vel_int[2] += (a + GRAVITY_M_S2) * previous / self.hover_thrust_n - GRAVITY_M_S2 - a
@@ -402,15 +425,40 @@ class Px4Controller:
             return (thr[0] * xy_max / xy, thr[1] * xy_max / xy, tz)
         return (thr[0], thr[1], tz)
 
+    def _estimate_hover_thrust(
+        self, vel: list[float], qv: list[float], dt_s: float, sent: float | None
+    ) -> None:
+        """PX4's hover-thrust estimator on the last tick (the vertical velocity's change and the vertical
+        thrust sent: ``sent``, else this controller's own output), then, while its estimate is valid,
+        updateHoverThrust (MulticopterPositionControl: before the position control of the cycle)."""
+        if self.hte is None:
+            return
+        z_up = 1.0 - 2.0 * (qv[1] * qv[1] + qv[2] * qv[2])  # the body's up axis, its world z
+        prev = self._hte_prev
+        self._hte_prev = (vel[2], z_up)
+        if prev is None:
+            return
+        thrust = self._thrust_out_n if sent is None else sent
+        acc = (vel[2] - prev[0]) / dt_s if dt_s > 0.0 else math.nan
+        hover = self.hte.update(dt_s, acc, thrust * prev[1] / self.max_thrust_n, (vel[0], vel[1], vel[2]))
+        if hover is not None:
+            self.update_hover_thrust(hover)
+
     def _refuse(self, reason: str) -> Px4Output:
         # the state is untouched; the derivative filter restarts (holding its value) at the next valid step
         self._vel_prev = None
+        self._hte_prev = None  # and the hover-thrust estimator skips the tick after
         nan3 = np.full(3, math.nan)
-        return Px4Output(nan3, math.nan, nan3.copy(), nan3.copy(), np.full(4, math.nan), False, reason)
+        nan4 = np.full(4, math.nan)
+        return Px4Output(nan3, math.nan, nan3.copy(), nan3.copy(), nan4, math.nan, False, reason)
 
-    def step(self, state: VehicleState, sp: PositionSetpoint, dt_s: float) -> Px4Output:
+    def step(
+        self, state: VehicleState, sp: PositionSetpoint, dt_s: float, thrust_sent_n: float | None = None
+    ) -> Px4Output:
         """One tick of PositionControl::update and AttitudeControl::update (v1.15), or a refusal
-        (``valid=False``, NaN setpoints, state untouched) of an input PX4 would not fly."""
+        (``valid=False``, NaN setpoints, state untouched) of an input PX4 would not fly. Before them,
+        with MPC_USE_HTE, the hover-thrust estimator's step: ``thrust_sent_n`` is the collective thrust
+        sent on the previous tick where it was not this controller's output (a residual added to it)."""
         g = self.gains
         pos = state.pos_enu_m.tolist()
         vel = state.vel_enu_m_s.tolist()
@@ -424,6 +472,7 @@ class Px4Controller:
             refusal = input_refusal(state, sp, dt_s)
             if refusal:
                 return self._refuse(refusal)
+        self._estimate_hover_thrust(vel, qv, dt_s, thrust_sent_n)
         # _positionControl: position P; a NaN position or feed-forward has no influence
         # (3-vectors written out component by component here and below: cheaper than comprehensions)
         kpos = self._pos_p
@@ -496,10 +545,12 @@ class Px4Controller:
         self._vel_dot = vel_dot
         self._vel_prev = (vel[0], vel[1], vel[2])
         self._acc_sp_z = acc_sp[2]
+        self._thrust_out_n = thrust_n
         return Px4Output(
             rate_sp_flu_rad_s=np.array(rate_sp),
             thrust_n=thrust_n,
             acc_sp_enu_m_s2=np.array(acc_sp),
             vel_sp_enu_m_s=np.array(vel_sp),
             quat_sp_enu_flu=np.array(q_sp),
+            hover_thrust_norm=self.hover_thrust_n / self.max_thrust_n,
         )

@@ -18,9 +18,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowdrone_app.core.batch import Mask, as_mask, column, component_rows
+from flowdrone_app.core.hover_thrust_estimator import HteParams
+from flowdrone_app.core.hover_thrust_estimator_batched import BatchedHoverThrustEstimator
 from flowdrone_app.core.px4_control import (
     FLT_EPSILON,
     GRAVITY_M_S2,
+    HOVER_THRUST_BOUNDS,
     QUAT_TWO_VECTORS_EPS,
     Px4Gains,
     velocity_gain_scale,
@@ -219,7 +222,13 @@ class BatchedPx4Controller:
     """
 
     def __init__(
-        self, n: int, gains: Px4Gains, mass_kg: float, hover_thrust_norm: float, profile: str = "px4"
+        self,
+        n: int,
+        gains: Px4Gains,
+        mass_kg: float,
+        hover_thrust_norm: float,
+        profile: str = "px4",
+        hte: HteParams | None = None,
     ) -> None:
         if not 0.0 < hover_thrust_norm < 1.0:
             raise ValueError(f"hover_thrust_norm must be in (0, 1), got {hover_thrust_norm}")
@@ -230,8 +239,13 @@ class BatchedPx4Controller:
         nominal_n = mass_kg * GRAVITY_M_S2
         self.max_thrust_n = nominal_n / hover_thrust_norm
         self.nominal_hover_thrust_norm = hover_thrust_norm
+        lo, hi = HOVER_THRUST_BOUNDS
         self._nominal_hover_thrust_n = nominal_n
-        self.hover_thrust_n = np.full(n, nominal_n)  # per vehicle: update_hover_thrust (PX4's HTE)
+        self._initial_hover_thrust_n = self.max_thrust_n * min(max(hover_thrust_norm, lo), hi)
+        self.hover_thrust_n = np.full(n, self._initial_hover_thrust_n)  # per vehicle: update_hover_thrust
+        self.hte = BatchedHoverThrustEstimator(n, hte, hover_thrust_norm) if hte is not None else None
+        self._hte_prev = np.zeros((3, n))  # (v_z, body z_up, thrust sent) of the last tick
+        self._hte_has_prev = np.zeros(n, dtype=bool)
         self._acc_sp_z = np.zeros(n)
         self.thr_min_n = g.MPC_THR_MIN * self.max_thrust_n
         self.thr_max_n = g.MPC_THR_MAX * self.max_thrust_n
@@ -261,18 +275,46 @@ class BatchedPx4Controller:
         self._vel_dot[:, m] = 0.0
         self._vel_prev[:, m] = 0.0
         self._has_prev[m] = 0.0
-        self.hover_thrust_n[m] = self._nominal_hover_thrust_n
+        self.hover_thrust_n[m] = self._initial_hover_thrust_n
         self._acc_sp_z[m] = 0.0
+        self._hte_prev[:, m] = 0.0
+        self._hte_has_prev[m] = False
+        if self.hte is not None:
+            self.hte.reset(m)
+
+    @property
+    def kappa(self) -> np.ndarray:
+        """``Px4Controller.kappa`` per vehicle (N,)."""
+        return self.nominal_hover_thrust_norm / (self.hover_thrust_n / self.max_thrust_n)
 
     def update_hover_thrust(self, hover_thrust_norm: np.ndarray) -> None:
-        """``Px4Controller.update_hover_thrust`` per vehicle (N,): bumpless; out of (0, 1) is ignored."""
+        """``Px4Controller.update_hover_thrust`` per vehicle (N,): bumpless, bounded to [0.05, 0.9]; a
+        non-finite value (a vehicle whose estimate is not valid) is ignored."""
         h = np.asarray(hover_thrust_norm, dtype=float)
-        ok = np.isfinite(h) & (h > 0.0) & (h < 1.0)
+        ok = np.isfinite(h)
+        lo, hi = HOVER_THRUST_BOUNDS
         previous = self.hover_thrust_n
-        new = np.where(ok, self.max_thrust_n * np.where(ok, h, 0.5), previous)
+        new = np.where(ok, self.max_thrust_n * np.clip(np.where(ok, h, 0.5), lo, hi), previous)
         a = self._acc_sp_z
         self._vel_int[2] += np.where(ok, (a + GRAVITY_M_S2) * previous / new - GRAVITY_M_S2 - a, 0.0)
         self.hover_thrust_n = new
+
+    def _estimate_hover_thrust(
+        self, vel: np.ndarray, quat: np.ndarray, dt_s: float, sent: np.ndarray | None
+    ) -> None:
+        """``Px4Controller._estimate_hover_thrust`` per vehicle."""
+        assert self.hte is not None
+        z_up = 1.0 - 2.0 * (quat[1] * quat[1] + quat[2] * quat[2])
+        prev, has = self._hte_prev.copy(), self._hte_has_prev.copy()
+        self._hte_prev[0], self._hte_prev[1] = vel[2], z_up
+        self._hte_has_prev[:] = True
+        if not has.any():
+            return
+        thrust = prev[2] if sent is None else np.asarray(sent, dtype=float)
+        acc = (vel[2] - prev[0]) / dt_s if dt_s > 0.0 else np.full(self.n, np.nan)
+        hover = self.hte.update(dt_s, acc, thrust * prev[1] / self.max_thrust_n, vel.T, active=has)
+        if np.isfinite(hover).any():
+            self.update_hover_thrust(hover)
 
     def _thrust_vector(self, ax, ay, az):  # type: ignore[no-untyped-def]
         """Acceleration setpoint (ENU) -> tilt-limited thrust vector (N, ENU), before saturation."""
@@ -315,9 +357,11 @@ class BatchedPx4Controller:
         dt_s: float,
         vel_ff_enu_m_s: np.ndarray | None = None,
         acc_ff_enu_m_s2: np.ndarray | None = None,
+        thrust_sent_n: np.ndarray | None = None,
     ) -> BatchedPx4Output:
         """One control tick: states (N, 3) / (N, 4); setpoints and feed-forwards (N, 3) or (3,), yaw (N,)
-        or scalar; ``dt_s`` the tick. None feed-forward is zero (``PositionSetpoint``'s defaults)."""
+        or scalar; ``dt_s`` the tick. None feed-forward is zero (``PositionSetpoint``'s defaults).
+        ``thrust_sent_n`` (N,): the thrust sent on the previous tick (None: this controller's output)."""
         g = self.gains
         n = self.n
         pos, vel, quat = (
@@ -327,6 +371,8 @@ class BatchedPx4Controller:
         )
         if pos.shape != (3, n) or vel.shape != (3, n) or quat.shape != (4, n):
             raise ValueError(f"states must be (N, 3), (N, 3), (N, 4) with N = {n}")
+        if self.hte is not None:
+            self._estimate_hover_thrust(vel, quat, dt_s, thrust_sent_n)
         # position P -> velocity setpoint, limited (ControlMath::constrainXY: the P part first)
         vel_sp_pos = self._pos_p * (component_rows(pos_sp_enu_m, 3) - pos)
         vel_sp = vel_sp_pos if vel_ff_enu_m_s is None else component_rows(vel_ff_enu_m_s, 3) + vel_sp_pos
@@ -379,6 +425,7 @@ class BatchedPx4Controller:
         rate = np.stack(_attitude_rate_setpoint(tuple(quat), q_sp, self._att_p, g.MC_YAW_WEIGHT))
         rate_sp = np.minimum(np.maximum(rate, -self._rate_max), self._rate_max)
         self._acc_sp_z = az.copy()
+        self._hte_prev[2] = thrust_n
         return BatchedPx4Output(
             rate_sp_flu_rad_s=rate_sp.T,
             thrust_n=thrust_n,

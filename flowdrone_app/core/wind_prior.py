@@ -4,8 +4,9 @@ observer on what that model misses.
 ``acc_ff = -F_drag(R^T (w_est - v)) / m - e``: the feedforward acts on the tick the wind is measured (no
 lag) with the nominal drag model (``core.aero``), the rotor-speed sum taken at hover; the observer
 (``core.disturbance_observer``), told the drag the model predicted, estimates ``e``, the external
-acceleration the model did not predict (its drag error, turbulence it smoothed away), and the thrust
-effectiveness ``kappa`` (the vehicle's mass or thrust off nominal), which becomes PX4's hover thrust.
+acceleration the model did not predict (its drag error, turbulence it smoothed away), per true kilogram
+(the thrust effectiveness ``kappa``, the vehicle's mass or thrust off nominal, is PX4's hover-thrust
+estimate's: ``Px4Controller.kappa``).
 An unusable wind estimate drops the feedforward and the observer then sees, and cancels, the whole
 disturbance: the wind sensor's failure leaves a disturbance observer, not the bare PX4 baseline.
 
@@ -14,8 +15,6 @@ training, held equal by ``tests/test_wind_prior.py``.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -40,12 +39,6 @@ def drag_feedforward(
     return -(r @ force_body) / mass_kg
 
 
-@dataclass(frozen=True, slots=True)
-class PriorOutput:
-    acc_ff_enu_m_s2: np.ndarray  # add to PX4's acceleration setpoint
-    hover_thrust_norm: float  # for PX4's updateHoverThrust
-
-
 class WindModelPrior:
     def __init__(
         self, drag: DragModel, mass_kg: float, rotor_speed_sum_rad_s: float, observer: DisturbanceObserver
@@ -61,16 +54,17 @@ class WindModelPrior:
         self._last_ff = (0.0, 0.0, 0.0)
 
     def step(
-        self, state: VehicleState, wind_enu_m_s: np.ndarray | None, thrust_sent_n: float, nominal_hover: float
-    ) -> PriorOutput:
-        """This tick's prior. ``wind_enu_m_s``: the measured wind, None when it is not usable;
-        ``thrust_sent_n``: the collective thrust sent on the previous tick."""
+        self, state: VehicleState, wind_enu_m_s: np.ndarray | None, thrust_sent_n: float, kappa: float
+    ) -> np.ndarray:
+        """This tick's prior: the acceleration (m/s^2, ENU) to add to PX4's setpoint. ``wind_enu_m_s``:
+        the measured wind, None when it is not usable; ``thrust_sent_n``: the collective thrust sent on the
+        previous tick; ``kappa``: the thrust effectiveness of PX4's hover thrust (``Px4Controller.kappa``)."""
         last = self._last_ff
-        self.observer.update(state, thrust_sent_n, (-last[0], -last[1], -last[2]))
+        self.observer.update(state, thrust_sent_n, (-last[0], -last[1], -last[2]), kappa)
         ff = (
             np.zeros(3)
             if wind_enu_m_s is None
             else drag_feedforward(state, wind_enu_m_s, self.drag, self.mass_kg, self.rotor_speed_sum_rad_s)
         )
         self._last_ff = (float(ff[0]), float(ff[1]), float(ff[2]))
-        return PriorOutput(ff + self.observer.feedforward(), self.observer.hover_thrust_norm(nominal_hover))
+        return ff + self.observer.feedforward()

@@ -42,16 +42,13 @@ class BatchedDisturbanceObserver:
         self.mass_kg = mass_kg
         self.dt_s = dt_s
         self.gains = gains or ObserverGains()
-        self._motor_alpha, self._lpf_alpha, self._kappa_alpha = self.gains.step_coefficients(
-            dt_s, motor_time_constant_s
-        )
+        self._motor_alpha, self._lpf_alpha = self.gains.step_coefficients(dt_s, motor_time_constant_s)
         self._v_prev = np.zeros((3, n))
         self._z_prev = np.zeros((3, n))
         self._act = np.zeros(n)
         self._has_prev = np.zeros(n, dtype=bool)
         self._has_act = np.zeros(n, dtype=bool)
         self.estimate_rows = np.zeros((3, n))
-        self.kappa = np.ones(n)
         self.reset()
 
     @property
@@ -67,10 +64,14 @@ class BatchedDisturbanceObserver:
         self._has_prev[m] = False
         self._has_act[m] = False
         self.estimate_rows[:, m] = 0.0
-        self.kappa[m] = 1.0
 
     def update(
-        self, quat: np.ndarray, vel: np.ndarray, thrust_n: np.ndarray, modelled_m_s2: np.ndarray | None = None
+        self,
+        quat: np.ndarray,
+        vel: np.ndarray,
+        thrust_n: np.ndarray,
+        modelled_m_s2: np.ndarray | None = None,
+        kappa: np.ndarray | float = 1.0,
     ) -> np.ndarray:
         """``DisturbanceObserver.update`` for every vehicle (finite inputs only, as training gives)."""
         w, x, y, zq = component_rows(quat, 4)
@@ -89,12 +90,7 @@ class BatchedDisturbanceObserver:
         zx, zy, zz = 0.5 * (z0[0] + z[0]), 0.5 * (z0[1] + z[1]), 0.5 * (z0[2] + z[2])
         a = (v - prev) / self.dt_s
         mod = np.zeros((3, self.n)) if modelled_m_s2 is None else component_rows(modelled_m_s2, 3)
-        lift = t_per_m * zz
-        lo, hi = self.gains.kappa_range
-        lifting = has_prev & (lift > 0.5 * GRAVITY_M_S2)
-        k_raw = np.minimum(np.maximum((a[2] + GRAVITY_M_S2 - mod[2]) / np.where(lifting, lift, 1.0), lo), hi)
-        self.kappa = np.where(lifting, self.kappa + self._kappa_alpha * (k_raw - self.kappa), self.kappa)
-        k = self.kappa * t_per_m
+        k = np.asarray(kappa, dtype=float) * t_per_m
         raw = np.stack(
             (a[0] - k * zx - mod[0], a[1] - k * zy - mod[1], a[2] - k * zz + GRAVITY_M_S2 - mod[2])
         )
@@ -108,7 +104,7 @@ class BatchedDisturbanceObserver:
 
 
 class BatchedWindModelPrior:
-    """``WindModelPrior`` for N vehicles: ``step(...) -> (acc_ff (N, 3), hover_thrust_norm (N,))``."""
+    """``WindModelPrior`` for N vehicles: ``step(...) -> acc_ff (N, 3)``."""
 
     def __init__(
         self,
@@ -144,9 +140,9 @@ class BatchedWindModelPrior:
         vel: np.ndarray,
         wind: np.ndarray,
         thrust_sent_n: np.ndarray,
-        nominal_hover: float,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        self.observer.update(quat, vel, thrust_sent_n, -self._last_ff)
+        kappa: np.ndarray,
+    ) -> np.ndarray:
+        self.observer.update(quat, vel, thrust_sent_n, -self._last_ff, kappa)
         ff = self.drag_feedforward(quat, vel, wind)
         self._last_ff = ff
-        return ff - self.observer.estimate, nominal_hover / self.observer.kappa
+        return ff - self.observer.estimate

@@ -20,7 +20,7 @@ import numpy as np
 from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.core.controllers import ControlOutput, FlightController
 from flowdrone_app.core.envelope import INSIDE, EnvelopeVerdict, FlightEnvelope
-from flowdrone_app.core.metrics import AxisMetrics, axis_metrics
+from flowdrone_app.core.metrics import AxisMetrics, axis_metrics, gust_onset_index
 from flowdrone_app.core.safety import CommandLimits, limit_command
 from flowdrone_app.core.types import (
     NO_WIND_ESTIMATE,
@@ -434,7 +434,12 @@ async def run_flight(
         log.flush()
     sim_time_s = loop_task.result()
     wall_time_s = time.perf_counter() - wall0
-    metrics = axis_metrics(np.array(positions), mission.setpoint_enu_m, mission.gust_axis_enu)
+    metrics = axis_metrics(
+        np.array(positions),
+        mission.setpoint_enu_m,
+        mission.gust_axis_enu,
+        gust_onset_index(np.array(tick_times), mission.config.calm_time_s),
+    )
     return FlightResult(
         controller=controller.name,
         mission=mission.name,

@@ -74,6 +74,7 @@ COLUMNS: list[tuple[str, str]] = [
     ("cmd_thrust_n", "N"),
     *_xyz("px4_rate_sp_flu", "rad_s"),
     ("px4_thrust_n", "N"),
+    ("px4_hover_thrust", "norm"),  # the hover thrust PX4's port flew by (its estimator's, MPC_USE_HTE)
     *_xyz("res_rate_flu", "rad_s"),
     ("res_thrust_n", "N"),
     *_xyz("wind_true_enu", "m_s"),
@@ -484,6 +485,7 @@ def make_row(
         command.thrust_n,
         *out.px4.rate_sp_flu_rad_s.tolist(),
         out.px4.thrust_n,
+        out.px4.hover_thrust_norm,
         *out.residual_rate_flu_rad_s.tolist(),
         out.residual_thrust_n,
         *(wind_true.wind_enu_m_s.tolist() if wind_true is not None else nan3),

@@ -119,7 +119,7 @@ class SyntheticFlight:
         return est, truth, volts
 
     def _output(self, wind: WindEstimate) -> ControlOutput:
-        px4 = Px4Output(np.zeros(3), 14.7, np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+        px4 = Px4Output(np.zeros(3), 14.7, np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), 0.5)
         cmd = RateThrustCommand(np.array([0.01, -0.02, 0.0]), 14.7)
         if wind.valid or self.controller != "wind-aware":
             return ControlOutput(cmd, px4, np.zeros(3), 0.0, self.controller)

@@ -22,7 +22,7 @@ from sim.training.ppo import PpoRecipe, PpoTrainer
 from sim.training.sac import SacRecipe, SacTrainer
 
 CONTROLLER_LAYOUTS = {
-    "wind-aware": "wind-aware",
+    "wind-aware": "wind-aware-prior",  # the wind and what its prior knows (its acceleration, PX4's kappa)
     "wind-unaware": "wind-unaware",
     "wind-aware-x": "wind-aware-x",
 }
