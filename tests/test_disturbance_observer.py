@@ -40,10 +40,11 @@ def test_it_reads_a_constant_push_from_the_acceleration_it_causes():
 
 def test_told_a_lighter_vehicle_it_measures_the_push_per_true_kilogram():
     """The same thrust lifts 1.6 kg instead of 2: told kappa = 1.25 (what PX4's hover-thrust estimate
-    implies), the observer sees no vertical disturbance and a horizontal push per true kilogram; told the
-    nominal kappa, it reads the lift left over as a vertical force."""
+    implies) or not, the observer measures a horizontal push per true kilogram (level: no thrust along
+    it) and, on the nominal model vertically, the lift left over as a vertical force whatever kappa: PX4's
+    updateHoverThrust keeps the thrust of a setpoint that includes its feedforward."""
     thrust = 1.6 * GRAVITY_M_S2  # what holds the true 1.6 kg up
-    for kappa, expected in ((1.25, [0.4, 0.0, 0.0]), (1.0, [0.4, 0.0, 0.2 * GRAVITY_M_S2])):
+    for kappa, expected in ((1.25, [0.4, 0.0, 0.2 * GRAVITY_M_S2]), (1.0, [0.4, 0.0, 0.2 * GRAVITY_M_S2])):
         obs = _observer()
         v = np.zeros(3)
         for k in range(800):
@@ -131,3 +132,48 @@ def test_hover_thrust_updates_without_a_bump(cfg):
         assert b.hover_thrust_norm == pytest.approx(flown), asked
     b.reset()
     assert b.hover_thrust_norm == b.nominal_hover_thrust_norm
+
+
+def test_a_heavier_vehicle_neither_sags_nor_drops_when_px4s_estimate_takes_over(tmp_path):
+    """Mass x1.3, closed loop: the observer carries the missing weight within ticks (the baseline, on
+    PX4's integrator alone, sags ~0.45 m), and when PX4's hover-thrust estimate becomes valid (~2.4 s)
+    nothing drops: the observer's vertical axis keeps the nominal model, so PX4's bumpless
+    updateHoverThrust is not undone by the feedforward (it was: a 0.43 m drop)."""
+    from pathlib import Path
+
+    from flowdrone_app.runtime.flight_log import read_log
+
+    cfg = load_config(overrides=["sim.mass_scale=1.3"])
+    for controller in ("disturbance-observer", "wind-model-observer"):
+        res = asyncio.run(
+            fly(FlightRequest(controller=controller, seed=0, log_dir=tmp_path, daq="none"), cfg)
+        )
+        assert res.success, res.outcome
+        log = read_log(Path(res.log_path))
+        z, hover = np.asarray(log["pos_enu_z_m"]), np.asarray(log["px4_hover_thrust"])
+        assert hover[-1] == pytest.approx(1.3 * cfg.vehicle.hover_thrust, rel=0.03)  # PX4's took over
+        assert z.min() > 0.95, (controller, z.min())
+
+
+def test_handing_back_moves_the_observers_share_of_the_weight_into_px4s_integrator(cfg):
+    """Leaving the envelope stops the feedforward; what it carried of the weight goes to PX4's vertical
+    integrator on that tick, so the baseline's first thrust is the observer's last (no drop)."""
+    from flowdrone_app.config.builders import build_observer
+    from flowdrone_app.core.controllers import DisturbanceObserverController
+    from flowdrone_app.core.types import PositionSetpoint, WindEstimate
+
+    ctl = DisturbanceObserverController(build_px4(cfg), build_observer(cfg))
+    sp = PositionSetpoint(np.array([0.0, 0.0, 1.0]))
+    wind = WindEstimate(0.0, np.zeros(3), np.zeros(3), False, "none", "no sensor")
+    v = np.zeros(3)
+    out = None
+    for k in range(120):  # a vehicle 30 % heavier: the same thrust accelerates it less
+        st = VehicleState(k * DT, np.array([0.0, 0.0, 1.0]), v.copy(), quat_from_euler(0, 0, 0), np.zeros(3))
+        out = ctl.step(st, sp, wind, DT)
+        v = v + DT * np.array([0.0, 0.0, out.command.thrust_n / (1.3 * cfg.vehicle.mass_kg) - GRAVITY_M_S2])
+    assert out is not None and ctl.observer.feedforward()[2] > 2.0  # it carries ~0.3 g
+    ctl.hand_back("FDE_TILT")
+    st = VehicleState(120 * DT, np.array([0.0, 0.0, 1.0]), v.copy(), quat_from_euler(0, 0, 0), np.zeros(3))
+    after = ctl.step(st, sp, wind, DT)
+    assert after.in_charge == "baseline"
+    assert after.command.thrust_n == pytest.approx(out.command.thrust_n, rel=0.03)

@@ -205,6 +205,8 @@ class ResidualController:
     def hand_back(self, reason: str) -> None:
         if not self.handed_back:  # PX4's hover-thrust estimate stays: it is the baseline's own
             self.handed_back = f"flight envelope left ({reason}): baseline in charge"
+            if self.prior is not None:  # what the prior carried of the weight, to PX4's integrator
+                self.px4.absorb_vertical_feedforward(float(self._last_prior_acc[2]))
 
     def _baseline(self, out: Px4Output, reason: str) -> ControlOutput:
         return px4_only(out, "baseline", reason)
@@ -361,6 +363,7 @@ class DisturbanceObserverController:
     def hand_back(self, reason: str) -> None:
         if not self.handed_back:
             self.handed_back = f"flight envelope left ({reason}): baseline in charge, no observer"
+            self.px4.absorb_vertical_feedforward(float(self.observer.feedforward()[2]))
 
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
@@ -400,10 +403,12 @@ class WindModelObserverController:
         self.prior.reset()
         self.handed_back = ""
         self._last_thrust_n = self.px4.hover_thrust_n
+        self._last_acc_z = 0.0
 
     def hand_back(self, reason: str) -> None:
         if not self.handed_back:
             self.handed_back = f"flight envelope left ({reason}): baseline in charge, no prior"
+            self.px4.absorb_vertical_feedforward(self._last_acc_z)  # what the prior carried of the weight
 
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
@@ -416,6 +421,7 @@ class WindModelObserverController:
             sp, in_charge, reason = setpoint, "baseline", self.handed_back
         else:
             sp = replace(setpoint, acc_ff_enu_m_s2=setpoint.acc_ff_enu_m_s2 + acc)
+            self._last_acc_z = float(acc[2])
             in_charge, reason = self.name, ""
             if unusable:
                 in_charge, reason = "disturbance-observer", f"{unusable}: observer only, no feedforward"

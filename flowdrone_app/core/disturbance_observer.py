@@ -17,10 +17,14 @@ battery, a thrust calibration off) scales the thrust's effect: ``a = kappa T z_b
 with ``kappa`` the thrust effectiveness (1 when the model is right). The observer does not estimate it:
 PX4's hover-thrust estimator does (``core.hover_thrust_estimator``, MPC_USE_HTE), and the hover thrust it
 sets implies ``kappa = MPC_THR_HOVER / hover thrust`` (``Px4Controller.kappa``), which each update takes.
-Then ``d = a - kappa T z_b / m - g``: the external force per true kilogram, what PX4's setpoint must
-cancel. Until PX4's estimate is valid (about 3 s after the start) ``kappa`` is 1 and ``d`` carries the
-weight's error on its vertical axis, which the feedforward then cancels. :meth:`feedforward` gives the
-acceleration setpoint that cancels ``d``: ``-d``.
+Horizontally ``d = a - kappa T z_b / m``: the external force per true kilogram, what PX4's tilt must
+cancel. Vertically the observer keeps the nominal model, ``d_z = a_z - T z_bz / m + g``: the weight's error
+is then part of ``d_z`` (cancelled within a tick or two by the feedforward, where PX4's own estimate
+needs about 2.5 s to become valid), and when PX4's hover thrust then changes, PX4's updateHoverThrust
+keeps the thrust of the same setpoint, feedforward included, while ``d_z`` does not move: nothing jumps.
+Told the new kappa vertically, ``d_z`` would fall to zero right after PX4's integrator had already taken
+the change: the weight's error removed twice (a 30 % heavier vehicle dropped 0.43 m when PX4's estimate
+became valid). :meth:`feedforward` gives the acceleration setpoint that cancels ``d``: ``-d``.
 
 Pure: values in, values out; one instance per flight (it keeps the last tick's values).
 """
@@ -116,8 +120,8 @@ class DisturbanceObserver:
         zx, zy, zz = 0.5 * (z0[0] + z[0]), 0.5 * (z0[1] + z[1]), 0.5 * (z0[2] + z[2])
         ax, ay, az = (v[0] - prev[0]) / self.dt_s, (v[1] - prev[1]) / self.dt_s, (v[2] - prev[2]) / self.dt_s
         mx, my, mz = modelled_m_s2 if modelled_m_s2 is not None else (0.0, 0.0, 0.0)
-        k = kappa * t_per_m
-        raw = (ax - k * zx - mx, ay - k * zy - my, az - k * zz + GRAVITY_M_S2 - mz)
+        k = kappa * t_per_m  # horizontally per true kilogram; vertically the nominal model (see above)
+        raw = (ax - k * zx - mx, ay - k * zy - my, az - t_per_m * zz + GRAVITY_M_S2 - mz)
         self.raw = np.array(raw)
         d = self.estimate + self._lpf_alpha * (self.raw - self.estimate)
         norm = math.sqrt(float(d @ d))

@@ -406,6 +406,15 @@ class Px4Controller:
         a = self._acc_sp_z
         self.vel_int[2] += (a + GRAVITY_M_S2) * previous / self.hover_thrust_n - GRAVITY_M_S2 - a
 
+    def absorb_vertical_feedforward(self, acc_z_m_s2: float) -> None:
+        """Move a vertical acceleration feedforward that is about to stop into the vertical integrator
+        (bounded to +-g, as PX4 bounds it before use), so that the next setpoint without it asks for the
+        same thrust: a handover from a controller whose feedforward carried part of the weight (the
+        observer's, before or beside PX4's hover-thrust estimate) to PX4 alone. FlowDrone's, not PX4's:
+        PX4 has no feedforward that stops."""
+        if math.isfinite(acc_z_m_s2):
+            self.vel_int[2] = max(-GRAVITY_M_S2, min(GRAVITY_M_S2, self.vel_int[2] + acc_z_m_s2))
+
     def thrust_vector(self, acc_sp: V3) -> V3:
         """Acceleration setpoint (ENU) -> tilt-limited thrust vector (N, ENU), before saturation
         (PositionControl::_accelerationControl, horizontal and vertical acceleration decoupled)."""

@@ -92,7 +92,7 @@ class BatchedDisturbanceObserver:
         mod = np.zeros((3, self.n)) if modelled_m_s2 is None else component_rows(modelled_m_s2, 3)
         k = np.asarray(kappa, dtype=float) * t_per_m
         raw = np.stack(
-            (a[0] - k * zx - mod[0], a[1] - k * zy - mod[1], a[2] - k * zz + GRAVITY_M_S2 - mod[2])
+            (a[0] - k * zx - mod[0], a[1] - k * zy - mod[1], a[2] - t_per_m * zz + GRAVITY_M_S2 - mod[2])
         )
         est = self.estimate_rows
         d = est + self._lpf_alpha * (raw - est)
