@@ -1,11 +1,14 @@
 """Throughput of the training pieces on this machine: why the default recipe is PPO on the batched twin.
 
-    .venv/bin/python benchmarks/bench_training.py
+    .venv/bin/python benchmarks/bench_training.py [--split]
 
 Measures (one thread each): vehicle control steps per second of the pybullet Gymnasium env and of the
 batched env at 256 vehicles, PPO iterations (rollout + update) per second with the default recipe, and
 SAC gradient updates per second with the paper's [512, 256, 128, 128] networks at the authors' batch of
-128, and what 10 M steps would cost each way.
+128, and what 10 M steps would cost each way. Then (``--split``) one PPO iteration of the default recipe
+cut in two, rollout and update, with the vehicles in the learner's process or in two workers and the
+update on one thread or two: what ``PpoRecipe.env_workers`` and ``update_threads`` were chosen on
+(docs/TRAINING.md, issue 23). Run it twice at once to see the update beside another CPU-bound job.
 """
 
 from __future__ import annotations
@@ -22,7 +25,43 @@ from sim.training.ppo import PpoRecipe, PpoTrainer
 from sim.training.sac import SacRecipe, SacTrainer
 
 
+def split() -> None:
+    """Seconds per iteration of the default recipe: rollout and update, by workers and update threads."""
+    from sim.parallel_env import ParallelHoverEnv
+    from sim.scenario import ROBUST
+
+    torch.set_num_threads(1)
+    print("| vehicles in | update threads | rollout (s) | update (s) | iteration (s) |")
+    print("| --- | --- | --- | --- | --- |")
+    for workers in (1, 2):
+        for threads in (1, 2):
+            r = replace(PpoRecipe(), update_threads=threads, env_workers=workers)
+            env = (
+                BatchedHoverEnv("wind-aware-prior", r.n_envs, 0, ROBUST)
+                if workers == 1
+                else ParallelHoverEnv("wind-aware-prior", r.n_envs, 0, ROBUST, workers)
+            )
+            tr = PpoTrainer(env, r, 0)
+            roll = upd = 0.0
+            for i in range(8):
+                t0 = time.perf_counter()
+                batch = tr._rollout()
+                t1 = time.perf_counter()
+                tr._update(batch)
+                if i >= 2:  # the first two warm up
+                    roll, upd = roll + t1 - t0, upd + time.perf_counter() - t1
+            where = "the learner's process" if workers == 1 else f"{workers} worker processes"
+            print(f"| {where} | {threads} | {roll / 6:.3f} | {upd / 6:.3f} | {(roll + upd) / 6:.3f} |")
+            if workers > 1:
+                env.close()
+
+
 def main() -> None:
+    import sys
+
+    if "--split" in sys.argv[1:]:
+        split()
+        return
     torch.set_num_threads(1)
     env = HoverGustEnv("wind-aware")
     env.reset(seed=0)

@@ -35,7 +35,8 @@ UNAWARE = "wind-unaware"
 BASELINE = "baseline"
 MARGIN = 0.25  # goal 2
 SLACK_M = 0.005  # goal 3
-METRICS = ("max_error_m", "gust_max_error_m")
+METRICS = ("max_error_m", "gust_max_error_m")  # the goals'
+REPORTED = (*METRICS, "startup_max_error_m")  # and the start-up's, reported apart
 
 
 def _mismatched(overrides: list[str]) -> bool:
@@ -101,7 +102,7 @@ def check(out_dirs: list[Path]) -> dict:
     for condition in dict.fromkeys(c for c, _ in by):
         cell = {g: by[(condition, g)] for g in groups if (condition, g) in by}
         means = {
-            g: {m: float(np.mean([getattr(x, m) for x in v.values()])) for m in METRICS}
+            g: {m: float(np.mean([getattr(x, m) for x in v.values()])) for m in REPORTED}
             for g, v in cell.items()
         }
         count += sum(len(v) for v in cell.values())
@@ -138,16 +139,13 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(out, indent=2))
         return 1 if out["misses"] else 0
     groups = list(dict.fromkeys(g for r in out["conditions"] for g in r["means"]))
-    print(f"{out['flights']} flights; mean max error / gust-phase max error (m)")
-    print("condition".ljust(20) + "".join(g[:18].rjust(20) for g in groups))
+    print(f"{out['flights']} flights; mean max error / gust-phase max error / start-up max error (m)")
+    print("condition".ljust(20) + "".join(g[:20].rjust(21) for g in groups))
     for r in out["conditions"]:
         cells = [
-            f"{r['means'][g]['max_error_m']:.3f}/{r['means'][g]['gust_max_error_m']:.3f}"
-            if g in r["means"]
-            else "-"
-            for g in groups
+            "/".join(f"{r['means'][g][m]:.3f}" for m in REPORTED) if g in r["means"] else "-" for g in groups
         ]
-        print(r["condition"].ljust(20) + "".join(c.rjust(20) for c in cells))
+        print(r["condition"].ljust(20) + "".join(c.rjust(21) for c in cells))
     for p in out["problems"]:
         print(f"problem: {p}")
     print(f"\n{len(out['misses'])} misses" + (":" if out["misses"] else ""))

@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-CONTROLLERS = ("baseline", "wind-unaware", "wind-aware", "wind-feedforward", "disturbance-observer")
+CONTROLLERS = (
+    "baseline",
+    "wind-unaware",
+    "wind-aware",
+    "wind-feedforward",
+    "disturbance-observer",
+    "wind-model-observer",
+)
 NAV_STATE_OFFBOARD = 14
 
 

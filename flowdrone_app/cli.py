@@ -212,7 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="wind-aware-x: the paper's +X-only policy; wind-aware: gusts from any direction",
     )
-    train.add_argument("--recipe", default="ppo-fast", help="ppo-fast (default, ~10 min here), ppo-smoke")
+    train.add_argument(
+        "--recipe",
+        default="ppo-fast",
+        help="ppo-fast (default: ~4 min on 2 cores, docs/TRAINING.md), ppo-smoke (a short check), "
+        "paper-sac (the paper's SAC: days)",
+    )
     train.add_argument("--steps", type=int, default=None, help="environment steps (default: the recipe's)")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument(

@@ -31,7 +31,14 @@ BUILD, WHY = px4_build_or_reason()
 pytestmark = pytest.mark.skipif(BUILD is None, reason=WHY)
 
 FLIGHT_TIMEOUT_S = 240.0
-CONTROLLERS = ("baseline", "wind-feedforward", "disturbance-observer", "wind-unaware", "wind-aware")
+CONTROLLERS = (
+    "baseline",
+    "wind-feedforward",
+    "disturbance-observer",
+    "wind-model-observer",
+    "wind-unaware",
+    "wind-aware",
+)
 
 
 def _fly(tmp_path: Path, controller: str, *extra: str) -> tuple[dict, Path]:

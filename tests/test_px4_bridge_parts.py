@@ -282,7 +282,7 @@ def test_a_px4_sitl_campaign_flies_one_flight_at_a_time(tmp_path):
     from flowdrone_app.campaign.spec import load_campaign
 
     campaign = load_campaign("missions/campaigns/px4_sitl.toml")
-    assert len(campaign.flights) == 6 * 4 * 5
+    assert len(campaign.flights) == 7 * 4 * 5
     flight = campaign.flights[0]
     assert flight.backend == "px4-sitl" and flight.px4 == {
         "speed_factor": 4.0,

@@ -171,3 +171,24 @@ def test_shipped_wind_aware_policy_beats_the_baseline_on_a_seeded_gust_flight(tm
     assert results["wind-aware"]["loop"]["fallback_ticks"] == 0
     for m in ("max_error_m", "mse_m2", "range_m"):
         assert results["wind-aware"]["metrics"][m] < results["baseline"]["metrics"][m], m
+
+
+def test_the_update_learns_the_same_on_one_thread_as_on_two():
+    """The default recipe picks the update's torch threads by measuring (one or two, whichever is faster
+    on the machine as it is loaded): that choice must not change what is learnt."""
+    from sim.scenario import ROBUST
+    from sim.training.ppo import UPDATE_PROBE_EVERY, PpoRecipe
+
+    def weights(threads: int) -> torch.Tensor:
+        torch.manual_seed(0)
+        recipe = replace(PpoRecipe(), update_threads=threads, n_envs=32, rollout_steps=20, minibatch=160)
+        tr = PpoTrainer(BatchedHoverEnv("wind-aware-prior", 32, 0, ROBUST), recipe, 0)
+        for _ in range(2):
+            tr._update(tr._rollout())
+            tr.state.iteration += 1
+        return torch.cat([p.detach().flatten() for p in tr.model.parameters()])
+
+    before = torch.get_num_threads()
+    assert torch.equal(weights(1), weights(2))
+    assert torch.equal(weights(0), weights(1))  # measured: the probe's two updates, then the faster
+    assert torch.get_num_threads() == before and UPDATE_PROBE_EVERY >= 2

@@ -26,13 +26,16 @@ import torch
 from torch import nn
 
 
+UPDATE_PROBE_EVERY = 20  # iterations between measurements of the update on one and on two threads
+
+
 @dataclass(frozen=True)
 class PpoRecipe:
     name: str = "ppo-fast"
-    total_steps: int = 10_000_000
+    total_steps: int = 6_400_000  # 500 iterations (issue 23: 10 M and 5 epochs gave no better policy)
     n_envs: int = 256
     rollout_steps: int = 50
-    epochs: int = 5
+    epochs: int = 4
     minibatch: int = 3200
     lr: float = 3e-4
     gamma: float = 0.99
@@ -47,7 +50,15 @@ class PpoRecipe:
     actor_out_gain: float = 0.01
     eval_every_iters: int = 50
     checkpoint_every_iters: int = 50
-    env_workers: int = 2  # processes the vehicles are simulated in (sim.parallel_env): both cores here
+    # processes the vehicles are simulated in (sim.parallel_env); 1: in the learner's own process. Two
+    # workers were slower than one here (the pipes cost more than the second core gives: docs/TRAINING.md)
+    env_workers: int = 1
+    # torch threads for the gradient update (during the rollout torch keeps one: its idle threads would
+    # spin on the core the simulation needs). 0: measured, every UPDATE_PROBE_EVERY iterations one update
+    # on one thread and one on two, and the faster kept: two halve it on a quiet machine and triple it
+    # beside another CPU-bound job (OpenMP's threads spin for the core). The weights are the same either
+    # way (tests/test_training.py), so the choice does not change what is learnt.
+    update_threads: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -134,6 +145,8 @@ class PpoTrainer:
         self.norm = RunningNorm(env.obs_size)
         self.state = TrainState()
         self._obs = env.reset()
+        self._fast_threads = 1  # the update's faster thread count, as last measured
+        self._probe_s: dict[int, float] = {}
         self.norm.update(self._obs)
         self._ep_return = np.zeros(env.n_envs)
         self._recent_returns: list[float] = []
@@ -237,7 +250,27 @@ class PpoTrainer:
             "ret": flat(ret),
         }
 
+    def _update_threads(self) -> int:
+        """This update's torch threads: the recipe's, or (0) the probe's or the faster one measured."""
+        if self.recipe.update_threads > 0:
+            return self.recipe.update_threads
+        phase = self.state.iteration % UPDATE_PROBE_EVERY
+        return (1, 2)[phase] if phase < 2 else self._fast_threads
+
     def _update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        threads, n = torch.get_num_threads(), self._update_threads()
+        torch.set_num_threads(n)
+        t0 = time.perf_counter()
+        try:
+            return self._gradient_steps(batch)
+        finally:
+            torch.set_num_threads(threads)
+            if self.recipe.update_threads <= 0 and self.state.iteration % UPDATE_PROBE_EVERY < 2:
+                self._probe_s[n] = time.perf_counter() - t0
+                if n == 2:
+                    self._fast_threads = 2 if self._probe_s[2] < self._probe_s.get(1, math.inf) else 1
+
+    def _gradient_steps(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         r = self.recipe
         total = len(batch["obs"])
         stats = {"pg_loss": 0.0, "v_loss": 0.0, "clipfrac": 0.0}

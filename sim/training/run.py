@@ -27,7 +27,7 @@ CONTROLLER_LAYOUTS = {
     "wind-aware-x": "wind-aware-x",
 }
 RECIPES: dict[str, PpoRecipe | SacRecipe] = {
-    # default: fits 20 minutes on 2 cores (docs/TRAINING.md)
+    # default: under 4 minutes on these 2 cores alone, under 8 beside another CPU-bound job (docs/TRAINING.md)
     "ppo-fast": PpoRecipe(),
     # a short run for tests and smoke checks
     "ppo-smoke": PpoRecipe(
