@@ -219,9 +219,9 @@ SENSOR_FAULTS = [
             strict=True,
             raises=AssertionError,
             reason="a known loss (docs/RELIABILITY.md): setpoints 0.3 s late for 2 s; the policies trained "
-            "on "
-            "EKF2's estimate (2026-12-24, all three seeds) fly 0.81-0.89 m against the baseline's 0.38 "
-            "(the policy trained on the truth: 0.32); fixed, this test passes and the mark must go",
+            "on EKF2's estimate fly 0.81-0.89 m (issue 22's three seeds) and 0.78 m (issue 23's, shipped) "
+            "against the baseline's 0.38 (the policy trained on the truth: 0.32); fixed, this test passes "
+            "and the mark must go",
         ),
     ),
     "link:intermittent@4:2",

@@ -49,6 +49,7 @@ def test_observation_layout_in_the_world_frame():
             st.vel_enu_m_s,
             st.rate_flu_rad_s,
             _wind().history_enu_m_s,
+            (np.array([-0.5, 0.25, 1.5]), np.asarray(-0.2)) if layout.prior_inputs else None,
         )
         assert obs.shape == (layout.size,) and obs.dtype == np.float32, name
         raw = obs * layout.scales
@@ -59,7 +60,19 @@ def test_observation_layout_in_the_world_frame():
             assert raw[12:17] == pytest.approx([4.0] * 5)
         if layout.wind_axes == 2:
             assert raw[17:22] == pytest.approx([1.0] * 5)
-    assert [LAYOUTS[n].size for n in ("wind-unaware", "wind-aware-x", "wind-aware")] == [12, 17, 22]
+        if layout.prior_inputs:  # the prior's acceleration, then PX4's kappa - 1
+            assert raw[22:26] == pytest.approx([-0.5, 0.25, 1.5, -0.2], abs=1e-6)
+    sizes = [LAYOUTS[n].size for n in ("wind-unaware", "wind-aware-x", "wind-aware", "wind-aware-prior")]
+    assert sizes == [12, 17, 22, 26]
+    with pytest.raises(ValueError, match="prior"):
+        build_observation(
+            LAYOUTS["wind-aware-prior"],
+            st.pos_enu_m,
+            st.quat_enu_flu,
+            st.vel_enu_m_s,
+            st.rate_flu_rad_s,
+            _wind().history_enu_m_s,
+        )
     with pytest.raises(ValueError, match="needs the wind history"):
         build_observation(
             LAYOUTS["wind-aware"], np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), None
