@@ -219,7 +219,8 @@ SENSOR_FAULTS = [
             strict=True,
             raises=AssertionError,
             reason="a known loss (docs/RELIABILITY.md): setpoints 0.3 s late for 2 s; the policies trained "
-            "on EKF2's estimate fly 0.81-0.89 m (issue 22's three seeds) and 0.78 m (issue 23's, shipped) "
+            "on EKF2's estimate fly 0.81-0.89 m (issue 22's three seeds, before PX4's hover-thrust "
+            "estimator), the shipped one 0.59 m and off the envelope since, issue 23's recipe 0.78 m, "
             "against the baseline's 0.38 (the policy trained on the truth: 0.32); fixed, this test passes "
             "and the mark must go",
         ),

@@ -200,7 +200,7 @@ def _update(section: str | None = None, **values: Any) -> Callable[[Card], None]
             "unknown",
             id="layout-name",
         ),
-        pytest.param(_update("layout", size=27), "layout.size = 27", "has 26 inputs", id="layout-size"),
+        pytest.param(_update("layout", size=23), "layout.size = 23", "has 22 inputs", id="layout-size"),
         pytest.param(
             lambda c: c["layout"]["fields"][4].__setitem__(2, 4.0),
             "layout.fields",
@@ -228,7 +228,7 @@ def test_a_bad_policy_card_is_refused_naming_the_field(tmp_path, edit, field, wh
 
 def test_the_controller_s_layout_is_enforced(tmp_path):
     msg = _policy_error(_copy_policy(tmp_path), expect_layout="wind-unaware")
-    assert "layout.name = 'wind-aware-prior'" in msg and "needs 'wind-unaware'" in msg
+    assert "layout.name = 'wind-aware'" in msg and "needs 'wind-unaware'" in msg
 
 
 def test_a_card_that_is_not_json_is_refused(tmp_path):
@@ -262,7 +262,7 @@ H = 128  # the shipped hidden size
             id="w1-in",
         ),
         pytest.param(_put(b1=np.zeros(64)), "b1: shape (64,)", "w1 has 128 outputs", id="b1-length"),
-        pytest.param(_put(w0=np.zeros((H, 25))), "w0: shape (128, 25)", "gives 26 inputs", id="w0-in"),
+        pytest.param(_put(w0=np.zeros((H, 21))), "w0: shape (128, 21)", "gives 22 inputs", id="w0-in"),
         pytest.param(
             _put(w2=np.zeros((3, H)), b2=np.zeros(3)), "w2: shape (3, 128)", "4 outputs", id="last-out"
         ),
@@ -285,13 +285,13 @@ H = 128  # the shipped hidden size
         pytest.param(_set("obs_std", (2,), np.nan), "obs_std[2] = nan", "must be finite", id="std-nan"),
         pytest.param(_set("obs_std", (2,), np.inf), "obs_std[2] = inf", "must be finite", id="std-inf"),
         pytest.param(_set("obs_mean", (0,), np.nan), "obs_mean[0] = nan", "must be finite", id="mean-nan"),
-        pytest.param(_put(obs_mean=np.zeros(12)), "obs_mean: shape (12,)", "has 26 inputs", id="mean-shape"),
+        pytest.param(_put(obs_mean=np.zeros(12)), "obs_mean: shape (12,)", "has 22 inputs", id="mean-shape"),
         pytest.param(
-            _put(w0=np.zeros((H, 26), np.complex128)), "w0: dtype complex128", "real numbers", id="complex"
+            _put(w0=np.zeros((H, 22), np.complex128)), "w0: dtype complex128", "real numbers", id="complex"
         ),
         pytest.param(_put(b0=np.array(["0.1"] * H)), "b0: dtype <U3", "real numbers", id="strings"),
         pytest.param(_put(b0=np.zeros(H, bool)), "b0: dtype bool", "real numbers", id="bools"),
-        pytest.param(_put(w0=np.full((H, 26), 1e307)), "w0, b0", "overflow", id="finite-but-overflowing"),
+        pytest.param(_put(w0=np.full((H, 22), 1e307)), "w0, b0", "overflow", id="finite-but-overflowing"),
     ],
 )
 def test_bad_policy_arrays_are_refused_naming_the_array(tmp_path, edit, field, why):
@@ -304,7 +304,7 @@ def test_bad_policy_arrays_are_refused_naming_the_array(tmp_path, edit, field, w
 
 def test_hidden_sizes_must_match_the_arrays(tmp_path):
     d = _copy_policy(tmp_path)
-    _edit_npz(d / "policy.npz", _put(w0=np.zeros((64, 26)), b0=np.zeros(64), w1=np.zeros((H, 64))))
+    _edit_npz(d / "policy.npz", _put(w0=np.zeros((64, 22)), b0=np.zeros(64), w1=np.zeros((H, 64))))
     msg = _policy_error(d)
     assert str(d / "card.json") in msg and "hidden_sizes = [128, 128]" in msg and "[64, 128]" in msg
 

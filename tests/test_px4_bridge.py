@@ -31,6 +31,10 @@ BUILD, WHY = px4_build_or_reason()
 pytestmark = pytest.mark.skipif(BUILD is None, reason=WHY)
 
 FLIGHT_TIMEOUT_S = 240.0
+# The controller flights at half the other tests' speed: at 4x the app's own stall watchdog (100 ms of
+# PX4's time, 25 ms of wall time at 4x) ends about 2 flights in 100 on a loaded 2-core machine
+# (docs/BENCHMARKS.md), and this file flies seven of them; at 2x the margin is twice the wall time.
+FLIGHT_SPEED = min(SPEED, 2.0)
 CONTROLLERS = (
     "baseline",
     "wind-feedforward",
@@ -48,7 +52,7 @@ def _fly(tmp_path: Path, controller: str, *extra: str) -> tuple[dict, Path]:
             "--backend",
             "px4-sitl",
             "--px4-speed-factor",
-            f"{SPEED:g}",
+            f"{FLIGHT_SPEED:g}",
             "--controller",
             controller,
             *extra,

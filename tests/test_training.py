@@ -68,13 +68,13 @@ def test_cli_train_writes_policy_card_curve_and_resumes(tmp_path, capsys):
     for f in ("policy.npz", "card.json", "checkpoint.pt", "curve.json", "learning_curve.png"):
         assert (out / f).is_file(), f
     card = json.loads((out / "card.json").read_text())
-    assert card["layout"]["name"] == "wind-aware-prior" and card["recipe"]["name"] == "ppo-smoke"
+    assert card["layout"]["name"] == "wind-aware" and card["recipe"]["name"] == "ppo-smoke"
     assert card["env_steps"] == 64 * 50 * 8 and not card["resumed"]
     # twice the steps: resumes from the checkpoint instead of starting over
     assert main([*args[:-4], "--steps", str(64 * 50 * 16), "--out", str(out)]) == 0
     card2 = json.loads((out / "card.json").read_text())
     assert card2["resumed"] and card2["env_steps"] == 64 * 50 * 16
-    ResidualPolicy.load(out, expect_layout="wind-aware-prior")
+    ResidualPolicy.load(out, expect_layout="wind-aware")
 
 
 def test_sac_recipe_trains_the_papers_network(tmp_path, monkeypatch):

@@ -22,7 +22,9 @@ from sim.training.ppo import PpoRecipe, PpoTrainer
 from sim.training.sac import SacRecipe, SacTrainer
 
 CONTROLLER_LAYOUTS = {
-    "wind-aware": "wind-aware-prior",  # the wind and what its prior knows (its acceleration, PX4's kappa)
+    # the wind history, as the shipped policy's; "wind-aware-prior" (the prior's state too) was tried and
+    # lost on EKF2's estimate (docs/TRAINING.md, issue 23)
+    "wind-aware": "wind-aware",
     "wind-unaware": "wind-unaware",
     "wind-aware-x": "wind-aware-x",
 }
