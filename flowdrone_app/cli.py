@@ -215,8 +215,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--recipe",
         default="ppo-fast",
-        help="ppo-fast (default: ~4 min on 2 cores, docs/TRAINING.md), ppo-smoke (a short check), "
-        "paper-sac (the paper's SAC: days)",
+        help="ppo-fast (default: ~5 min on 2 cores, ~6 beside another job; docs/TRAINING.md), ppo-smoke "
+        "(a short check), paper-sac (the paper's SAC: days)",
     )
     train.add_argument("--steps", type=int, default=None, help="environment steps (default: the recipe's)")
     train.add_argument("--seed", type=int, default=0)
