@@ -21,15 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from flowdrone_app.core.controllers import CONTROLLERS  # every controller a flight can fly, one list
+
 ROOT = Path(__file__).resolve().parents[1]
-CONTROLLERS = (
-    "baseline",
-    "wind-unaware",
-    "wind-aware",
-    "wind-feedforward",
-    "disturbance-observer",
-    "wind-model-observer",
-)
 NAV_STATE_OFFBOARD = 14
 
 
