@@ -7,8 +7,9 @@ batched env at 256 vehicles, PPO iterations (rollout + update) per second with t
 SAC gradient updates per second with the paper's [512, 256, 128, 128] networks at the authors' batch of
 128, and what 10 M steps would cost each way. Then (``--split``) one PPO iteration of the default recipe
 cut in two, rollout and update, with the vehicles in the learner's process or in two workers and the
-update on one thread or two: what ``PpoRecipe.env_workers`` and ``update_threads`` were chosen on
-(docs/TRAINING.md, issue 23). Run it twice at once to see the update beside another CPU-bound job.
+update on one thread or two, and the default: the update in a process of its own beside the next rollout (what
+``PpoRecipe.env_workers``, ``update_threads`` and ``overlap`` were chosen on: docs/TRAINING.md,
+issue 23). Run it twice at once to see the update beside another CPU-bound job.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def split() -> None:
     print("| --- | --- | --- | --- | --- |")
     for workers in (1, 2):
         for threads in (1, 2):
-            r = replace(PpoRecipe(), update_threads=threads, env_workers=workers)
+            r = replace(PpoRecipe(), overlap=False, update_threads=threads, env_workers=workers)
             env = (
                 BatchedHoverEnv("wind-aware-prior", r.n_envs, 0, ROBUST)
                 if workers == 1
@@ -54,6 +55,17 @@ def split() -> None:
             print(f"| {where} | {threads} | {roll / 6:.3f} | {upd / 6:.3f} | {(roll + upd) / 6:.3f} |")
             if workers > 1:
                 env.close()
+    # the default: the update in a process of its own beside the next rollout (one torch thread each)
+    r = PpoRecipe()
+    tr = PpoTrainer(BatchedHoverEnv("wind-aware", r.n_envs, 0, ROBUST), r, 0)
+    per_iter = r.n_envs * r.rollout_steps
+    tr.recipe = replace(r, total_steps=2 * per_iter)
+    tr.train()  # warm-up
+    tr.recipe = replace(r, total_steps=10 * per_iter)
+    t0 = time.perf_counter()
+    tr.train()  # 8 iterations, the update process started afresh as each training starts
+    per = (time.perf_counter() - t0) / 8
+    print(f"| the learner's process, the update in its own beside it | 1 + 1 | - | - | {per:.3f} |")
 
 
 def main() -> None:

@@ -50,6 +50,48 @@ def test_training_is_reproducible_from_the_seed():
     assert np.array_equal(weights[0], weights[1])
 
 
+def test_overlapped_training_is_reproducible_and_one_update_behind():
+    """Overlapped, the update runs in a process of its own beside the next rollout: the weights come out
+    the same run after run (the processes' timing never enters), and each batch after the first was
+    drawn by the weights from before the update running beside it (``lag``: zero without overlap)."""
+    recipe = replace(run.RECIPES["ppo-smoke"], total_steps=64 * 50 * 3, overlap=True)
+    runs = []
+    for _ in range(2):
+        t = PpoTrainer(BatchedHoverEnv("wind-aware", recipe.n_envs, seed=7), recipe, seed=7)
+        lags: list[float] = []
+        t.train(progress=lambda tr, stats, lags=lags: lags.append(stats["lag"]))
+        runs.append((np.concatenate([w.ravel() for layer in t.export_weights()[0] for w in layer]), lags))
+    assert np.array_equal(runs[0][0], runs[1][0])
+    lags = runs[0][1]
+    assert lags[0] < 1e-5 and all(lag > 1e-4 for lag in lags[1:]), lags
+    plain = replace(recipe, overlap=False)
+    t = PpoTrainer(BatchedHoverEnv("wind-aware", plain.n_envs, seed=7), plain, seed=7)
+    lags = []
+    t.train(progress=lambda tr, stats: lags.append(stats["lag"]))
+    assert max(lags) < 1e-5, lags
+
+
+def test_advantages_taken_again_with_the_same_critic_are_the_rollout_s():
+    """Overlapped, the update takes the batch's advantages again with the critic it starts from (the
+    rollout's is one update behind); with the rollout's own critic they are what the rollout computed."""
+    from sim.training.ppo import fresh_advantages
+
+    recipe = replace(run.RECIPES["ppo-smoke"], overlap=True)
+    t = PpoTrainer(BatchedHoverEnv("wind-aware", recipe.n_envs, seed=2), recipe, seed=2)
+    batch = t._rollout()
+    again = fresh_advantages(t.model, batch, recipe)
+    assert torch.allclose(again["adv"], batch["adv"], atol=1e-5)
+    assert torch.allclose(again["ret"], batch["ret"], atol=1e-5)
+
+
+def test_an_update_process_that_fails_stops_the_training_with_its_error():
+    # a minibatch of 0 fails only where the update runs (range() with a step of 0), not in the rollout
+    recipe = replace(run.RECIPES["ppo-smoke"], total_steps=64 * 50 * 2, overlap=True, minibatch=0)
+    t = PpoTrainer(BatchedHoverEnv("wind-aware", recipe.n_envs, seed=7), recipe, seed=7)
+    with pytest.raises(RuntimeError, match=r"update process failed(.|\n)*ValueError"):
+        t.train()
+
+
 def test_cli_train_writes_policy_card_curve_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
     args = [
@@ -183,7 +225,9 @@ def test_the_update_learns_the_same_on_one_thread_as_on_two():
 
     def weights(threads: int) -> torch.Tensor:
         torch.manual_seed(0)
-        recipe = replace(PpoRecipe(), update_threads=threads, n_envs=32, rollout_steps=20, minibatch=160)
+        recipe = replace(
+            PpoRecipe(), overlap=False, update_threads=threads, n_envs=32, rollout_steps=20, minibatch=160
+        )
         tr = PpoTrainer(BatchedHoverEnv("wind-aware-prior", 32, 0, ROBUST), recipe, 0)
         for _ in range(2):
             tr._update(tr._rollout())

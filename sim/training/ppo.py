@@ -15,7 +15,9 @@ truncated episodes).
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -59,6 +61,13 @@ class PpoRecipe:
     # beside another CPU-bound job (OpenMP's threads spin for the core). The weights are the same either
     # way (tests/test_training.py), so the choice does not change what is learnt.
     update_threads: int = 0
+    # overlap the rollout with the update: while a process of its own trains on batch k, the learner's
+    # process simulates batch k+1 with the weights from before that update (one update behind, which
+    # PPO's ratio and clip account for: each batch carries the log-probabilities it was drawn with).
+    # Both cores then work at once, each on one torch thread, with no lock between them (a thread in
+    # the learner's process measured no faster: the simulation holds Python's GIL). What is learnt
+    # depends on the data only, never on the processes' timing (tests/test_training.py).
+    overlap: bool = True
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -193,6 +202,8 @@ class PpoTrainer:
 
     # --- one iteration ---------------------------------------------------------------------------
     def _rollout(self) -> dict[str, torch.Tensor]:
+        """One batch, simulated with the learner's weights as they are now."""
+        model = self.model
         r = self.recipe
         n, t_len, d = self.env.n_envs, r.rollout_steps, self.env.obs_size
         obs_buf = np.zeros((t_len, n, d), np.float32)
@@ -206,17 +217,17 @@ class PpoTrainer:
             o = self.norm.normalize(self._obs).astype(np.float32)
             with torch.no_grad():
                 ot = torch.from_numpy(o)
-                dist = self.model.dist(ot)
+                dist = model.dist(ot)
                 raw = dist.sample()
                 logp = dist.log_prob(raw).sum(-1)
-                val = self.model.critic(ot).squeeze(-1)
+                val = model.critic(ot).squeeze(-1)
             action = np.tanh(raw.numpy())
             next_obs, rew, term, trunc, final_obs = self.env.step(action)
             rew = rew.astype(np.float64)
             if trunc.any():  # bootstrap truncated episodes from their final observation
                 fo = torch.from_numpy(self.norm.normalize(final_obs[trunc]).astype(np.float32))
                 with torch.no_grad():
-                    rew[trunc] += r.gamma * self.model.critic(fo).squeeze(-1).numpy()
+                    rew[trunc] += r.gamma * model.critic(fo).squeeze(-1).numpy()
             self._ep_return += rew
             done = term | trunc
             for ret in self._ep_return[done]:
@@ -226,12 +237,9 @@ class PpoTrainer:
             rew_buf[t], done_buf[t], val_buf[t] = rew, done, val.numpy()
             raw_obs.append(next_obs)
             self._obs = next_obs
+        last_obs = self.norm.normalize(self._obs).astype(np.float32)
         with torch.no_grad():
-            val_buf[t_len] = (
-                self.model.critic(torch.from_numpy(self.norm.normalize(self._obs).astype(np.float32)))
-                .squeeze(-1)
-                .numpy()
-            )
+            val_buf[t_len] = model.critic(torch.from_numpy(last_obs)).squeeze(-1).numpy()
         self.norm.update(np.concatenate(raw_obs))
         adv = np.zeros((t_len, n), np.float32)
         last = np.zeros(n, np.float32)
@@ -248,10 +256,17 @@ class PpoTrainer:
             "logp": flat(logp_buf),
             "adv": flat(adv),
             "ret": flat(ret),
+            # for advantages taken again with the critic the update starts from (overlapped)
+            "rew": torch.from_numpy(rew_buf),
+            "done": torch.from_numpy(done_buf),
+            "last_obs": torch.from_numpy(last_obs),
         }
 
     def _update_threads(self) -> int:
-        """This update's torch threads: the recipe's, or (0) the probe's or the faster one measured."""
+        """This update's torch threads: the recipe's, or (0) the probe's or the faster one measured; one
+        when overlapped (the rollout has the other core)."""
+        if self.recipe.overlap:
+            return 1
         if self.recipe.update_threads > 0:
             return self.recipe.update_threads
         phase = self.state.iteration % UPDATE_PROBE_EVERY
@@ -265,39 +280,14 @@ class PpoTrainer:
             return self._gradient_steps(batch)
         finally:
             torch.set_num_threads(threads)
-            if self.recipe.update_threads <= 0 and self.state.iteration % UPDATE_PROBE_EVERY < 2:
+            probing = not self.recipe.overlap and self.recipe.update_threads <= 0
+            if probing and self.state.iteration % UPDATE_PROBE_EVERY < 2:
                 self._probe_s[n] = time.perf_counter() - t0
                 if n == 2:
                     self._fast_threads = 2 if self._probe_s[2] < self._probe_s.get(1, math.inf) else 1
 
     def _gradient_steps(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        r = self.recipe
-        total = len(batch["obs"])
-        stats = {"pg_loss": 0.0, "v_loss": 0.0, "clipfrac": 0.0}
-        n_mb = 0
-        for _ in range(r.epochs):
-            perm = torch.from_numpy(self.rng.permutation(total))
-            for start in range(0, total, r.minibatch):
-                idx = perm[start : start + r.minibatch]
-                dist = self.model.dist(batch["obs"][idx])
-                logp = dist.log_prob(batch["act"][idx]).sum(-1)
-                ratio = (logp - batch["logp"][idx]).exp()
-                adv = batch["adv"][idx]
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                pg = -torch.min(ratio * adv, ratio.clamp(1 - r.clip, 1 + r.clip) * adv).mean()
-                v = self.model.critic(batch["obs"][idx]).squeeze(-1)
-                v_loss = 0.5 * ((v - batch["ret"][idx]) ** 2).mean()
-                ent = dist.entropy().sum(-1).mean()
-                loss = pg + r.vf_coef * v_loss - r.ent_coef * ent
-                self.opt.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(self.model.parameters(), r.max_grad_norm)
-                self.opt.step()
-                stats["pg_loss"] += float(pg.detach())
-                stats["v_loss"] += float(v_loss.detach())
-                stats["clipfrac"] += float(((ratio - 1).abs() > r.clip).float().mean())
-                n_mb += 1
-        return {k: v / max(n_mb, 1) for k, v in stats.items()}
+        return gradient_steps(self.model, self.opt, self.rng, self.recipe, batch)
 
     def train(
         self,
@@ -309,32 +299,223 @@ class PpoTrainer:
         r = self.recipe
         per_iter = r.n_envs * r.rollout_steps
         n_iters = math.ceil(r.total_steps / per_iter)
-        while self.state.iteration < n_iters:
+        if self.state.iteration >= n_iters:
+            return self.state
+        updater = UpdateProcess(self) if r.overlap else None
+        try:
             t0 = time.perf_counter()
             batch = self._rollout()
-            stats = self._update(batch)
-            self.state.iteration += 1
-            self.state.env_steps += per_iter
-            self.state.wall_s += time.perf_counter() - t0
-            recent = self._recent_returns[-200:]
-            stats["mean_return"] = float(np.mean(recent)) if recent else float("nan")
-            stats["env_steps"] = self.state.env_steps
-            stats["wall_s"] = self.state.wall_s
-            last = self.state.iteration == n_iters
-            if evaluate is not None and (self.state.iteration % r.eval_every_iters == 0 or last):
-                t1 = time.perf_counter()
-                stats.update(evaluate(self))
-                self.state.wall_s += time.perf_counter() - t1
-                self.state.curve.append({k: float(v) for k, v in stats.items()})
-            if checkpoint is not None and (self.state.iteration % r.checkpoint_every_iters == 0 or last):
-                self.save_checkpoint(checkpoint)
-            if progress is not None:
-                progress(self, stats)
+            while self.state.iteration < n_iters:
+                last = self.state.iteration + 1 == n_iters
+                if updater is not None:  # the update over there, the next batch here, at once
+                    updater.submit(batch)
+                    next_batch = None if last else self._rollout()
+                    stats = updater.result()  # and the learner's weights are the updated ones
+                else:
+                    stats = self._update(batch)
+                    next_batch = None if last else self._rollout()
+                self.state.iteration += 1
+                self.state.env_steps += per_iter
+                self.state.wall_s += time.perf_counter() - t0
+                recent = self._recent_returns[-200:]
+                stats["mean_return"] = float(np.mean(recent)) if recent else float("nan")
+                stats["env_steps"] = self.state.env_steps
+                stats["wall_s"] = self.state.wall_s
+                if evaluate is not None and (self.state.iteration % r.eval_every_iters == 0 or last):
+                    t1 = time.perf_counter()
+                    stats.update(evaluate(self))
+                    self.state.wall_s += time.perf_counter() - t1
+                    self.state.curve.append({k: float(v) for k, v in stats.items()})
+                if checkpoint is not None and (self.state.iteration % r.checkpoint_every_iters == 0 or last):
+                    if updater is not None:
+                        updater.fetch_optimizer()
+                    self.save_checkpoint(checkpoint)
+                if progress is not None:
+                    progress(self, stats)
+                t0 = time.perf_counter()
+                batch = next_batch
+            if updater is not None:
+                updater.fetch_optimizer()
+        finally:
+            if updater is not None:
+                updater.close()
         return self.state
 
     def export_weights(self) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
         """Actor weights (out, in) per layer and the observation normalization, for ``ResidualPolicy``."""
         return export_mlp(self.model.actor, self.norm)
+
+
+def gradient_steps(
+    model: ActorCritic,
+    opt: torch.optim.Optimizer,
+    rng: np.random.Generator,
+    r: PpoRecipe,
+    batch: dict[str, torch.Tensor],
+) -> dict[str, float]:
+    """PPO's epochs over one batch (clipped surrogate, value loss, gradient clip). ``lag`` in the stats:
+    how far the weights being trained already are from the ones that drew the batch (the largest
+    |log-probability change| over its first 1024 samples, before the first step): 0 without overlap,
+    one update's worth with."""
+    total = len(batch["obs"])
+    with torch.no_grad():  # on the first 1024 samples: the whole batch would cost 5 % of the update
+        k = slice(0, 1024)
+        logp0 = model.dist(batch["obs"][k]).log_prob(batch["act"][k]).sum(-1)
+        lag = float((logp0 - batch["logp"][k]).abs().max())
+    if r.overlap:  # the batch's values came from the critic one update behind: take them again
+        batch = batch | fresh_advantages(model, batch, r)
+    stats = {"pg_loss": 0.0, "v_loss": 0.0, "clipfrac": 0.0}
+    n_mb = 0
+    for _ in range(r.epochs):
+        perm = torch.from_numpy(rng.permutation(total))
+        for start in range(0, total, r.minibatch):
+            idx = perm[start : start + r.minibatch]
+            dist = model.dist(batch["obs"][idx])
+            logp = dist.log_prob(batch["act"][idx]).sum(-1)
+            ratio = (logp - batch["logp"][idx]).exp()
+            adv = batch["adv"][idx]
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+            pg = -torch.min(ratio * adv, ratio.clamp(1 - r.clip, 1 + r.clip) * adv).mean()
+            v = model.critic(batch["obs"][idx]).squeeze(-1)
+            v_loss = 0.5 * ((v - batch["ret"][idx]) ** 2).mean()
+            ent = dist.entropy().sum(-1).mean()
+            loss = pg + r.vf_coef * v_loss - r.ent_coef * ent
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), r.max_grad_norm)
+            opt.step()
+            stats["pg_loss"] += float(pg.detach())
+            stats["v_loss"] += float(v_loss.detach())
+            stats["clipfrac"] += float(((ratio - 1).abs() > r.clip).float().mean())
+            n_mb += 1
+    return {k: v / max(n_mb, 1) for k, v in stats.items()} | {"lag": lag}
+
+
+def fresh_advantages(
+    model: ActorCritic, batch: dict[str, torch.Tensor], r: PpoRecipe
+) -> dict[str, torch.Tensor]:
+    """GAE advantages and returns of ``batch`` with ``model``'s critic (the rewards, ends and the last
+    observation are the batch's): what the rollout would have computed with these weights."""
+    rew, done = batch["rew"].numpy(), batch["done"].numpy()
+    t_len, n = rew.shape
+    with torch.no_grad():
+        val = model.critic(batch["obs"]).squeeze(-1).numpy().reshape(t_len, n)
+        nxt = model.critic(batch["last_obs"]).squeeze(-1).numpy()
+    adv = np.zeros((t_len, n), np.float32)  # numpy: a loop of 50 small steps is 6x slower in torch
+    last = np.zeros(n, np.float32)
+    for t in reversed(range(t_len)):
+        nonterminal = 1.0 - done[t]
+        delta = rew[t] + r.gamma * nxt * nonterminal - val[t]
+        last = delta + r.gamma * r.gae_lambda * nonterminal * last
+        adv[t] = last
+        nxt = val[t]
+    return {"adv": torch.from_numpy(adv.reshape(-1)), "ret": torch.from_numpy((adv + val).reshape(-1))}
+
+
+def _to_numpy(obj: Any) -> Any:
+    """Tensors to numpy arrays, recursively (what crosses the pipe: no torch shared-memory handles)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().numpy().copy()
+    if isinstance(obj, dict):
+        return {k: _to_numpy(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_to_numpy(v) for v in obj)
+    return obj
+
+
+def _to_torch(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(obj)
+    if isinstance(obj, dict):
+        return {k: _to_torch(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_to_torch(v) for v in obj)
+    return obj
+
+
+class UpdateProcess:
+    """The gradient update in a process of its own (``PpoRecipe.overlap``), so that it runs beside the
+    next rollout on the other core. It starts from the trainer's model, optimizer and shuffling state;
+    :meth:`result` puts the updated weights into the trainer's model, :meth:`fetch_optimizer` the
+    optimizer's and the shuffling's state (for a checkpoint)."""
+
+    def __init__(self, trainer: PpoTrainer) -> None:
+        self.trainer = trainer
+        ctx = mp.get_context("spawn")  # a clean interpreter: no copy of the learner's threads or locks
+        self._conn, child = ctx.Pipe()
+        init = {
+            "model": _to_numpy(trainer.model.state_dict()),
+            "opt": _to_numpy(trainer.opt.state_dict()),
+            "rng": trainer.rng.bit_generator.state,
+        }
+        self._proc = ctx.Process(
+            target=_update_worker,
+            args=(child, trainer.env.obs_size, trainer.recipe, init),
+            name="ppo-update",
+            daemon=True,
+        )
+        self._proc.start()
+        child.close()
+
+    def _recv(self) -> Any:
+        try:
+            kind, payload = self._conn.recv()
+        except (EOFError, OSError):
+            code = self._proc.exitcode
+            raise RuntimeError(f"the PPO update process died (exit code {code})") from None
+        if kind == "error":
+            raise RuntimeError(f"the PPO update process failed:\n{payload}")
+        return payload
+
+    def submit(self, batch: dict[str, torch.Tensor]) -> None:
+        self._conn.send(("update", _to_numpy(batch)))
+
+    def result(self) -> dict[str, float]:
+        stats, weights = self._recv()
+        self.trainer.model.load_state_dict(_to_torch(weights))
+        return stats
+
+    def fetch_optimizer(self) -> None:
+        self._conn.send(("state", None))
+        opt, rng = self._recv()
+        self.trainer.opt.load_state_dict(_to_torch(opt))
+        self.trainer.rng.bit_generator.state = rng
+
+    def close(self) -> None:
+        try:
+            self._conn.send(("stop", None))
+        except (BrokenPipeError, OSError):
+            pass
+        self._proc.join(timeout=10)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join()
+        self._conn.close()
+
+
+def _update_worker(conn: Any, obs_size: int, recipe: PpoRecipe, init: dict[str, Any]) -> None:
+    """The update process: the same model, optimizer and shuffling as the trainer's, one torch thread."""
+    torch.set_num_threads(1)
+    model = ActorCritic(obs_size, recipe)
+    opt = torch.optim.Adam(model.parameters(), lr=recipe.lr, eps=1e-5)
+    model.load_state_dict(_to_torch(init["model"]))
+    opt.load_state_dict(_to_torch(init["opt"]))
+    rng = np.random.default_rng()
+    rng.bit_generator.state = init["rng"]
+    try:
+        while True:
+            kind, payload = conn.recv()
+            if kind == "stop":
+                return
+            if kind == "state":
+                conn.send(("ok", (_to_numpy(opt.state_dict()), rng.bit_generator.state)))
+                continue
+            stats = gradient_steps(model, opt, rng, recipe, _to_torch(payload))
+            conn.send(("ok", (stats, _to_numpy(model.state_dict()))))
+    except (EOFError, KeyboardInterrupt):
+        return
+    except Exception:
+        conn.send(("error", traceback.format_exc()))
 
 
 def export_mlp(

@@ -29,7 +29,7 @@ CONTROLLER_LAYOUTS = {
     "wind-aware-x": "wind-aware-x",
 }
 RECIPES: dict[str, PpoRecipe | SacRecipe] = {
-    # default: ~5 minutes on these 2 cores alone, ~6 beside another CPU-bound job (docs/TRAINING.md)
+    # default: ~4 minutes on these 2 cores alone, ~7 beside another CPU-bound job (docs/TRAINING.md)
     "ppo-fast": PpoRecipe(),
     # a short run for tests and smoke checks
     "ppo-smoke": PpoRecipe(
