@@ -9,6 +9,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -126,7 +127,15 @@ def _prepare(req: FlightRequest, cfg: FlowdroneConfig) -> _Prepared:
     """Every input checked (faults, policy, sensor model, replay file): bad input raises here, with
     nothing written yet."""
     mission = build_mission(req.mission, cfg)
-    loop_fault = check_faults(req.faults, req.fault, req.backend, req.daq_spec)
+    loop_fault = check_faults(
+        req.faults,
+        req.fault,
+        req.backend,
+        req.daq_spec,
+        mission_s=mission.duration_s,
+        controller=req.controller,
+        virtual_clock=req.backend == "sim" and not req.realtime,
+    )
     controller = build_controller(req.controller, cfg, req.policy)
     needs_model = req.wind_source == "sensor" and req.daq_spec != "none"
     models = load_sensor_models(req.sensor_model, req.sensor_kernel) if needs_model else None
@@ -232,14 +241,6 @@ def _storage(flight_log: FlightLog, sensing: SensingPipeline | None) -> dict[str
     }
 
 
-def _count_link_effects(result: FlightResult, vehicle: VehicleBackend | None) -> None:
-    """The link's faults act in the vehicle, which counts them."""
-    for f in result.faults or []:
-        if f["target"] == "link":
-            f["effects"] = getattr(vehicle, "setpoints_dropped", 0) + getattr(vehicle, "setpoints_delayed", 0)
-            f["first_active_t_s"] = f["at_s"] if result.sim_time_s > f["at_s"] else None
-
-
 async def fly(
     req: FlightRequest, cfg: FlowdroneConfig, telemetry: TelemetryOptions | None = None
 ) -> FlightResult:
@@ -249,6 +250,8 @@ async def fly(
     prep = _prepare(req, cfg)
     mission, clock = prep.mission, prep.clock
     rng = np.random.default_rng(np.random.SeedSequence(req.seed))
+    if telemetry is not None and telemetry.serve is not None:  # a port in use: refused before any file
+        _check_port_free(*telemetry.serve)
     flight_log = _open_log(req, cfg)
     vehicle_rng, daq_rng = rng.spawn(2)
     telemetry = telemetry or TelemetryOptions()
@@ -313,7 +316,6 @@ async def fly(
         result.vehicle_events = list(getattr(vehicle, "events", []))  # with what leaving the vehicle did
         result.truth = _judge_on_truth(vehicle, result, mission)
         _keep_truth(vehicle, result, flight_log)
-        _count_link_effects(result, vehicle)
         return result
     except (KeyboardInterrupt, asyncio.CancelledError):
         error = "interrupted (Ctrl-C)"
@@ -338,6 +340,21 @@ async def fly(
             flight_log.close(
                 {"aborted": True, "error": error, "vehicle_events": vehicle_events, "storage": storage}
             )
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """:class:`ConfigError` when ``--serve``'s address cannot be listened on (checked by binding it once,
+    before the flight writes anything; the server binds it again when it starts)."""
+    if port == 0:
+        return
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        for family, kind, proto, _, addr in infos[:1]:
+            with socket.socket(family, kind, proto) as sock:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                sock.bind(addr)
+    except OSError as exc:
+        raise ConfigError(f"--serve {host}:{port}: cannot listen there: {exc.strerror or exc}") from None
 
 
 async def _start_server(

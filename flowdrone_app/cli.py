@@ -1,7 +1,8 @@
 """The ``flowdrone`` command line.
 
 Exit status: 0 success; 2 bad usage or configuration (the message names the field, value and why);
-1 the flight failed, or left the flight envelope (the log written so far is kept and named).
+1 the flight failed, left the flight envelope, or its policy was handed back by the policy monitor (the
+  log written so far is kept and named).
 """
 
 from __future__ import annotations
@@ -179,7 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="drill, repeatable: TARGET fails as TYPE from mission time T for S seconds, as PX4's "
         "MAV_CMD_INJECT_FAILURE: mast0-4|mast|daq|policy|estimator|link|loop, off|stuck|garbage|wrong|"
         "slow|delayed|intermittent (daq also overrun); e.g. mast2:stuck@12:5, policy:off@14:2; "
-        "stall@T:S blocks the control loop (the watchdog must stop offboard). docs/RELIABILITY.md",
+        "loop:slow@T:S (or stall@T:S) blocks the control loop (the watchdog must stop offboard; real time "
+        "only: --realtime or a MAVLink backend). A drill that cannot fire (after the mission's end, a "
+        "target the controller lacks) is refused. docs/RELIABILITY.md",
     )
     fly.add_argument(
         "--policy",
@@ -215,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--recipe",
         default="ppo-fast",
-        help="ppo-fast (default: ~5 min on 2 cores, ~6 beside another job; docs/TRAINING.md), ppo-smoke "
+        help="ppo-fast (default: ~4 min on 2 cores, ~7 beside another job; docs/TRAINING.md), ppo-smoke "
         "(a short check), paper-sac (the paper's SAC: days)",
     )
     train.add_argument("--steps", type=int, default=None, help="environment steps (default: the recipe's)")
@@ -387,18 +390,35 @@ def _metrics_table(result: dict, console: Console) -> None:
                 f"late {link['late']}, bad {link['bad']}, rejected jumps {link['rejected_jumps']}, "
                 f"resyncs {link['resyncs']}, foreign {link['foreign']}, conflicts {link['conflicts']}[/]"
             )
-    for f in result.get("faults") or []:
-        when = "never active" if f["first_active_t_s"] is None else f"from t = {f['first_active_t_s']:.2f} s"
-        console.print(f"[yellow]injected fault {f['fault']}: {when}, {f['effects']} effects[/]")
+    _print_faults(result, console)
     for name, st in (result.get("storage") or {}).items():
         if st and st.get("ok") is False:
             console.print(
                 f"[bold red]{name.replace('_', ' ')} lost from t = {st.get('logging_stopped_at_t_s')} s: "
                 f"{st.get('reason')}; {st.get('rows_written')} rows kept, {st.get('rows_lost')} lost[/]"
             )
+    widened = (result.get("envelope") or {}).get("widened") or []
+    if widened:
+        console.print(
+            f"[bold yellow]WARNING: flight envelope limits set wider than their defaults (less protection): "
+            f"{'; '.join(widened)}[/]"
+        )
     console.print(f"flight log: {result['log_path']}")
     if not result.get("success", True):
         console.print(f"[bold red]FLIGHT NOT A SUCCESS: {result['outcome']}[/]")
+
+
+def _print_faults(result: dict, console: Console) -> None:
+    """What each injected fault did; one that never fired is said to prove nothing."""
+    for f in result.get("faults") or []:
+        when = "never active" if f["first_active_t_s"] is None else f"from t = {f['first_active_t_s']:.2f} s"
+        if f["first_active_t_s"] is None or not f["effects"]:
+            console.print(
+                f"[bold red]injected fault {f['fault']}: {when}, {f['effects']} effects: the drill never "
+                "fired and proves nothing[/]"
+            )
+        else:
+            console.print(f"[yellow]injected fault {f['fault']}: {when}, {f['effects']} effects[/]")
 
 
 def _serve_address(text: str | None) -> tuple[str, int] | None:

@@ -17,6 +17,7 @@ from flowdrone_app.backends.daq import DaqRecorder, DaqSource, load_recording
 from flowdrone_app.backends.factory import check_daq_spec, make_daq
 from flowdrone_app.backends.vehicle import VehicleBackend
 from flowdrone_app.config.builders import (
+    build_monitor,
     build_observer,
     build_prior,
     build_px4,
@@ -36,7 +37,7 @@ from flowdrone_app.core.controllers import (
     WindFeedforwardController,
     WindModelObserverController,
 )
-from flowdrone_app.core.faults import Fault, faults_for
+from flowdrone_app.core.faults import Fault, faults_for, never_fires_for, never_fires_in
 from flowdrone_app.core.wind_prior import PRIOR_NAME
 from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.runtime.clock import Clock
@@ -78,7 +79,7 @@ def build_controller(name: str, cfg: FlowdroneConfig, policy_dir: Path | None = 
                 f"{policy_dir or shipped_policy_dir(name)}: prior = {policy.prior!r}: the wind-unaware "
                 "controller flies its residual over PX4 alone"
             )
-        return ResidualController(name, build_px4(cfg), policy)
+        return ResidualController(name, build_px4(cfg), policy, monitor=build_monitor(cfg))
     if name == "wind-aware":
         return _wind_aware(cfg, policy_dir)
     raise ValueError(f"unknown controller {name!r}; known: {', '.join((*CONTROLLERS, AUTOPILOT_HOLD))}")
@@ -95,7 +96,9 @@ def _wind_aware(cfg: FlowdroneConfig, policy_dir: Path | None) -> FlightControll
         raise PolicyError(f"{where}: a wind-aware policy must observe the wind")
     px4 = build_px4(cfg)
     if policy.prior == PRIOR_NAME:  # over the model prior, whose observer flies when the wind is lost
-        return ResidualController("wind-aware", px4, policy, prior=build_prior(cfg))
+        return ResidualController(
+            "wind-aware", px4, policy, prior=build_prior(cfg), monitor=build_monitor(cfg)
+        )
     if policy.layout.prior_inputs:
         raise PolicyError(
             f"{where}: layout {policy.layout.name!r} observes the model "
@@ -105,7 +108,7 @@ def _wind_aware(cfg: FlowdroneConfig, policy_dir: Path | None) -> FlightControll
     unaware_dir = shipped_policy_dir("wind-unaware")
     if (unaware_dir / "card.json").is_file():
         fallback = ResidualController("wind-unaware", px4, ResidualPolicy.load(unaware_dir, "wind-unaware"))
-    return ResidualController("wind-aware", px4, policy, fallback)
+    return ResidualController("wind-aware", px4, policy, fallback, monitor=build_monitor(cfg))
 
 
 def build_mission(name: str, cfg: FlowdroneConfig) -> HoverGustMission:
@@ -133,13 +136,28 @@ def load_sensor_models(
 
 
 def check_faults(
-    faults: tuple[Fault, ...], stall: LoopFault | None, backend: str, daq: str
+    faults: tuple[Fault, ...],
+    stall: LoopFault | None,
+    backend: str,
+    daq: str,
+    *,
+    mission_s: float | None = None,
+    controller: str | None = None,
+    virtual_clock: bool = False,
 ) -> LoopFault | None:
-    """The faults this flight (``backend``, DAQ ``daq``) can inject, or :class:`ConfigError` naming the
-    one it cannot; returns the control loop's stall drill (``stall``, or loop:slow in ``faults``), if any."""
+    """The faults this flight (``backend``, DAQ ``daq``, ``controller``, a mission of ``mission_s``) can
+    inject, or :class:`ConfigError` naming the one it cannot and why (a drill that cannot fire would
+    report a pass it never earned); returns the control loop's stall drill (``stall``, or loop:slow in
+    ``faults``), if any."""
     loop = [f for f in faults if f.target == "loop"]
     if len(loop) + (stall is not None) > 1:
         raise ConfigError("--inject-fault: at most one loop stall per flight")
+    drills = [*faults, *([Fault("loop", "slow", stall.at_s, stall.for_s)] if stall is not None else [])]
+    for f in drills:
+        why = "" if mission_s is None else never_fires_in(f, mission_s, virtual_clock=virtual_clock)
+        why = why or ("" if controller is None else never_fires_for(f, controller))
+        if why:
+            raise ConfigError(f"--inject-fault {f.text}: {why}")
     if faults_for(faults, "link") and backend != "sim":
         raise ConfigError(
             "--inject-fault link:...: over MAVSDK the link is the vehicle's: run flowdrone sim-vehicle "

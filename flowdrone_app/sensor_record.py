@@ -34,6 +34,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shlex
 import shutil
 import threading
@@ -78,6 +79,13 @@ class RecordError(CalibrationError):
 class SweepStopped(RuntimeError):
     """The sweep stopped before its end (a failed station, a DAQ error, the operator); what was kept
     stays in the files and the same command continues it."""
+
+
+def check_out_path(out: Path) -> None:
+    """``--out`` names a file (``.`` or ``..`` name none; a folder or a missing one is refused by the
+    sweep's files, naming it)."""
+    if out.name in ("", ".", ".."):
+        raise RecordError(f"--out {out}: a folder; --out names the sweep's CSV file (e.g. --out tunnel.csv)")
 
 
 def state_path_of(csv_path: Path) -> Path:
@@ -142,7 +150,7 @@ def _read_journal(path: Path) -> Journal:
     for no, line in enumerate(raw[:end].splitlines(), start=1):
         try:
             event = json.loads(line)
-        except (json.JSONDecodeError, UnicodeDecodeError):
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             raise RecordError(f"{path}:{no}: not a JSON line; the journal is damaged") from None
         if journal is None:
             if not isinstance(event, dict) or event.get("format") != STATE_FORMAT:
@@ -479,9 +487,19 @@ class SimTunnelSetter:
         return None
 
 
+_PLACEHOLDER = re.compile(r"\{(speed|angle)(?::([0-9.+\- ]*[fgeFGE%]?))?\}")
+
+
+def substitute(arg: str, speed: float, angle: float) -> str:
+    """``arg`` with ``{speed}`` and ``{angle}`` (with an optional number format: ``{speed:.2f}``) filled
+    in: by a pattern, not ``str.format``, so that no attribute or index of anything can be reached."""
+    values = {"speed": speed, "angle": angle}
+    return _PLACEHOLDER.sub(lambda m: format(values[m.group(1)], m.group(2) or ""), arg)
+
+
 def check_set_command(template: str) -> list[str]:
     """The ``--set-command`` template split into arguments, checked: placeholders ``{speed}`` (m/s) and
-    ``{angle}`` (deg), format specs allowed (``{speed:.2f}``), and the program found."""
+    ``{angle}`` (deg), number formats allowed (``{speed:.2f}``), no other braces, the program found."""
     try:
         argv = shlex.split(template)
     except ValueError as exc:
@@ -489,12 +507,16 @@ def check_set_command(template: str) -> list[str]:
     if not argv:
         raise RecordError("--set-command: empty")
     for arg in argv:
-        try:
-            arg.format(speed=1.0, angle=90.0)
-        except (KeyError, IndexError, ValueError) as exc:
+        rest = _PLACEHOLDER.sub("", arg)
+        if "{" in rest or "}" in rest:
             raise RecordError(
-                f"--set-command: {arg!r}: {exc!r}; the placeholders are {{speed}} and {{angle}}"
-            ) from None
+                f"--set-command: {arg!r}: the placeholders are {{speed}} and {{angle}} only, with an "
+                "optional number format ({speed:.2f}); no other braces"
+            )
+        try:
+            substitute(arg, 1.0, 90.0)
+        except ValueError as exc:
+            raise RecordError(f"--set-command: {arg!r}: {exc}") from None
     if shutil.which(argv[0]) is None:
         raise RecordError(f"--set-command: no such program: {argv[0]!r}")
     return argv
@@ -507,7 +529,7 @@ class CommandSetter:
         self.argv = argv
 
     async def set(self, station: Station, number: str) -> float | None:
-        args = [a.format(speed=station.speed_m_s, angle=station.angle_deg) for a in self.argv]
+        args = [substitute(a, station.speed_m_s, station.angle_deg) for a in self.argv]
         proc = await asyncio.create_subprocess_exec(
             *args, stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE
         )
@@ -860,6 +882,7 @@ def _run_identity(opts: RecordOptions) -> tuple[str, str, dict[str, Any]]:
 def record(opts: RecordOptions, ask: Ask, console: Console) -> tuple[SweepResult, SweepFiles]:
     """Check everything, then record (or resume) the sweep. Raises :class:`RecordError` before writing
     anything, :class:`SweepStopped` when the sweep stops after it started."""
+    check_out_path(opts.out)
     kind, _, run = _run_identity(opts)
     argv = check_set_command(opts.set_command) if opts.set_command else None
     if opts.yes and kind != "sim" and argv is None:
@@ -870,6 +893,14 @@ def record(opts: RecordOptions, ask: Ask, console: Console) -> tuple[SweepResult
     files = SweepFiles(opts.out, opts.plan, run).check()
     journal = files.journal
     if journal is not None and len(journal.done) == opts.plan.n_stations:
+        extra = files.csv_path.stat().st_size - journal.csv_bytes
+        if extra:  # the journal closed the sweep: nothing of this recorder's can follow it
+            raise RecordError(
+                f"{files.csv_path}: the sweep is complete in its first {journal.csv_bytes} bytes, but "
+                f"{extra} more follow that its journal never recorded (written by something else): sensor "
+                f"train and evaluate would refuse the file; cut it back (truncate -s {journal.csv_bytes} "
+                f"{files.csv_path}) or record to another --out"
+            )
         result = SweepResult(0, len(journal.done), opts.plan.n_stations, journal.rows, {}, 0.0, 0.0, 0, True)
         return result, files
     return asyncio.run(_record(opts, kind, files, argv, None if opts.yes else ask, console)), files

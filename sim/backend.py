@@ -78,6 +78,8 @@ class SimVehicle:
         if any(f.target != "link" for f in faults):
             raise ValueError(f"SimVehicle injects link faults only, got {[f.text for f in faults]}")
         self.link_faults = tuple(faults)
+        # per fault (its text): [first mission time it acted, setpoints it dropped or delayed]
+        self.link_fault_effects: dict[str, list[float | int | None]] = {f.text: [None, 0] for f in faults}
         self.setpoints_dropped = 0
         self.setpoints_delayed = 0
         self._sent = 0
@@ -205,8 +207,15 @@ class SimVehicle:
             return
         self._sent += 1
         t = self.sim.t_s
-        active = {f.kind for f in self.link_faults if f.active(t)}
-        if "off" in active or ("intermittent" in active and self._sent % 2 == 0):
+        acting = [f for f in self.link_faults if f.active(t)]
+        active = {f.kind for f in acting}
+        dropped = "off" in active or ("intermittent" in active and self._sent % 2 == 0)
+        for f in acting:
+            if f.kind == "delayed" or (f.kind == "off" or self._sent % 2 == 0):
+                effect = self.link_fault_effects[f.text]
+                effect[0] = t if effect[0] is None else effect[0]
+                effect[1] = int(effect[1] or 0) + 1
+        if dropped:
             self.setpoints_dropped += 1
             return
         if "delayed" in active:

@@ -47,10 +47,10 @@ def fly_closed_loop(cfg, *, pos, quat=None, seconds=5.0, wind=None, controller=N
     return np.array(ts), np.array(ps), np.array(tilts), final
 
 
-def write_hostile_policy(out_dir, controller: str = "wind-aware"):
-    """The shipped ``controller`` policy with its roll output biased to saturation: finite weights that
-    load, flying away at the residual's full 0.3 rad/s where PX4 is clipped below it (the wind-unaware's
-    0.1 rad/s)."""
+def write_hostile_policy(out_dir, controller: str = "wind-aware", roll: float = 0.8):
+    """The shipped ``controller`` policy with its roll output held at ``roll`` of its limit: finite
+    weights that load, flying away (0.8 x 0.3 rad/s where PX4 is clipped to 0.1) under the policy
+    monitor's FDE_BIAS (0.85): the flight envelope must catch it."""
     import shutil
 
     from flowdrone_app.models.policy import shipped_policy_dir
@@ -58,6 +58,52 @@ def write_hostile_policy(out_dir, controller: str = "wind-aware"):
     shutil.copytree(shipped_policy_dir(controller), out_dir)
     z = dict(np.load(out_dir / "policy.npz"))
     last = max(int(k[1:]) for k in z if k.startswith("b"))
-    z[f"b{last}"] = z[f"b{last}"] + np.array([50.0, 0.0, 0.0, 0.0])
+    z[f"w{last}"][0, :] = 0.0
+    z[f"b{last}"][0] = np.arctanh(roll)
     np.savez(out_dir / "policy.npz", **z)
+    return out_dir
+
+
+HOSTILE_KINDS = ("bias", "bang-bang", "chatter")
+
+
+def write_crafted_policy(out_dir, kind: str, controller: str = "wind-unaware"):
+    """A finite, loadable hostile policy (one hidden layer of 4), as an attacker would write one:
+
+    * ``bias``: all four outputs held at 0.94 of their limits (under the 0.95 every-output test);
+    * ``bang-bang``: all four at +-1, switched by the sign of the world rates and the vertical
+      velocity (relay feedback);
+    * ``chatter``: the rate outputs at +-0.93 (+-0.28 rad/s) against the sign of the world rates: the
+      rate loop follows within a tick, so they flip every tick (20 Hz), the thrust output 0.
+    """
+    import json
+    from pathlib import Path
+
+    from flowdrone_app.core.observation import LAYOUTS
+    from flowdrone_app.models.policy import shipped_policy_dir
+
+    layout = {"wind-unaware": "wind-unaware", "wind-aware": "wind-aware"}[controller]
+    size = LAYOUTS[layout].size
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True)
+    w0, b0 = np.zeros((4, size)), np.zeros(4)
+    w1, b1 = np.zeros((4, 4)), np.zeros(4)
+    if kind == "bias":
+        b1[:] = np.arctanh(0.94)
+    else:
+        for i in range(3):  # hidden i: the sign of world rate i (inputs 9-11, scaled by 2 rad/s)
+            w0[i, 9 + i] = 1e4
+        w0[3, 8] = 1e4  # hidden 3: the sign of the vertical velocity
+        gain = 50.0 if kind == "bang-bang" else np.arctanh(0.93)
+        for i in range(3):
+            w1[i, i] = -gain
+        if kind == "bang-bang":
+            w1[3, 3] = -gain
+    np.savez(
+        out_dir / "policy.npz", w0=w0, b0=b0, w1=w1, b1=b1, obs_mean=np.zeros(size), obs_std=np.ones(size)
+    )
+    card = json.loads((shipped_policy_dir(controller) / "card.json").read_text())
+    card["hidden_sizes"] = [4]
+    card["crafted"] = f"hostile: {kind}"
+    (out_dir / "card.json").write_text(json.dumps(card))
     return out_dir

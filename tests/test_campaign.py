@@ -266,7 +266,7 @@ nominal = []
 def test_condition_ids_and_order(tmp_path: Path) -> None:
     """group x direction x fault x condition x seed; ids without conditions as they always were."""
     body = SHORT.replace("seeds = [1, 2]", "seeds = [1, 2]\ndirections_deg = [0, 90]")
-    body += 'faults = ["none", "policy:off@1.5:1"]\n' + CONDITIONS
+    body += 'faults = ["none", "mast0:off@1.5:1"]\n' + CONDITIONS
     campaign = load_campaign(_write(tmp_path / "c.toml", body))
     ids = [f.id for f in campaign.flights]
     assert len(ids) == 2 * 2 * 2 * 2 * 2 == len(set(ids))
@@ -275,10 +275,10 @@ def test_condition_ids_and_order(tmp_path: Path) -> None:
         "wind-aware_d000_fnone_cnominal_s02",
         "wind-aware_d000_fnone_cgust-3_s01",
         "wind-aware_d000_fnone_cgust-3_s02",
-        "wind-aware_d000_fpolicy-off_cnominal_s01",
+        "wind-aware_d000_fmast0-off_cnominal_s01",
     ]
     assert (
-        ids[8] == "wind-aware_d090_fnone_cnominal_s01" and ids[-1] == "baseline_d090_fpolicy-off_cgust-3_s02"
+        ids[8] == "wind-aware_d090_fnone_cnominal_s01" and ids[-1] == "baseline_d090_fmast0-off_cgust-3_s02"
     )
     assert [f.condition for f in campaign.flights[:4]] == ["nominal", "nominal", "gust-3", "gust-3"]
     assert flight_id("wind-aware", "d000", 3, condition="gust-3") == "wind-aware_d000_cgust-3_s03"
@@ -583,7 +583,12 @@ def test_one_folder_one_run_at_a_time(short_file: Path, tmp_path: Path) -> None:
             run_campaign(short_file, out, show_progress=False)
 
 
-def test_a_failing_flight_is_recorded_and_the_campaign_goes_on(tmp_path: Path) -> None:
+def test_a_failing_flight_is_recorded_and_the_campaign_goes_on(tmp_path: Path, monkeypatch) -> None:
+    # a policy folder emptied after the campaign was checked (load_campaign refuses an empty one): each of
+    # its flights then fails, and the campaign must go on with the others
+    import flowdrone_app.campaign.spec as spec_module
+
+    monkeypatch.setattr(spec_module, "_check_group_policy", lambda *a: None)
     (tmp_path / "empty_policy").mkdir()
     spec = SHORT.replace('["wind-aware", "baseline"]', '["broken", "baseline"]')
     spec += '\n[groups.broken]\ncontroller = "wind-aware"\npolicy = "empty_policy"\n'
@@ -626,7 +631,8 @@ def test_a_fault_campaign_flies_each_fault_and_writes_the_reliability_table(tmp_
         (fault, group)
         for fault in ("none", "policy:off@1.5:1", "mast2:stuck@1.2:1")
         for group in ("wind-aware", "baseline")
-    }
+    } - {("policy:off@1.5:1", "baseline")}  # the baseline flies no policy: the drill is not flown for it
+    assert campaign.skipped == (("baseline", "policy:off@1.5:1", campaign.skipped[0][2]),)
     policy_off = rows[("policy:off@1.5:1", "wind-aware")]
     assert "| 0 |" in policy_off and policy_off.rstrip().endswith("| met |")  # fell back on the tick
     assert "fallback on detection" in table and "| yes |" in rows[("mast2:stuck@1.2:1", "wind-aware")]

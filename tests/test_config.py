@@ -114,8 +114,10 @@ def test_every_number_is_finite_and_bounded(field, is_list):
         ("link.stall_margin_s=5", "less than or equal to 1"),
         ("link.link_lost_s=60", "less than or equal to 5"),
         ("envelope.GF_MAX_HOR_DIST=0", "greater than or equal to 0.5"),  # PX4's 0 = off is refused
-        ("envelope.FDE_POS_ERR=9", "below GF_MAX_HOR_DIST"),
-        ("envelope.FDE_TILT=70", "below FD_FAIL_R"),
+        ("envelope.FDE_POS_ERR=3.5", "at least 2 m below GF_MAX_HOR_DIST"),
+        ("envelope.FDE_POS_ERR=9", "less than or equal to 5"),
+        ("envelope.FDE_TILT=70", "less than or equal to 55"),
+        ("envelope.FD_FAIL_R=50", "below FD_FAIL_R"),  # FDE_TILT 50 is not below it
         ("mission.setpoint_enu_m=[0, 0, 0.1]", "must be between"),  # below the floor
         ("mission.setpoint_enu_m=[0, 0, 40]", "must be between"),  # above the vertical fence
         ("sim.control_rate_hz=0.001", "greater than or equal to 10"),

@@ -215,7 +215,8 @@ def test_a_flight_the_envelope_ends_is_held_then_landed_by_px4(tmp_path, gcs):
     commands Land, waits for the ground, and exits 1."""
     from conftest import write_hostile_policy
 
-    hostile = write_hostile_policy(tmp_path / "hostile", "wind-unaware")
+    # the roll output held at its limit (one output: under the policy monitor's rules, the envelope's)
+    hostile = write_hostile_policy(tmp_path / "hostile", "wind-unaware", roll=0.9999)
     proc = run_app(
         fly_command(
             tmp_path,

@@ -254,7 +254,7 @@ def _bad_runs(tmp):
             "only with --daq sim",
         ),
         ([*sim, "--set-command", "no-such-program-xyz {speed}", *out], "no such program"),
-        ([*sim, "--set-command", "true {sped}", *out], "the placeholders are {speed} and {angle}"),
+        ([*sim, "--set-command", "true {sped}", *out], "the placeholders are {speed} and {angle} only"),
         ([*sim, "--out", str(tmp / "adir")], "is a directory"),
         ([*sim, "--out", str(tmp / "no" / "o.csv")], "does not exist"),
         ([*sim, "--out", str(tmp / "existing.csv")], "is not a sweep this command recorded"),

@@ -716,6 +716,20 @@ async def test_websocket_origin(aiohttp_client, origin, status):
 
 
 @pytest.mark.asyncio
+async def test_two_origin_headers_are_refused_even_when_the_first_is_its_own(aiohttp_client):
+    from multidict import CIMultiDict
+
+    app = make_app(_published_hub(), FLIGHT_INFO)
+    client = await aiohttp_client(app)
+    own = f"http://127.0.0.1:{client.server.port}"
+    for pair in ((own, "http://evil.example"), (own, own)):
+        headers = CIMultiDict([("Origin", pair[0]), ("Origin", pair[1])])
+        resp = await client.get("/api/status", headers=headers)
+        assert resp.status == 403 and "at most one Origin header" in await resp.text()
+    assert (await client.get("/api/status", headers={"Origin": own})).status == 200
+
+
+@pytest.mark.asyncio
 async def test_an_allowed_origin_may_read_the_stream(aiohttp_client):
     hub = _published_hub()
     app = make_app(

@@ -79,14 +79,24 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     from flowdrone_app.config.loader import ConfigError
 
     console = Console(stderr=True) if args.json else Console()
-    run = run_campaign(
-        args.file,
-        args.out,
-        jobs=args.jobs,
-        executor=args.executor,
-        ray_address=args.ray_address,
-        console=console,
-    )
+    try:
+        run = run_campaign(
+            args.file,
+            args.out,
+            jobs=args.jobs,
+            executor=args.executor,
+            ray_address=args.ray_address,
+            console=console,
+        )
+    except OSError as exc:  # the campaign folder itself cannot be written (a full disk): a storage fault
+        where = exc.filename or args.out
+        Console(stderr=True).print(
+            f"flowdrone: campaign stopped: cannot write {where}: {exc.strerror or exc}; the flights finished "
+            f"before are kept in {args.out}: free space and rerun the same command to resume",
+            markup=False,
+            soft_wrap=True,
+        )
+        return 1
     out: dict[str, Any] = {
         **run.summary(),
         "dir": str(args.out),

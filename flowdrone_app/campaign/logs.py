@@ -71,7 +71,7 @@ def _judge(sidecar: Path) -> FoundLog:
         meta = json.loads(sidecar.read_text(encoding="utf-8"))
         if not isinstance(meta, dict):
             raise ValueError("not a JSON object")
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:
         return FoundLog(csv, sidecar, "corrupt", None, f"sidecar not readable: {exc}")
     csv = sidecar.parent / str(meta.get("csv", csv.name))
     result = meta.get("result")
@@ -151,5 +151,5 @@ def read_json(path: Path) -> Any | None:
     """The JSON in ``path``, or None when it is missing or not readable."""
     try:
         return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None

@@ -48,6 +48,7 @@ class FaultFlight:
     rows: int
     ticks: int | None
     logging_lost: bool
+    fired: bool | None = None  # the drill acted (its result counts effects); None: no drill, or no result
 
 
 def _outcome(rec: dict[str, Any], result: dict[str, Any]) -> tuple[str, bool]:
@@ -62,6 +63,8 @@ def _outcome(rec: dict[str, Any], result: dict[str, Any]) -> tuple[str, bool]:
         return "ended by the envelope", False
     if env.get("left"):
         return "left the envelope", False
+    if env.get("handed_back"):
+        return "handed back", False
     return "ok", False
 
 
@@ -152,6 +155,18 @@ def _flight(out_dir: Path, spec: dict[str, Any]) -> FaultFlight:
         rows=data["rows"],
         ticks=(result.get("loop") or {}).get("ticks"),
         logging_lost=bool(storage) and storage.get("ok") is False,
+        fired=_fired(result) if fault is not None else None,
+    )
+
+
+def _fired(result: dict[str, Any]) -> bool | None:
+    """Whether every injected fault of a flight acted (None where the flight has no result)."""
+    faults = result.get("faults")
+    if not isinstance(faults, list) or not faults:
+        return None
+    return all(
+        isinstance(f, dict) and f.get("first_active_t_s") is not None and (f.get("effects") or 0) > 0
+        for f in faults
     )
 
 
@@ -216,7 +231,8 @@ def reliability_table(flights: list[FaultFlight]) -> tuple[list[str], list[list[
         ticks = sum(m.ticks or m.rows for m in members)
         lost = any(m.logging_lost for m in members)
         bounds = [base.get((m.condition, m.direction, m.seed), float("nan")) + GOAL_MARGIN_M for m in members]
-        met = all(
+        never = sum(m.fired is False for m in members) if fault != "none" else 0
+        met = never == 0 and all(
             not m.crashed
             and not m.flyaway
             and m.fallback_on_detection is not False
@@ -243,7 +259,7 @@ def reliability_table(flights: list[FaultFlight]) -> tuple[list[str], list[list[
                 _cell([m.max_error_m for m in members]),
                 "-" if fault == "none" else _cell(deltas),
                 f"{kept}/{ticks}" + (" (logging lost)" if lost else ""),
-                "met" if met else "MISSED",
+                "met" if met else ("MISSED (never fired: " + str(never) + ")" if never else "MISSED"),
             ]
         )
     return header, rows

@@ -392,6 +392,8 @@ def run_campaign(
         raise ConfigError(f"--out {out}: exists and is not a folder")
     (out / logs.FLIGHTS_DIR).mkdir(parents=True, exist_ok=True)
     console = console or Console(stderr=True)
+    for group, fault, why in campaign.skipped:
+        console.print(f"[dim]not flown: {fault} for {group}: {why}[/]")
     with _locked(out):
         _check_same_campaign(out, campaign)
         statuses = [_prepare_flight(out, f) for f in campaign.flights]

@@ -15,7 +15,6 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-import tomllib
 import zlib
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
@@ -23,11 +22,18 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, model_validator
 
-from flowdrone_app.config.loader import PROFILES, ConfigError, load_config, parse_override
+from flowdrone_app.config.loader import PROFILES, ConfigError, load_config, parse_override, parse_toml_text
 from flowdrone_app.core.controllers import AUTOPILOT_HOLD, CONTROLLERS
-from flowdrone_app.core.faults import Fault, FaultSpecError
+from flowdrone_app.core.faults import (
+    POLICY_CONTROLLERS,
+    Fault,
+    FaultSpecError,
+    never_fires_for,
+    never_fires_in,
+)
+from flowdrone_app.models.policy import PolicyError, ResidualPolicy
 from flowdrone_app.config.models import FlowdroneConfig
 
 FORMAT_VERSION = 1
@@ -45,11 +51,22 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+MAX_SEED = 2**63 - 1  # sim.seed's range, as flowdrone fly --seed bounds it
+MAX_SEEDS = 10_000  # seeds per campaign: 10 000 flights of each group and condition is weeks of flying
+MAX_FLIGHTS = 100_000  # flights per campaign, all groups, directions, faults and conditions together
+
+
 class SeedRange(_Strict):
     """``seeds = { count = 10, first = 100 }``: seeds first, first + 1, ..., first + count - 1."""
 
-    count: int = Field(gt=0)
+    count: int = Field(gt=0, le=MAX_SEEDS)
     first: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _last_in_range(self) -> SeedRange:
+        if self.first + self.count - 1 > MAX_SEED:
+            raise ValueError(f"the last seed ({self.first + self.count - 1}) is above {MAX_SEED}")
+        return self
 
 
 class UniformRange(_Strict):
@@ -94,7 +111,8 @@ def _range_from_list(dotted: str, value: Any) -> Any:
 
 
 SeedsField = Annotated[
-    Annotated[list[Annotated[int, Field(ge=0)]], Tag("<list>")] | Annotated[SeedRange, Tag("<range>")],
+    Annotated[list[Annotated[int, Field(ge=0, le=MAX_SEED)]], Field(max_length=MAX_SEEDS), Tag("<list>")]
+    | Annotated[SeedRange, Tag("<range>")],
     Discriminator(_seeds_tag),
 ]
 SweepValue = Annotated[
@@ -209,16 +227,21 @@ class Campaign:
     spec: CampaignSpec
     source: Path  # the campaign file
     flights: tuple[FlightSpec, ...]
+    # (group, fault, why): the drills not flown by a group because they cannot fire in its flights
+    skipped: tuple[tuple[str, str, str], ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         spec = self.spec.model_dump(mode="json")
         if spec.get("conditions") is None:  # a campaign without conditions is recorded as before
             spec.pop("conditions", None)
-        return {
+        out = {
             "format_version": FORMAT_VERSION,
             "source": str(self.source),
             "spec": spec,
         }
+        if self.skipped:  # a campaign without skipped drills is recorded as before
+            out["skipped_drills"] = [{"group": g, "fault": f, "why": w} for g, f, w in self.skipped]
+        return out
 
 
 # --- reading and validating -------------------------------------------------------------------------
@@ -396,13 +419,14 @@ def load_campaign(path: str | Path) -> Campaign:
     if not path.is_file():
         raise ConfigError(f"campaign file {str(path)!r} does not exist")
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    data = parse_toml_text(text, str(path))
     spec = parse_campaign(data, str(path))
-    return Campaign(spec, path, expand(spec, path))
+    skipped: list[tuple[str, str, str]] = []
+    flights = expand(spec, path, skipped)
+    return Campaign(spec, path, flights, tuple(skipped))
 
 
 # --- expansion --------------------------------------------------------------------------------------
@@ -488,8 +512,29 @@ def _group_settings(spec: CampaignSpec, group: str, base: Path) -> tuple[str, tu
     return g.controller or group, files, [*spec.overrides, *g.overrides]
 
 
-def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
+def _check_group_policy(source: str, group: str, controller: str, given: Any, policy: str) -> None:
+    """A group's policy folder loads as its controller would load it, before any flight is flown."""
+    where = f"groups.{group}.policy"
+    if controller not in POLICY_CONTROLLERS:
+        _fail(source, where, given, f"the {controller} controller flies no learned policy")
+    if not Path(policy).is_dir():
+        _fail(source, where, given, f"no policy directory {policy}")
+    try:
+        loaded = ResidualPolicy.load(Path(policy), "wind-unaware" if controller == "wind-unaware" else None)
+    except PolicyError as exc:
+        _fail(source, where, given, f"not a usable policy: {exc}")
+    if controller == "wind-aware" and not loaded.layout.wind_axes:
+        _fail(source, where, given, "a wind-aware policy must observe the wind")
+
+
+def expand(
+    spec: CampaignSpec, source: Path, skipped: list[tuple[str, str, str]] | None = None
+) -> tuple[FlightSpec, ...]:
     """Every flight, in order: group, direction, fault, condition, seed. Each configuration is validated.
+
+    A drill that cannot fire in a flight (it starts after the mission's end, or the loop watchdog's in
+    virtual time) fails the campaign; one the group's controller lacks the target of (policy:* for the
+    baseline) is not flown for that group, and is named in ``skipped``.
 
     A flight's overrides, later wins: the campaign's, the group's, the condition's, the direction, the
     sweep's draws (a condition may set the direction only without directions_deg: _check_conditions).
@@ -498,14 +543,23 @@ def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
     directions: list[float | None] = list(spec.directions_deg) if spec.directions_deg is not None else [None]
     fault_list: list[str | None] = list(spec.faults) if spec.faults is not None else [None]
     conditions: list[tuple[str, list[str]]] = list((spec.conditions or {"": []}).items())
+    total = len(spec.controllers) * len(directions) * len(fault_list) * len(conditions) * len(spec.seed_list)
+    if total > MAX_FLIGHTS:
+        _fail(
+            str(source),
+            "seeds",
+            spec.seeds if isinstance(spec.seeds, SeedRange) else f"{len(spec.seed_list)} seeds",
+            f"{total} flights (groups x directions x faults x conditions x seeds): a campaign is at most "
+            f"{MAX_FLIGHTS}",
+        )
     flights: list[FlightSpec] = []
     configs: dict[tuple[tuple[str, ...], tuple[str, ...]], FlowdroneConfig] = {}
     for group in spec.controllers:
         controller, files, overrides = _group_settings(spec, group, base)
         g = spec.groups.get(group) or GroupSpec()
         policy = _resolve_file(g.policy, base) if g.policy else None
-        if policy is not None and not Path(policy).is_dir():
-            _fail(str(source), f"groups.{group}.policy", g.policy, f"no policy directory {policy}")
+        if policy is not None:
+            _check_group_policy(str(source), group, controller, g.policy, policy)
         for direction, fault, (condition, cond_overrides), seed in (
             (d, f, c, s) for d in directions for f in fault_list for c in conditions for s in spec.seed_list
         ):
@@ -522,6 +576,17 @@ def expand(spec: CampaignSpec, source: Path) -> tuple[FlightSpec, ...]:
                     where = f"conditions.{condition}: " if condition else ""
                     raise ConfigError(f"{source}: {where}group {group!r}, seed {seed}: {exc}") from None
             cfg = configs[key]
+            if fault not in (None, "none"):
+                drill = Fault.parse(str(fault))
+                why = never_fires_in(drill, cfg.mission.duration_s, virtual_clock=spec.backend == "sim")
+                if why:
+                    i = list(spec.faults or []).index(fault)
+                    _fail(str(source), f"faults.{i}", fault, why)
+                why = never_fires_for(drill, controller)
+                if why:
+                    if skipped is not None and (group, str(fault), why) not in skipped:
+                        skipped.append((group, str(fault), why))
+                    continue
             label = "drnd" if SWEPT_DIRECTION_KEY in swept else direction_label(cfg.mission.direction_deg)
             flabel = fault_label(fault) if fault is not None else ""
             flights.append(

@@ -16,6 +16,7 @@ from flowdrone_app.core.disturbance_observer import DisturbanceObserver, Observe
 from flowdrone_app.core.aero import DragModel
 from flowdrone_app.core.envelope import EnvelopeLimits, FlightEnvelope
 from flowdrone_app.core.hover_thrust_estimator import HteParams
+from flowdrone_app.core.policy_monitor import MonitorLimits, PolicyMonitor
 from flowdrone_app.core.wind_prior import WindModelPrior
 from flowdrone_app.core.wind_prior_batched import BatchedDisturbanceObserver, BatchedWindModelPrior
 from flowdrone_app.core.px4_control import Px4Controller, Px4Gains
@@ -95,7 +96,17 @@ def command_limits(cfg: FlowdroneConfig) -> CommandLimits:
 
 def build_envelope(cfg: FlowdroneConfig) -> FlightEnvelope:
     """The flight envelope every controller flies inside; home is the ENU origin (z = 0 on the ground)."""
-    return FlightEnvelope(EnvelopeLimits.from_params(cfg.envelope.model_dump()), home_alt_m=0.0)
+    return FlightEnvelope(
+        EnvelopeLimits.from_params(cfg.envelope.model_dump()),
+        home_alt_m=0.0,
+        widened=tuple(cfg.envelope.widened()),
+    )
+
+
+def build_monitor(cfg: FlowdroneConfig) -> PolicyMonitor:
+    """The policy monitor a learned residual flies under (``FDE_SAT``, ``FDE_CHATTER``)."""
+    e = cfg.envelope
+    return PolicyMonitor(MonitorLimits(sat=e.FDE_SAT, chatter=e.FDE_CHATTER))
 
 
 def build_batched_px4(cfg: FlowdroneConfig, n: int) -> BatchedPx4Controller:

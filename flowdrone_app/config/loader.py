@@ -7,8 +7,9 @@ Precedence (later wins): ``defaults/flowdrone.toml`` < each ``--config`` file in
 
 from __future__ import annotations
 
+import json
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -30,11 +31,62 @@ def _packaged_text(name: str) -> str:
     return resources.files(DEFAULTS_PACKAGE).joinpath("defaults", name).read_text(encoding="utf-8")
 
 
-def _parse_toml(text: str, source: str) -> dict[str, Any]:
+MAX_INPUT_CHARS = 1_000_000  # a configuration, campaign or card file: far above any real one
+MAX_NESTING = 32  # tables and arrays within each other: the deepest real file has 4
+
+
+def nesting_problem(data: Any, max_depth: int = MAX_NESTING) -> str:
+    """Why ``data`` (parsed TOML or JSON) is nested too deep to be an input ("" when it is not); walked
+    without recursion, so that any depth is answered."""
+    stack: list[tuple[Any, int]] = [(data, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, Mapping | list | tuple):
+            if depth > max_depth:
+                return f"nested more than {max_depth} levels deep (tables and arrays within each other)"
+            children = node.values() if isinstance(node, Mapping) else node
+            stack.extend((c, depth + 1) for c in children)
+    return ""
+
+
+def _bounded(
+    text: str,
+    source: str,
+    error: type[ValueError],
+    parse: Callable[[str], Any],
+    decode_error: type[Exception],
+    what: str,
+) -> Any:
+    """``parse(text)`` bounded in size and nesting before and after parsing, so that no input file ends
+    in a traceback; ``error`` (naming ``source``) for anything refused."""
+    if len(text) > MAX_INPUT_CHARS:
+        raise error(f"{source}: {len(text)} characters: an input file is at most {MAX_INPUT_CHARS}")
     try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+        data = parse(text)
+    except decode_error as exc:
+        raise error(f"{source}: not {what}: {exc}") from None
+    except RecursionError:
+        raise error(f"{source}: nested too deep to read (tables and arrays within each other)") from None
+    why = nesting_problem(data)
+    if why:
+        raise error(f"{source}: {why}")
+    return data
+
+
+def parse_toml_text(text: str, source: str, error: type[ValueError] = ConfigError) -> dict[str, Any]:
+    """TOML from an input file, bounded (:func:`_bounded`)."""
+    return _bounded(text, source, error, tomllib.loads, tomllib.TOMLDecodeError, "valid TOML")
+
+
+def parse_json_text(
+    text: str, source: str, error: type[ValueError] = ConfigError, what: str = "valid JSON"
+) -> Any:
+    """JSON from an input file, bounded (``what`` it should be, for the message when it is not JSON)."""
+    return _bounded(text, source, error, json.loads, json.JSONDecodeError, what)
+
+
+def _parse_toml(text: str, source: str) -> dict[str, Any]:
+    return parse_toml_text(text, source)
 
 
 def _read_source(spec: str | Path) -> tuple[dict[str, Any], str]:

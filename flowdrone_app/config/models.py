@@ -430,33 +430,41 @@ class EnvelopeConfig(_Strict):
     not accepted).
     """
 
-    GF_MAX_HOR_DIST: Annotated[float, In(0.5, 500.0)] = Field(
+    GF_MAX_HOR_DIST: Annotated[float, In(0.5, 20.0)] = Field(
         5.0, description="m, horizontal distance from the hover point"
     )
-    GF_MAX_VER_DIST: Annotated[float, In(0.5, 500.0)] = Field(5.0, description="m above home")
-    FD_FAIL_R: Annotated[float, In(20.0, 85.0)] = Field(60.0, description="deg, PX4's default")
-    FD_FAIL_P: Annotated[float, In(20.0, 85.0)] = Field(60.0, description="deg, PX4's default")
+    GF_MAX_VER_DIST: Annotated[float, In(0.5, 20.0)] = Field(5.0, description="m above home")
+    FD_FAIL_R: Annotated[float, In(20.0, 70.0)] = Field(60.0, description="deg, PX4's default")
+    FD_FAIL_P: Annotated[float, In(20.0, 70.0)] = Field(60.0, description="deg, PX4's default")
     FD_FAIL_R_TTRI: Annotated[float, In(0.02, 1.0)] = Field(0.3, description="s, PX4's default")
     FD_FAIL_P_TTRI: Annotated[float, In(0.02, 1.0)] = Field(0.3, description="s, PX4's default")
-    FDE_POS_ERR: Annotated[float, In(0.2, 100.0)] = Field(
+    FDE_POS_ERR: Annotated[float, In(0.2, 5.0)] = Field(
         2.5, description="m, position error from the setpoint, FDE_LOOKAHEAD ahead"
     )
-    FDE_TILT: Annotated[float, In(10.0, 80.0)] = Field(50.0, description="deg")
-    FDE_RATE: Annotated[float, In(30.0, 720.0)] = Field(150.0, description="deg/s, body rate magnitude")
-    FDE_MIN_ALT: Annotated[float, In(0.05, 100.0)] = Field(0.3, description="m above home, the floor")
-    FDE_LOOKAHEAD: Annotated[float, In(0.1, 2.0)] = Field(
+    FDE_TILT: Annotated[float, In(10.0, 55.0)] = Field(50.0, description="deg")
+    FDE_RATE: Annotated[float, In(30.0, 220.0)] = Field(150.0, description="deg/s, body rate magnitude")
+    FDE_MIN_ALT: Annotated[float, In(0.2, 100.0)] = Field(0.3, description="m above home, the floor")
+    FDE_LOOKAHEAD: Annotated[float, In(0.25, 2.0)] = Field(
         0.5, description="s, how far ahead the position error's growth is projected"
     )
-    FDE_RECOVER_T: Annotated[float, In(0.5, 30.0)] = Field(
+    FDE_RECOVER_T: Annotated[float, In(0.5, 10.0)] = Field(
         5.0, description="s, to be back inside the controller envelope after leaving it"
+    )
+    # the policy monitor (core/policy_monitor.py): what a learned residual may command
+    FDE_SAT: Annotated[float, In(0.7, 0.9)] = Field(
+        0.85, description="every output held at this fraction of its limit or more for 0.75 s: handed back"
+    )
+    FDE_CHATTER: Annotated[float, In(0.2, 0.8)] = Field(
+        0.4, description="rate outputs' mean change per tick over 0.5 s at or above this: handed back"
     )
 
     @model_validator(mode="after")
     def _check(self) -> EnvelopeConfig:
-        if self.FDE_POS_ERR >= self.GF_MAX_HOR_DIST:
+        if self.FDE_POS_ERR + ENVELOPE_STOP_ROOM_M > self.GF_MAX_HOR_DIST:
             raise ValueError(
-                f"FDE_POS_ERR ({self.FDE_POS_ERR} m) must be below GF_MAX_HOR_DIST ({self.GF_MAX_HOR_DIST} m)"
-                ": the baseline must get control back before the geofence ends the flight"
+                f"FDE_POS_ERR ({self.FDE_POS_ERR} m) must be at least {ENVELOPE_STOP_ROOM_M:g} m below "
+                f"GF_MAX_HOR_DIST ({self.GF_MAX_HOR_DIST} m): the baseline must get control back, and room "
+                "to stop, before the geofence ends the flight"
             )
         if self.FDE_TILT >= min(self.FD_FAIL_R, self.FD_FAIL_P):
             raise ValueError(
@@ -468,6 +476,25 @@ class EnvelopeConfig(_Strict):
                 f"FDE_MIN_ALT ({self.FDE_MIN_ALT} m) must be below GF_MAX_VER_DIST ({self.GF_MAX_VER_DIST} m)"
             )
         return self
+
+    def widened(self) -> list[str]:
+        """Every limit set wider than its default (less protective), as "NAME = value (default d)": the
+        flight's summary and sidecar warn of each."""
+        out = []
+        for name, info in type(self).model_fields.items():
+            value, default = getattr(self, name), info.default
+            wider = value < default if name in LOWER_IS_WIDER else value > default
+            if wider:
+                out.append(f"{name} = {value:g} (default {default:g})")
+        return out
+
+
+# the controller envelope's edge and the geofence: the room the baseline has to stop a vehicle handed back
+# at the edge (docs/RELIABILITY.md: a policy that evades the
+# policy monitor, handed back at FDE_POS_ERR 5 m, went 1.3 m past it)
+ENVELOPE_STOP_ROOM_M = 2.0
+# limits where a smaller number protects less
+LOWER_IS_WIDER = frozenset({"FDE_MIN_ALT", "FDE_LOOKAHEAD"})
 
 
 class FlowdroneConfig(_Strict):

@@ -20,6 +20,7 @@ import numpy as np
 from flowdrone_app.core.aero import DragModel
 from flowdrone_app.core.disturbance_observer import DisturbanceObserver
 from flowdrone_app.core.observation import ObservationLayout, assemble_observation
+from flowdrone_app.core.policy_monitor import PolicyMonitor
 from flowdrone_app.core.px4_control import Px4Controller, Px4Output
 from flowdrone_app.core.residual import ResidualSpec, compose, residual_from_action
 from flowdrone_app.core.types import PositionSetpoint, RateThrustCommand, VehicleState, WindEstimate
@@ -64,9 +65,9 @@ class FlightController(Protocol):
 
     def reset(self) -> None: ...
 
-    def hand_back(self, reason: str) -> None:
-        """Give control to the PX4 baseline for the rest of the flight (the flight envelope was left);
-        the baseline itself has no one to hand back to and ignores it."""
+    def hand_back(self, reason: str, *, by: str = "flight envelope left") -> None:
+        """Give control to the PX4 baseline for the rest of the flight (``by``: what asked, the flight
+        envelope or the policy monitor); the baseline itself has no one to hand back to and ignores it."""
 
     def step(
         self, state: VehicleState, setpoint: PositionSetpoint, wind: WindEstimate, dt_s: float
@@ -84,7 +85,7 @@ class BaselineController:
     def reset(self) -> None:
         self.px4.reset()
 
-    def hand_back(self, reason: str) -> None:
+    def hand_back(self, reason: str, *, by: str = "flight envelope left") -> None:
         return None
 
     def step(
@@ -183,6 +184,7 @@ class ResidualController:
         timer: Callable[[], float] | None = None,
         budget_s: float = 0.010,
         prior: WindModelPrior | None = None,
+        monitor: PolicyMonitor | None = None,
     ):
         self.name = name
         self.px4 = px4
@@ -191,27 +193,47 @@ class ResidualController:
         self.timer = timer
         self.budget_s = budget_s
         self.prior = prior
+        # what the policy commands, judged tick by tick (core.policy_monitor); on by default
+        self.monitor = monitor if monitor is not None else PolicyMonitor()
         self.reset()
 
     def reset(self) -> None:
         self.px4.reset()
         self.handed_back = ""
+        self.monitor_trip = ""  # why the policy monitor handed back ("" while it has not)
+        self.monitor.reset()
+        self._judged = self.name
         self._saturated_ticks = 0
         self._last_thrust_n = self.px4.hover_thrust_n
         self._last_prior_acc = np.zeros(3)  # what the prior added on the previous tick (its observation)
         if self.prior is not None:
             self.prior.reset()
 
-    def hand_back(self, reason: str) -> None:
+    def hand_back(self, reason: str, *, by: str = "flight envelope left") -> None:
         if not self.handed_back:  # PX4's hover-thrust estimate stays: it is the baseline's own
-            self.handed_back = f"flight envelope left ({reason}): baseline in charge"
+            self.handed_back = f"{by} ({reason}): baseline in charge"
             if self.prior is not None:  # what the prior carried of the weight, to PX4's integrator
                 self.px4.absorb_vertical_feedforward(float(self._last_prior_acc[2]))
+
+    def _judge(self, squashed: np.ndarray, dt_s: float) -> str:
+        """Why the policy must be handed back for what it commands ("" while it may fly)."""
+        # Every output at its limit at once (full roll, pitch and yaw rate and thrust) is no way to hover:
+        # the shipped policies never did it for a single tick in 320 flights (docs/RELIABILITY.md), though
+        # one output or another sits at its limit most of the time. A broken or corrupted policy does.
+        if float(np.min(np.abs(squashed))) > SATURATED_ACTION:
+            self._saturated_ticks += 1
+            if self._saturated_ticks >= SATURATED_TICKS:
+                return f"every output at its limit for {self._saturated_ticks} ticks"
+        else:
+            self._saturated_ticks = 0
+        return self.monitor.observe(squashed, dt_s)
 
     def _baseline(self, out: Px4Output, reason: str) -> ControlOutput:
         return px4_only(out, "baseline", reason)
 
-    def _with_residual(self, policy: Policy, name: str, obs: np.ndarray, out: Px4Output, reason: str):
+    def _with_residual(
+        self, policy: Policy, name: str, obs: np.ndarray, out: Px4Output, reason: str, dt_s: float
+    ):
         if self.timer is None:
             action = policy.act(obs)
         else:
@@ -222,15 +244,15 @@ class ResidualController:
                 raise TimeoutError(f"took {took * 1e3:.0f} ms, over its {self.budget_s * 1e3:.0f} ms budget")
         if not np.all(np.isfinite(action)):
             raise ValueError(f"non-finite action {action}")
-        # Every output at its limit at once (full roll, pitch and yaw rate and thrust) is no way to hover:
-        # the shipped policies never did it for a single tick in 36 flights (5-9 m/s, turbulence 1 m/s),
-        # though one output or another sits at its limit most of the time. A broken or corrupted policy does.
-        if float(np.min(np.abs(np.tanh(action)))) > SATURATED_ACTION:
-            self._saturated_ticks += 1
-            if self._saturated_ticks >= SATURATED_TICKS:
-                raise ValueError(f"every output at its limit for {self._saturated_ticks} ticks")
-        else:
-            self._saturated_ticks = 0
+        squashed = np.tanh(np.asarray(action, dtype=float))
+        if name != self._judged:  # another policy (the fallback's) flies now: judged afresh
+            self.monitor.interrupted()
+            self._judged = name
+        trip = self._judge(squashed, dt_s)
+        if trip:  # what it commands is no way to fly: the baseline for the rest of the flight
+            self.monitor_trip = f"{name}: {trip}"
+            self.hand_back(self.monitor_trip, by="policy monitor")
+            return self._baseline(out, self.handed_back)
         res_rate, res_thrust = residual_from_action(action, policy.residual)
         rate, thrust = compose(
             out.rate_sp_flu_rad_s, out.thrust_n, res_rate, float(res_thrust), policy.residual
@@ -266,6 +288,7 @@ class ResidualController:
             return self._baseline(out, self.handed_back)
         policy, name, reason = self.policy, self.name, ""
         if unusable:
+            self.monitor.interrupted()
             reason = unusable
             if prior is not None:  # no wind: the prior's observer alone (a disturbance observer)
                 return self._prior_only(out, "disturbance-observer", f"{reason}: observer only, no residual")
@@ -276,8 +299,9 @@ class ResidualController:
             obs = policy_observation(
                 policy, state, setpoint, wind, prior_obs if policy.layout.prior_inputs else None
             )
-            return self._with_residual(policy, name, obs, out, reason)
+            return self._with_residual(policy, name, obs, out, reason, dt_s)
         except Exception as exc:  # a policy that errs must never take the vehicle down
+            self.monitor.interrupted()
             why = f"policy error: {type(exc).__name__}: {exc}"
             return self._baseline(out, why) if prior is None else self._prior_only(out, PRIOR_NAME, why)
 
@@ -309,9 +333,9 @@ class WindFeedforwardController:
         self.px4.reset()
         self.handed_back = ""
 
-    def hand_back(self, reason: str) -> None:
+    def hand_back(self, reason: str, *, by: str = "flight envelope left") -> None:
         if not self.handed_back:
-            self.handed_back = f"flight envelope left ({reason}): baseline in charge, no feedforward"
+            self.handed_back = f"{by} ({reason}): baseline in charge, no feedforward"
 
     def feedforward_acc(self, state: VehicleState, wind_enu_m_s: np.ndarray) -> np.ndarray:
         return drag_feedforward(state, wind_enu_m_s, self.drag, self.mass_kg, self.rotor_speed_sum_rad_s)
@@ -360,9 +384,9 @@ class DisturbanceObserverController:
         self.handed_back = ""
         self._last_thrust_n = self.px4.hover_thrust_n
 
-    def hand_back(self, reason: str) -> None:
+    def hand_back(self, reason: str, *, by: str = "flight envelope left") -> None:
         if not self.handed_back:
-            self.handed_back = f"flight envelope left ({reason}): baseline in charge, no observer"
+            self.handed_back = f"{by} ({reason}): baseline in charge, no observer"
             self.px4.absorb_vertical_feedforward(float(self.observer.feedforward()[2]))
 
     def step(
@@ -405,9 +429,9 @@ class WindModelObserverController:
         self._last_thrust_n = self.px4.hover_thrust_n
         self._last_acc_z = 0.0
 
-    def hand_back(self, reason: str) -> None:
+    def hand_back(self, reason: str, *, by: str = "flight envelope left") -> None:
         if not self.handed_back:
-            self.handed_back = f"flight envelope left ({reason}): baseline in charge, no prior"
+            self.handed_back = f"{by} ({reason}): baseline in charge, no prior"
             self.px4.absorb_vertical_feedforward(self._last_acc_z)  # what the prior carried of the weight
 
     def step(

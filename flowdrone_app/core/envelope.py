@@ -82,12 +82,15 @@ class FlightEnvelope:
 
     limits: EnvelopeLimits
     home_alt_m: float = 0.0  # the altitude GF_MAX_VER_DIST and FDE_MIN_ALT count from (ENU z of home)
+    widened: tuple[str, ...] = ()  # the limits set wider than their defaults (warned of in the result)
     events: list[dict[str, Any]] = field(default_factory=list)
     first_left: str = ""
     first_left_t_s: float | None = None
     ticks_outside: int = 0
     terminated: str = ""
     terminated_t_s: float | None = None
+    handed_back: str = ""  # why the policy monitor (core.policy_monitor) handed a policy back
+    handed_back_t_s: float | None = None
     _outside_since: float | None = None
     _roll_since: float | None = None
     _pitch_since: float | None = None
@@ -98,6 +101,7 @@ class FlightEnvelope:
         self.events.clear()
         self.first_left, self.first_left_t_s, self.ticks_outside, self.terminated = "", None, 0, ""
         self.terminated_t_s = None
+        self.handed_back, self.handed_back_t_s = "", None
         self._outside_since = self._roll_since = self._pitch_since = None
 
     @property
@@ -112,6 +116,20 @@ class FlightEnvelope:
         self.terminated, self.terminated_t_s = reason, t_s
         self._event(t_s, "envelope-terminate", reason)
         return EnvelopeVerdict(outside=reason, terminate=reason)
+
+    def note_handed_back(self, t_s: float, reason: str) -> None:
+        """The policy monitor handed the policy back (what it commanded, not where the vehicle is): the
+        flight's result says so as it says the envelope was left."""
+        if not self.handed_back:
+            self.handed_back, self.handed_back_t_s = reason, t_s
+            self._event(t_s, "policy-handed-back", reason)
+
+    def end(self, t_s: float, reason: str) -> str:
+        """The flight must end for ``reason`` (found outside the envelope's own checks: a late command
+        link); returns it, as the termination's reason."""
+        if not self.terminated:
+            self._terminate(t_s, reason)
+        return self.terminated
 
     def check(self, t_s: float, state: VehicleState, setpoint: PositionSetpoint) -> EnvelopeVerdict:
         lim = self.limits
@@ -215,7 +233,10 @@ class FlightEnvelope:
             "ticks_outside": self.ticks_outside,
             "terminated": self.terminated or None,
             "terminated_at_s": None if self.terminated_t_s is None else round(self.terminated_t_s, 6),
+            "handed_back": self.handed_back or None,
+            "handed_back_at_s": None if self.handed_back_t_s is None else round(self.handed_back_t_s, 6),
             "events": list(self.events),
+            "widened": list(self.widened),
         }
 
 

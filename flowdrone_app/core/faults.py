@@ -28,7 +28,11 @@ loop       the control loop: slow (its thread blocks for S seconds: the watchdog
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
+
+# a plain decimal number of seconds: float() would also take "14_0" (140), "nan", "inf" and " 1e3"
+_SECONDS = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 
 FAILURE_TYPES = ("off", "stuck", "garbage", "wrong", "slow", "delayed", "intermittent")
 
@@ -89,10 +93,9 @@ class Fault:
                 f"--inject-fault {text!r}: {target} fails as {', '.join(TARGET_TYPES[target])}; not {kind!r}"
             )
         at_text, colon, for_text = when.partition(":")
-        try:
-            at_s, for_s = float(at_text), float(for_text)
-        except ValueError:
-            raise FaultSpecError(usage) from None
+        if not (_SECONDS.fullmatch(at_text) and _SECONDS.fullmatch(for_text)):
+            raise FaultSpecError(usage)
+        at_s, for_s = float(at_text), float(for_text)
         if not colon or not (math.isfinite(at_s) and math.isfinite(for_s)):
             raise FaultSpecError(usage)
         if not 0.0 <= at_s <= MAX_FAULT_S or not 0.0 < for_s <= MAX_FAULT_S:
@@ -101,6 +104,34 @@ class Fault:
                 f"and S in (0, {MAX_FAULT_S:g}] s"
             )
         return cls(target, kind, at_s, for_s)
+
+
+# the controllers that fly a learned policy: a policy:* drill has nothing to fail in the others (the MAST,
+# the DAQ and the estimator run, and are logged, whoever flies)
+POLICY_CONTROLLERS = frozenset({"wind-aware", "wind-unaware"})
+
+
+def never_fires_in(fault: Fault, mission_s: float, *, virtual_clock: bool) -> str:
+    """Why ``fault`` cannot fire in a mission of ``mission_s`` seconds ("" when it can): a drill that never
+    fires reports a pass it has not earned."""
+    if fault.at_s >= mission_s:
+        return f"starts at {fault.at_s:g} s, when the mission ({mission_s:g} s) is over: it would never fire"
+    if fault.target == "loop" and virtual_clock:
+        return (
+            "the loop watchdog runs on a real-time clock only (a blocked thread does not move virtual "
+            "time): add --realtime, or fly over MAVLink"
+        )
+    return ""
+
+
+def never_fires_for(fault: Fault, controller: str) -> str:
+    """Why ``fault`` has nothing to fail in a flight of ``controller`` ("" when it has)."""
+    if fault.target == "policy" and controller not in POLICY_CONTROLLERS:
+        return (
+            f"the {controller} controller flies no learned policy (those that do: "
+            f"{', '.join(sorted(POLICY_CONTROLLERS))})"
+        )
+    return ""
 
 
 def faults_for(faults: tuple[Fault, ...] | list[Fault], *targets: str) -> tuple[Fault, ...]:

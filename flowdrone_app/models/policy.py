@@ -38,6 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, StrictInt, StrictStr,
 
 from flowdrone_app.core.observation import LAYOUTS, ObservationLayout
 from flowdrone_app.core.residual import ResidualSpec
+from flowdrone_app.config.loader import parse_json_text
 
 FORMAT_VERSION = 1
 POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
@@ -140,9 +141,10 @@ def _card_errors(card_path: Path, exc: ValidationError) -> str:
 def read_card(card_path: Path) -> tuple[PolicyCard, dict[str, Any]]:
     """The card's schema and its raw JSON object, or :class:`PolicyError` saying what is wrong."""
     try:
-        raw = json.loads(card_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        text = card_path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
         raise PolicyError(f"{card_path}: not a JSON model card: {exc}") from None
+    raw = parse_json_text(text, str(card_path), PolicyError, "a JSON model card")
     if not isinstance(raw, dict):
         raise PolicyError(
             f"{card_path}: the card is a JSON {_JSON_TYPES.get(type(raw), type(raw).__name__)} "

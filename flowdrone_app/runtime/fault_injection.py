@@ -57,6 +57,13 @@ class FaultInjector:
     def note(self, fault: Fault, n: int = 1) -> None:
         self.counts[fault.text] += n
 
+    def acted_elsewhere(self, fault: Fault, first_t_s: float | None, n: int) -> None:
+        """What a fault did outside the injector's wrappers (the loop's stall, the simulated vehicle's
+        link): its first time and its effects, for the summary."""
+        if first_t_s is not None:
+            self.first_active_t_s.setdefault(fault.text, round(first_t_s, 3))
+        self.counts[fault.text] += n
+
     def summary(self) -> list[dict[str, Any]]:
         return [
             {

@@ -18,7 +18,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from flowdrone_app.backends.vehicle import VehicleBackend
-from flowdrone_app.core.controllers import ControlOutput, FlightController
+from flowdrone_app.core.command_latency import LATE_LINK_MAVLINK_S, LATE_LINK_S, LateLinkJudge
+from flowdrone_app.core.controllers import AUTOPILOT_HOLD, ControlOutput, FlightController
 from flowdrone_app.core.envelope import INSIDE, EnvelopeVerdict, FlightEnvelope
 from flowdrone_app.core.metrics import AxisMetrics, axis_metrics, gust_onset_index
 from flowdrone_app.core.safety import CommandLimits, limit_command
@@ -96,6 +97,7 @@ class LoopStats:
     compute_us: list[float] = field(default_factory=list)
     late_us: list[float] = field(default_factory=list)  # wake-up after each tick's deadline (wall clock)
     envelope_state: str = ""  # what the operator is shown of the flight envelope (telemetry)
+    link: LateLinkJudge | None = None  # the command link's latency, as measured in the loop
 
     def summary(self) -> dict[str, Any]:
         c = np.array(self.compute_us) if self.compute_us else np.zeros(1)
@@ -110,6 +112,8 @@ class LoopStats:
             "limited_ticks": self.limited_ticks,
             "compute_us_p50": float(np.percentile(c, 50)),
             "compute_us_p99": float(np.percentile(c, 99)),
+            "command_latency_max_s": None if self.link is None else round(self.link.max_latency_s, 3),
+            "command_late_ticks": None if self.link is None else self.link.late_ticks,
         }
 
 
@@ -148,6 +152,9 @@ class FlightResult:
                 f"left the flight envelope at t = {env['first_left_at_s']:.2f} s ({env['first_reason']}); "
                 f"{env['ticks_outside']} ticks outside"
             )
+        if env.get("handed_back"):
+            at = env["handed_back_at_s"]
+            return f"handed back to the baseline at t = {at:.2f} s ({env['handed_back']})"
         return "ok"
 
     @property
@@ -175,6 +182,18 @@ class FlightResult:
             "faults": self.faults,
             "storage": self.storage,
         } | ({"truth": self.truth} if self.truth is not None else {})
+
+
+def _fault_summary(injector: FaultInjector | None, vehicle: VehicleBackend) -> list[dict[str, Any]] | None:
+    """What each injected fault did, the simulated vehicle's link faults included."""
+    if injector is None:
+        return None
+    link = getattr(vehicle, "link_fault_effects", None) or {}
+    for f in injector.faults:
+        if f.target == "link" and f.text in link:
+            first, n = link[f.text]
+            injector.acted_elsewhere(f, first, int(n or 0))
+    return injector.summary()
 
 
 def axis_label(axis_enu: np.ndarray) -> str:
@@ -205,6 +224,47 @@ def _check_envelope(
             f"left at t = {envelope.first_left_t_s:.2f} s ({envelope.first_left}); inside now"
         )
     return verdict
+
+
+def _stall(fault: LoopFault, injector: FaultInjector | None, t_s: float) -> None:
+    """The injected hang: blocks the event loop, as a real one would (and the drill says it acted)."""
+    time.sleep(fault.for_s)
+    if injector is not None:
+        for f in injector.faults:
+            if f.target == "loop":
+                injector.acted_elsewhere(f, t_s, 1)
+
+
+def _note_monitor(
+    envelope: FlightEnvelope | None, controller: FlightController, stats: LoopStats, t_s: float
+) -> None:
+    """The policy monitor handed the policy back this tick: the flight's result and the operator know."""
+    if envelope is None or envelope.handed_back:
+        return
+    trip = getattr(controller, "monitor_trip", "")
+    if trip:
+        envelope.note_handed_back(t_s, f"policy monitor: {trip}")
+        stats.envelope_state = f"HANDED BACK (policy monitor): {trip}"
+
+
+def _judge_link(
+    judge: LateLinkJudge | None,
+    envelope: FlightEnvelope | None,
+    stats: LoopStats,
+    t_s: float,
+    command: RateThrustCommand,
+    state: VehicleState,
+) -> EnvelopeVerdict | None:
+    """The command link's latency from this tick's command and the rates measured: a late link ends
+    offboard (Hold, flown onboard, rides it out). Returns that verdict (None while the flight goes on)."""
+    if judge is None:
+        return None
+    late = judge.observe(command.rate_flu_rad_s, state.rate_flu_rad_s)
+    if not late or envelope is None:
+        return None
+    reason = envelope.end(t_s, f"command link late: {late}")
+    stats.envelope_state = f"ENDED: {reason}"
+    return EnvelopeVerdict(outside=reason, terminate=reason)
 
 
 async def _sense(
@@ -269,6 +329,9 @@ async def _control_loop(
 ) -> float:
     dt_s = 1.0 / rate_hz
     n_ticks = round(mission.duration_s * rate_hz)
+    # the command link is judged where commands are sent (px4-hold sends none: PX4 flies its own Hold)
+    judge = LateLinkJudge(dt_s, LATE_LINK_S if vehicle.name == "sim" else LATE_LINK_MAVLINK_S)
+    stats.link = judge if controller.name != AUTOPILOT_HOLD else None
     controller.reset()
     if envelope is not None:
         envelope.reset()
@@ -284,7 +347,7 @@ async def _control_loop(
         await clock.sleep_until(t0 + t_s)
         _on_time(clock, t0 + t_s, stats, overrun_margin_s, watchdog)
         if fault is not None and t_s >= fault.at_s:
-            time.sleep(fault.for_s)  # the injected hang: blocks the event loop, as a real one would
+            _stall(fault, injector, t_s)
             fault = None
         c0 = time.perf_counter()
         if injector is not None:
@@ -294,9 +357,11 @@ async def _control_loop(
         wind, wind_true = await _sense(vehicle, sensing, injector, state)
         verdict = _check_envelope(envelope, controller, stats, t_s, state, setpoint)
         out = controller.step(state, setpoint, wind, dt_s)
+        _note_monitor(envelope, controller, stats, t_s)
         command, limit_reason = limit_command(out.command, limits)
         if not verdict.terminate:
             await vehicle.send(command)
+            verdict = _judge_link(stats.link, envelope, stats, t_s, command, state) or verdict
         compute_us = (time.perf_counter() - c0) * 1e6
         stats.ticks += 1
         stats.compute_us.append(compute_us)
@@ -455,6 +520,6 @@ async def run_flight(
         sensing=sensing.summary() if sensing is not None else None,
         vehicle_events=list(getattr(vehicle, "events", [])),
         envelope=envelope.summary() if envelope is not None else None,
-        faults=injector.summary() if injector is not None else None,
+        faults=_fault_summary(injector, vehicle),
         trajectory=(np.array(tick_times), np.array(positions)),
     )

@@ -34,13 +34,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
+from flowdrone_app.config.loader import parse_toml_text
 from flowdrone_app.sensing.calibration import CalibrationError
 
 SAMPLE_RATE_HZ = 1000.0
@@ -311,10 +311,7 @@ def plan_from_mapping(data: Mapping[str, Any], source: str) -> RecordPlan:
 
 def parse_plan_toml(text: str, source: str) -> dict[str, Any]:
     """The TOML text of a plan file, parsed (not yet validated)."""
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise PlanError(f"{source}: not valid TOML: {exc}") from None
+    return parse_toml_text(text, source, PlanError)
 
 
 def plan_from_toml(text: str, source: str) -> RecordPlan:

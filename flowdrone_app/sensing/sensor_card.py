@@ -25,6 +25,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from flowdrone_app.config.loader import parse_json_text
 from flowdrone_app.sensing.mast_model import N_ELEMENTS, MastParams
 from flowdrone_app.sensing.physical import FIT_BOUNDS  # the fit's limits per constant
 
@@ -310,9 +311,10 @@ def read_model_dir(model_dir: str | Path) -> ModelFiles:
                 f"{path}: missing: a sensor model directory holds {CARD_FILE} and {MODEL_FILE}"
             )
     try:
-        card = json.loads(card_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        text = card_path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
         raise SensorModelError(f"{card_path}: not a valid JSON model card: {exc}") from None
+    card = parse_json_text(text, str(card_path), SensorModelError, "a valid JSON model card")
     check_card(card, str(card_path))
     try:
         npz = np.load(npz_path, allow_pickle=False)

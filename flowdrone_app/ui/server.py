@@ -235,7 +235,11 @@ class _Guard:
                 f"({self._local_names(local)}). Other names are refused so that a web page cannot "
                 "reach it through DNS rebinding.",
             )
-        origin = request.headers.get("Origin")
+        origins = request.headers.getall("Origin", [])
+        if len(origins) > 1:  # which would a browser have sent? Neither is trusted
+            self.refused["origin"] += 1
+            return _refuse(403, "Forbidden", "a request has at most one Origin header.")
+        origin = origins[0] if origins else None
         if origin is not None and not self.origin_ok(origin, local):
             self.refused["origin"] += 1
             allowed = f" or {', '.join(sorted(self.allowed_origins))}" if self.allowed_origins else ""
@@ -372,6 +376,9 @@ async def _stream(request: web.Request) -> web.WebSocketResponse:
         async for msg in ws:  # nothing a client says is acted on; this notices when it goes
             if msg.type == WSMsgType.ERROR:
                 break
+    except (ConnectionError, OSError, ValueError) as exc:  # a client reset mid-frame, a bad frame
+        app[STATS_KEY]["send_errors"] += 1
+        log.debug("telemetry stream from a client broke off: %s: %s", type(exc).__name__, exc)
     finally:
         # the bookkeeping first, synchronously: aiohttp may cancel this handler again while it awaits
         sender.cancel()

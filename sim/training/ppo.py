@@ -14,8 +14,12 @@ truncated episodes).
 
 from __future__ import annotations
 
+import contextlib
 import math
-import multiprocessing as mp
+import os
+import pickle
+import subprocess
+import sys
 import time
 import traceback
 from collections.abc import Callable
@@ -435,40 +439,52 @@ def _to_torch(obj: Any) -> Any:
 
 class UpdateProcess:
     """The gradient update in a process of its own (``PpoRecipe.overlap``), so that it runs beside the
-    next rollout on the other core. It starts from the trainer's model, optimizer and shuffling state;
-    :meth:`result` puts the updated weights into the trainer's model, :meth:`fetch_optimizer` the
-    optimizer's and the shuffling's state (for a checkpoint)."""
+    next rollout on the other core: ``python -m sim.training.ppo_update``, spoken to in pickles over its
+    stdin and stdout (a plain subprocess: multiprocessing's spawn would import the caller's main script
+    again in the child, which a script without a ``__main__`` guard does not survive). It starts from the
+    trainer's model, optimizer and shuffling state; :meth:`result` puts the updated weights into the
+    trainer's model, :meth:`fetch_optimizer` the optimizer's and the shuffling's state (a checkpoint)."""
 
     def __init__(self, trainer: PpoTrainer) -> None:
         self.trainer = trainer
-        ctx = mp.get_context("spawn")  # a clean interpreter: no copy of the learner's threads or locks
-        self._conn, child = ctx.Pipe()
+        root = str(Path(__file__).resolve().parents[2])  # the project: the child imports it as we do
+        path = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)
+        env = {**os.environ, "PYTHONPATH": path}
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "sim.training.ppo_update"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env=env,
+        )
         init = {
+            "obs_size": trainer.env.obs_size,
+            "recipe": trainer.recipe,
             "model": _to_numpy(trainer.model.state_dict()),
             "opt": _to_numpy(trainer.opt.state_dict()),
             "rng": trainer.rng.bit_generator.state,
         }
-        self._proc = ctx.Process(
-            target=_update_worker,
-            args=(child, trainer.env.obs_size, trainer.recipe, init),
-            name="ppo-update",
-            daemon=True,
-        )
-        self._proc.start()
-        child.close()
+        self._send(("init", init))
+
+    def _send(self, msg: Any) -> None:
+        assert self._proc.stdin is not None
+        try:
+            pickle.dump(msg, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            self._proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            raise RuntimeError(f"the PPO update process died (exit code {self._proc.poll()})") from None
 
     def _recv(self) -> Any:
+        assert self._proc.stdout is not None
         try:
-            kind, payload = self._conn.recv()
-        except (EOFError, OSError):
-            code = self._proc.exitcode
-            raise RuntimeError(f"the PPO update process died (exit code {code})") from None
+            kind, payload = pickle.load(self._proc.stdout)
+        except (EOFError, OSError, pickle.UnpicklingError):
+            raise RuntimeError(f"the PPO update process died (exit code {self._proc.wait()})") from None
         if kind == "error":
             raise RuntimeError(f"the PPO update process failed:\n{payload}")
         return payload
 
     def submit(self, batch: dict[str, torch.Tensor]) -> None:
-        self._conn.send(("update", _to_numpy(batch)))
+        self._send(("update", _to_numpy(batch)))
 
     def result(self) -> dict[str, float]:
         stats, weights = self._recv()
@@ -476,46 +492,57 @@ class UpdateProcess:
         return stats
 
     def fetch_optimizer(self) -> None:
-        self._conn.send(("state", None))
+        self._send(("state", None))
         opt, rng = self._recv()
         self.trainer.opt.load_state_dict(_to_torch(opt))
         self.trainer.rng.bit_generator.state = rng
 
     def close(self) -> None:
+        with contextlib.suppress(RuntimeError):
+            self._send(("stop", None))
         try:
-            self._conn.send(("stop", None))
-        except (BrokenPipeError, OSError):
-            pass
-        self._proc.join(timeout=10)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join()
-        self._conn.close()
+            self._proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        for f in (self._proc.stdin, self._proc.stdout):
+            if f is not None:
+                with contextlib.suppress(OSError):
+                    f.close()
 
 
-def _update_worker(conn: Any, obs_size: int, recipe: PpoRecipe, init: dict[str, Any]) -> None:
-    """The update process: the same model, optimizer and shuffling as the trainer's, one torch thread."""
+def update_worker(inp: Any, out: Any) -> None:
+    """The update process's loop (``sim.training.ppo_update``): the same model, optimizer and shuffling
+    as the trainer's, one torch thread; pickles in from ``inp``, out to ``out``."""
     torch.set_num_threads(1)
-    model = ActorCritic(obs_size, recipe)
+    kind, init = pickle.load(inp)
+    assert kind == "init"
+    recipe: PpoRecipe = init["recipe"]
+    model = ActorCritic(init["obs_size"], recipe)
     opt = torch.optim.Adam(model.parameters(), lr=recipe.lr, eps=1e-5)
     model.load_state_dict(_to_torch(init["model"]))
     opt.load_state_dict(_to_torch(init["opt"]))
     rng = np.random.default_rng()
     rng.bit_generator.state = init["rng"]
+
+    def send(msg: Any) -> None:
+        pickle.dump(msg, out, protocol=pickle.HIGHEST_PROTOCOL)
+        out.flush()
+
     try:
         while True:
-            kind, payload = conn.recv()
+            kind, payload = pickle.load(inp)
             if kind == "stop":
                 return
             if kind == "state":
-                conn.send(("ok", (_to_numpy(opt.state_dict()), rng.bit_generator.state)))
+                send(("ok", (_to_numpy(opt.state_dict()), rng.bit_generator.state)))
                 continue
             stats = gradient_steps(model, opt, rng, recipe, _to_torch(payload))
-            conn.send(("ok", (stats, _to_numpy(model.state_dict()))))
-    except (EOFError, KeyboardInterrupt):
+            send(("ok", (stats, _to_numpy(model.state_dict()))))
+    except (EOFError, KeyboardInterrupt, BrokenPipeError):
         return
     except Exception:
-        conn.send(("error", traceback.format_exc()))
+        send(("error", traceback.format_exc()))
 
 
 def export_mlp(
