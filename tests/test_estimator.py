@@ -181,3 +181,17 @@ def test_frozen_runs_match_a_brute_force_count(frozen_samples):
             f"frozen channel {', '.join(frozen)} (no change in {frozen_samples} samples)" if frozen else ""
         )
         assert reason == expected, (i, runs)
+
+
+def test_samples_out_of_the_models_range_are_named_as_such_not_as_a_non_finite_wind(unit):
+    """An uncalibrated unit (every channel 1.5 V off): no sample is in the network's range nor solved by
+    its physical inversion; the reason says so (it once said the model 'gave a non-finite wind')."""
+    from flowdrone_app.flight_setup import load_sensor_models
+
+    model, physical = load_sensor_models(None)
+    est = WindEstimator("sensor", model, physical)
+    for seq in range(8):
+        block = _block(unit, seq, [3.0, 0.0, 0.0])
+        e = est.update(DaqBlock(seq=seq, t_s=block.t_s, volts=block.volts + 1.5), _state(0.025 * (seq + 1)))
+        assert not e.valid
+        assert "outside the sensor model's range" in e.reason and "uncalibrated" in e.reason, e.reason

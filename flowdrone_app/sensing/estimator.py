@@ -176,8 +176,8 @@ class WindEstimator:
         air, source = self._air_from_volts(volts)
         if not source:
             return None, source
-        if source != "sensor":  # some samples went to the fallback: drop those it could not solve
-            keep = np.isfinite(air[0])
+        keep = np.isfinite(air[0])  # drop the samples neither the network nor its fallback could solve
+        if not keep.all():
             if not keep.any():
                 return None, source
             air = air[:, keep]
@@ -241,7 +241,10 @@ class WindEstimator:
         if reason:
             return None, "", reason
         if wind is None:
-            return None, "", "every sample outside the sensor model's range"
+            return None, "", (
+                "every sample outside the sensor model's range and unsolved by its physical inversion "
+                "(an uncalibrated unit, or noise far above the calibration's)"
+            )
         return self.filter.push_columns(wind), source, ""
 
     def update(self, block: DaqBlock | None, state: VehicleState) -> WindEstimate:
