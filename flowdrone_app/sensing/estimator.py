@@ -241,9 +241,13 @@ class WindEstimator:
         if reason:
             return None, "", reason
         if wind is None:
-            return None, "", (
-                "every sample outside the sensor model's range and unsolved by its physical inversion "
-                "(an uncalibrated unit, or noise far above the calibration's)"
+            return (
+                None,
+                "",
+                (
+                    "every sample outside the sensor model's range and unsolved by its physical inversion "
+                    "(an uncalibrated unit, or noise far above the calibration's)"
+                ),
             )
         return self.filter.push_columns(wind), source, ""
 
