@@ -49,8 +49,9 @@ def fly_closed_loop(cfg, *, pos, quat=None, seconds=5.0, wind=None, controller=N
 
 def write_hostile_policy(out_dir, controller: str = "wind-aware", roll: float = 0.8):
     """The shipped ``controller`` policy with its roll output held at ``roll`` of its limit: finite
-    weights that load, flying away (0.8 x 0.3 rad/s where PX4 is clipped to 0.1) under the policy
-    monitor's FDE_BIAS (0.85): the flight envelope must catch it."""
+    weights that load, flying away (0.8 x 0.3 rad/s where PX4 is clipped to 0.1) under every rule of the
+    policy monitor (one output held is not a rule: docs/RELIABILITY.md): the flight envelope must catch
+    it."""
     import shutil
 
     from flowdrone_app.models.policy import shipped_policy_dir

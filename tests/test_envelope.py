@@ -1,9 +1,10 @@
 """The flight envelope: nothing a controller does flies the vehicle away.
 
 Pure checks of ``core.envelope`` on hand-made states, then closed loops in the simulator: a hostile
-policy (finite weights, a saturated roll residual) is handed back to the baseline on the tick it leaves
-the envelope and never reaches the geofence; a mis-set baseline that cannot recover ends the flight; a
-flight that left the envelope exits 1 and says why in its JSON.
+policy (finite weights, its roll residual held at 0.8 of its limit, under the policy monitor) is handed
+back to the baseline on the tick it leaves the envelope and never reaches the geofence; a mis-set
+baseline that cannot recover ends the flight; a flight that left the envelope exits 1 and says why in
+its JSON.
 """
 
 from __future__ import annotations
