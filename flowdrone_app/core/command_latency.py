@@ -62,22 +62,26 @@ class CommandLatencyEstimator:
         self.window = max(4, round(window_s / dt_s))
         self.max_lag = max(1, round(max_lag_s / dt_s))
         self.min_var = min_command_rms_rad_s**2
-        size = self.window + self.max_lag + SMOOTH_TICKS - 1
-        self._cmd = np.zeros((size, 2))
-        self._meas = np.zeros((size, 2))
+        self._size = self.window + self.max_lag + SMOOTH_TICKS - 1
+        # the record, cmd x, y and measured x, y per tick, written twice (at i and i + size) so that the
+        # last ``size`` ticks are always one slice, oldest first: no copy per tick
+        self._ring = np.zeros((2 * self._size, 4))
+        self._i = 0
         self._n = 0
 
     def reset(self) -> None:
         self._n = 0
 
     def update(self, cmd_rate_flu: np.ndarray, meas_rate_flu: np.ndarray) -> None:
-        c, m = np.asarray(cmd_rate_flu, float)[:2], np.asarray(meas_rate_flu, float)[:2]
-        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(m))):
+        cx, cy = float(cmd_rate_flu[0]), float(cmd_rate_flu[1])
+        mx, my = float(meas_rate_flu[0]), float(meas_rate_flu[1])
+        if not math.isfinite(cx + cy + mx + my):
             self.reset()  # a tick that cannot be judged breaks the record: start again
             return
-        self._cmd = np.roll(self._cmd, -1, axis=0)
-        self._meas = np.roll(self._meas, -1, axis=0)
-        self._cmd[-1], self._meas[-1] = c, m
+        row = (cx, cy, mx, my)
+        self._ring[self._i] = row
+        self._ring[self._i + self._size] = row
+        self._i = (self._i + 1) % self._size
         self._n += 1
 
     def estimate(self) -> LatencyEstimate | None:
@@ -87,7 +91,8 @@ class CommandLatencyEstimator:
             return None
         # both records through the same moving average (no lag between them): what a rate loop cannot
         # follow tick by tick (commands that jump as fallbacks take turns) is not taken for a delay
-        cmd, meas_all = _smooth(self._cmd), _smooth(self._meas)
+        smooth = _smooth(self._ring[self._i : self._i + self._size])
+        cmd, meas_all = smooth[:, :2], smooth[:, 2:]
         meas = meas_all[-w:]
         cmd_var = float(np.mean((cmd - cmd.mean(axis=0)) ** 2)) * 2.0  # both axes summed
         if cmd_var < self.min_var:
