@@ -79,6 +79,7 @@ def _campaign(tmp_path: Path, body: str) -> Path:
     ("seeds", "why"),
     [
         ("{count = 100000000}", "less than or equal to 10000"),
+        ("[]", "at least 1 item"),  # a campaign of no flights is no campaign
         ("[1180591620717411303424]", "less than or equal to 9223372036854775807"),  # 2**70
         ("{count = 10, first = 9223372036854775800}", "above 9223372036854775807"),
     ],

@@ -33,7 +33,8 @@ from flowdrone_app.core.faults import (
     never_fires_for,
     never_fires_in,
 )
-from flowdrone_app.models.policy import PolicyError, ResidualPolicy
+from flowdrone_app.flight_setup import build_controller
+from flowdrone_app.models.policy import PolicyError
 from flowdrone_app.config.models import FlowdroneConfig
 
 FORMAT_VERSION = 1
@@ -111,7 +112,11 @@ def _range_from_list(dotted: str, value: Any) -> Any:
 
 
 SeedsField = Annotated[
-    Annotated[list[Annotated[int, Field(ge=0, le=MAX_SEED)]], Field(max_length=MAX_SEEDS), Tag("<list>")]
+    Annotated[
+        list[Annotated[int, Field(ge=0, le=MAX_SEED)]],
+        Field(min_length=1, max_length=MAX_SEEDS),
+        Tag("<list>"),
+    ]
     | Annotated[SeedRange, Tag("<range>")],
     Discriminator(_seeds_tag),
 ]
@@ -519,12 +524,10 @@ def _check_group_policy(source: str, group: str, controller: str, given: Any, po
         _fail(source, where, given, f"the {controller} controller flies no learned policy")
     if not Path(policy).is_dir():
         _fail(source, where, given, f"no policy directory {policy}")
-    try:
-        loaded = ResidualPolicy.load(Path(policy), "wind-unaware" if controller == "wind-unaware" else None)
+    try:  # every check the flight makes of it (layout, prior, scales, weights), as the flight makes them
+        build_controller(controller, FlowdroneConfig(), Path(policy))
     except PolicyError as exc:
         _fail(source, where, given, f"not a usable policy: {exc}")
-    if controller == "wind-aware" and not loaded.layout.wind_axes:
-        _fail(source, where, given, "a wind-aware policy must observe the wind")
 
 
 def expand(
